@@ -1,0 +1,248 @@
+"""Preprocessing from a raw scan to the network's input: one definition for training,
+export and serving (numpy only).
+
+Pipeline per cloud (``prepare_cloud``):
+1. ``clean_points``: drop rows with NaN or Inf and exact (0, 0, 0) rows (LiDAR dropouts).
+2. ``voxel_downsample``: centroid of each occupied voxel of the profile's size.
+3. ``select_indices``: exactly N points.
+   - more than N voxels: the N voxels with the smallest hash of their integer voxel key
+     (splitmix64). This is a uniform random sample over the occupied voxels, so uniform
+     over the scanned surface, but deterministic and independent of the input order:
+     the same scene gives the same sample however the caller orders its points.
+   - fewer than N (but at least ``MIN_POINTS``): nearest-index upsampling of the
+     range-ordered points, ``idx = floor(arange(N) * m / N)``: every point appears
+     floor(N/m) or ceil(N/m) times, duplicates sit next to each other, and the order
+     stays non-increasing in range. The network tolerates coincident points.
+   - fewer than ``MIN_POINTS``: ``TooFewPointsError``.
+4. ``order_by_range``: descending distance from the sensor origin (paper, Method), ties
+   broken by the coordinates so the order is total.
+5. Canonical frame: each cloud is translated by its own centroid (of its N points).
+   Decision: the paper moves the source to a canonical frame and expresses the target
+   "relative to it"; we centre the target on its own centroid as well. Reason: a
+   mapping backend may send a target in map coordinates kilometres away from the
+   source's sensor frame; centring both keeps the regression's translation target at
+   the scale of the scene overlap instead of the caller's coordinate offsets, and no
+   rotation is touched, so the network's rotation equivariance is preserved.
+
+Poses: with c_s, c_t the centroids, the canonical pose is
+``T_can = Trans(-c_t) @ T_target_source @ Trans(c_s)`` and ``PreparedPair.to_caller``
+inverts it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .profiles import Profile, get_profile
+from .transforms import make_transform
+
+N_POINTS = 1024
+#: Below this many occupied voxels a scan cannot be registered meaningfully.
+MIN_POINTS = 64
+_MASK21 = (1 << 21) - 1
+
+__all__ = [
+    "N_POINTS",
+    "MIN_POINTS",
+    "TooFewPointsError",
+    "clean_points",
+    "voxel_downsample",
+    "select_indices",
+    "order_by_range",
+    "PreparedCloud",
+    "PreparedPair",
+    "prepare_cloud",
+    "prepare_pair",
+]
+
+
+class TooFewPointsError(ValueError):
+    """A cloud has fewer valid voxels than ``MIN_POINTS``."""
+
+
+def as_points(points: np.ndarray) -> np.ndarray:
+    """Validate the (n, 3) shape; returns a float32 C-contiguous view or copy."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"expected an (n, 3) point array, got shape {points.shape}")
+    if not (np.issubdtype(points.dtype, np.floating) or np.issubdtype(points.dtype, np.integer)):
+        raise ValueError(f"expected numeric points, got dtype {points.dtype}")
+    return np.ascontiguousarray(points, dtype=np.float32)
+
+
+def clean_points(points: np.ndarray) -> np.ndarray:
+    """Drop non-finite rows and exact (0, 0, 0) rows."""
+    points = as_points(points)
+    keep = np.isfinite(points).all(axis=1) & points.any(axis=1)
+    return points if keep.all() else points[keep]
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """A fixed 64-bit integer hash (vectorised), used for order-free sampling."""
+    x = x.astype(np.uint64, copy=True)
+    with np.errstate(over="ignore"):
+        x += np.uint64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        x = x ^ (x >> np.uint64(31))
+    return x
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids of the occupied voxels and their packed integer keys.
+
+    Returns (centroids (m, 3) float32, keys (m,) int64), sorted by key, so the result
+    does not depend on the order of the input rows. Keys pack 21 bits per axis
+    (2 million voxels per axis, absolute coordinates wrapped); wider extents fall
+    back to a row-wise unique with a spatial hash as the key.
+    """
+    points = as_points(points)
+    if voxel_size <= 0:
+        raise ValueError("voxel_size must be positive")
+    if len(points) == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+    grid = np.floor(points.astype(np.float64) / voxel_size).astype(np.int64)  # (n, 3)
+    span = grid.max(axis=0) - grid.min(axis=0)
+    if np.all(span < (1 << 21)):
+        # absolute coordinates wrapped to 21 bits: unique while the span fits, and the
+        # key (hence the sample) depends on where a voxel is, not on the cloud's extent
+        g = grid & _MASK21
+        packed = (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+        keys, inverse = np.unique(packed, return_inverse=True)
+    else:
+        uniq, inverse = np.unique(grid, axis=0, return_inverse=True)
+        keys = (uniq[:, 0] * 73856093) ^ (uniq[:, 1] * 19349663) ^ (uniq[:, 2] * 83492791)
+    inverse = inverse.reshape(-1)
+    m = len(keys)
+    counts = np.bincount(inverse, minlength=m).astype(np.float64)
+    centroids = np.empty((m, 3), np.float64)
+    for axis in range(3):
+        centroids[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=m)
+    centroids /= counts[:, None]
+    return centroids.astype(np.float32), keys.astype(np.int64)
+
+
+def order_by_range(points: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
+    """Indices that sort points by descending distance from ``origin`` (ties: by x, y, z)."""
+    o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+    p = points.astype(np.float64)
+    r2 = ((p - o) ** 2).sum(axis=1)
+    return np.lexsort((p[:, 2], p[:, 1], p[:, 0], -r2))
+
+
+def select_indices(keys: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """Indices of the n voxels with the smallest hash of (key, seed), in key order.
+
+    Requires len(keys) >= n. ``seed`` lets training draw other deterministic samples of
+    the same scan; serving always uses seed 0.
+    """
+    if len(keys) < n:
+        raise ValueError("select_indices needs at least n keys")
+    if len(keys) == n:
+        return np.arange(n)
+    h = _splitmix64(keys.astype(np.uint64) ^ _splitmix64(np.array([seed], np.uint64)))
+    return np.sort(np.argpartition(h, n - 1)[:n])
+
+
+@dataclass
+class PreparedCloud:
+    """One cloud ready for the network, plus what is needed to map results back.
+
+    points: (N, 3) float32 in the canonical frame, ordered by descending range.
+    centroid: (3,) float64, the translation from canonical back to the caller's frame.
+    voxels: (m, 3) float32 voxelised cloud in the caller's frame (for solvers and ICP).
+    indices: (N,) rows of ``voxels`` that ``points`` came from (with repeats if padded).
+    """
+
+    points: np.ndarray
+    centroid: np.ndarray
+    voxels: np.ndarray
+    indices: np.ndarray
+    n_input: int
+    n_valid: int
+    padded: bool
+
+    @property
+    def caller_points(self) -> np.ndarray:
+        """The N network points in the caller's frame."""
+        return (self.points.astype(np.float64) + self.centroid).astype(np.float32)
+
+
+def prepare_cloud(
+    points: np.ndarray,
+    profile: Profile | str,
+    n: int = N_POINTS,
+    origin: np.ndarray | None = None,
+    seed: int = 0,
+    min_points: int = MIN_POINTS,
+) -> PreparedCloud:
+    """Clean, voxelise, sample/pad to n, order by range, centre. See the module doc."""
+    prof = get_profile(profile) if isinstance(profile, str) else profile
+    raw = as_points(points)
+    valid = clean_points(raw)
+    voxels, keys = voxel_downsample(valid, prof.voxel_size)
+    m = len(voxels)
+    if m < min_points:
+        raise TooFewPointsError(
+            f"{m} occupied {prof.voxel_size:g} m voxels after removing invalid points "
+            f"({len(raw)} given, {len(valid)} valid); at least {min_points} are needed"
+        )
+    chosen = select_indices(keys, n, seed) if m >= n else np.arange(m)
+    order = chosen[order_by_range(voxels[chosen], origin)]
+    if m < n:
+        order = order[(np.arange(n) * m) // n]
+    sampled = voxels[order].astype(np.float64)
+    centroid = sampled.mean(axis=0)
+    return PreparedCloud(
+        points=(sampled - centroid).astype(np.float32),
+        centroid=centroid,
+        voxels=voxels,
+        indices=order,
+        n_input=len(raw),
+        n_valid=len(valid),
+        padded=m < n,
+    )
+
+
+@dataclass
+class PreparedPair:
+    source: PreparedCloud
+    target: PreparedCloud
+    profile: Profile
+    meta: dict = field(default_factory=dict)
+
+    def to_canonical(self, T_target_source: np.ndarray) -> np.ndarray:
+        """Caller-frame pose -> canonical pose (what the network is trained to predict)."""
+        return (
+            make_transform(np.eye(3), -self.target.centroid)
+            @ np.asarray(T_target_source, dtype=np.float64)
+            @ make_transform(np.eye(3), self.source.centroid)
+        )
+
+    def to_caller(self, T_canonical: np.ndarray) -> np.ndarray:
+        """Canonical pose (network output) -> ``T_target_source`` in the caller's frames."""
+        return (
+            make_transform(np.eye(3), self.target.centroid)
+            @ np.asarray(T_canonical, dtype=np.float64)
+            @ make_transform(np.eye(3), -self.source.centroid)
+        )
+
+
+def prepare_pair(
+    source: np.ndarray,
+    target: np.ndarray,
+    profile: Profile | str,
+    n: int = N_POINTS,
+    source_origin: np.ndarray | None = None,
+    target_origin: np.ndarray | None = None,
+    seed: int = 0,
+) -> PreparedPair:
+    """Both clouds through ``prepare_cloud``; ``seed`` varies the sample (training only)."""
+    prof = get_profile(profile) if isinstance(profile, str) else profile
+    return PreparedPair(
+        source=prepare_cloud(source, prof, n, source_origin, seed),
+        target=prepare_cloud(target, prof, n, target_origin, seed),
+        profile=prof,
+    )
