@@ -1,0 +1,165 @@
+"""Correspondence solver on per-point invariant features (numpy only).
+
+The network's per-point features after the graph layers are SE(3)-invariant
+descriptors. This module turns them into a pose:
+
+1. ``mutual_matches``: cosine similarity, mutual nearest neighbours in feature space
+   (topped up with the best one-way matches when too few are mutual).
+2. ``consistent_pose``: robust weighted Kabsch with outlier rejection. Hypotheses come
+   from two sources: seeds with their pairwise-length-consistent neighbourhoods
+   (spatial compatibility, as in PointDSC / SC^2-PCR: a rigid motion preserves distances,
+   so two true matches (i, j), (i', j') satisfy | |x_i - x_i'| - |y_j - y_j'| | < eps),
+   and random minimal triplets (RANSAC). Each hypothesis is scored by its inlier count
+   under ``inlier_threshold``; the best is refined by iteratively re-weighted Kabsch on
+   its inliers. Everything is vectorised over hypotheses; the random part is seeded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.distance import cdist
+
+from .transforms import make_transform
+
+__all__ = ["weighted_kabsch", "batched_kabsch", "mutual_matches", "consistent_pose", "PoseEstimate"]
+
+
+def weighted_kabsch(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """The rigid T (4, 4) minimising sum_i w_i |T src_i - tgt_i|^2 (proper rotation)."""
+    return batched_kabsch(src[None], tgt[None], None if w is None else w[None])[0]
+
+
+def batched_kabsch(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Kabsch for M problems at once: src, tgt (M, K, 3), w (M, K) -> T (M, 4, 4).
+
+    Zero total weight gives the identity rotation about the centroid.
+    """
+    src = np.asarray(src, np.float64)
+    tgt = np.asarray(tgt, np.float64)
+    w = np.ones(src.shape[:2]) if w is None else np.asarray(w, np.float64)
+    wsum = w.sum(axis=1, keepdims=True)  # (M, 1)
+    wn = w / np.maximum(wsum, 1e-12)
+    cs = np.einsum("mk,mkd->md", wn, src)  # (M, 3)
+    ct = np.einsum("mk,mkd->md", wn, tgt)
+    H = np.einsum("mk,mki,mkj->mij", wn, src - cs[:, None], tgt - ct[:, None])  # (M, 3, 3)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))
+    d = np.where(d == 0, 1.0, d)
+    D = np.zeros_like(H)
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = np.swapaxes(Vt, 1, 2) @ D @ np.swapaxes(U, 1, 2)
+    t = ct - np.einsum("mij,mj->mi", R, cs)
+    return make_transform(R, t)
+
+
+def _normalise(f: np.ndarray) -> np.ndarray:
+    f = np.asarray(f, np.float32)
+    return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+
+
+def mutual_matches(
+    feat_src: np.ndarray, feat_tgt: np.ndarray, min_matches: int = 64
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, score) of mutual nearest neighbours under cosine similarity.
+
+    When fewer than ``min_matches`` are mutual, the best one-way matches (by score)
+    are added so a pose can still be estimated; mutual ones always come first.
+    """
+    S = _normalise(feat_src) @ _normalise(feat_tgt).T  # (Ns, Nt)
+    j_of_i = np.argmax(S, axis=1)
+    i_of_j = np.argmax(S, axis=0)
+    score = S[np.arange(len(S)), j_of_i]
+    mutual = i_of_j[j_of_i] == np.arange(len(S))
+    idx = np.flatnonzero(mutual)
+    if len(idx) < min_matches:
+        rest = np.flatnonzero(~mutual)
+        rest = rest[np.argsort(-score[rest], kind="stable")][: min_matches - len(idx)]
+        idx = np.concatenate([idx, rest])
+    idx = idx[np.argsort(-score[idx], kind="stable")]
+    return idx, j_of_i[idx], score[idx]
+
+
+@dataclass
+class PoseEstimate:
+    T: np.ndarray  # (4, 4) target <- source
+    inliers: np.ndarray  # (K,) bool over the input correspondences
+    n_correspondences: int
+
+    @property
+    def inlier_ratio(self) -> float:
+        return float(self.inliers.mean()) if self.n_correspondences else 0.0
+
+
+def _count_inliers(T: np.ndarray, src: np.ndarray, tgt: np.ndarray, thr: float) -> np.ndarray:
+    """T (M, 4, 4), src/tgt (K, 3) -> inlier mask (M, K)."""
+    moved = np.matmul(src[None].astype(np.float32), np.swapaxes(T[:, :3, :3], 1, 2).astype(np.float32))
+    moved += (T[:, None, :3, 3] - tgt[None]).astype(np.float32)  # (M, K, 3)
+    return np.einsum("mkd,mkd->mk", moved, moved) < thr * thr
+
+
+def consistent_pose(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    inlier_threshold: float,
+    weights: np.ndarray | None = None,
+    n_seeds: int = 64,
+    n_random: int = 256,
+    refine_iterations: int = 5,
+    group_size: int = 10,
+    seed: int = 0,
+) -> PoseEstimate:
+    """Robust rigid pose from putative correspondences src[k] <-> tgt[k] (K, 3).
+
+    ``inlier_threshold`` (m) decides inliers and also the pairwise-length tolerance.
+    ``weights`` (K,) ranks seeds (e.g. feature similarity); defaults to uniform.
+    """
+    src = np.asarray(src, np.float64)
+    tgt = np.asarray(tgt, np.float64)
+    K = len(src)
+    if K < 3:
+        return PoseEstimate(np.eye(4), np.zeros(K, bool), K)
+    w = np.ones(K) if weights is None else np.asarray(weights, np.float64)
+    hyps = []
+
+    # spatial-compatibility hypotheses (SC^2-PCR style): true matches are consistent
+    # with many others, so seeds are the best-connected correspondences; each seed's
+    # hypothesis is fitted on the members of its consistent set that are themselves
+    # most consistent with that set (second-order compatibility)
+    ds = cdist(src, src)  # (K, K)
+    dt = cdist(tgt, tgt)
+    compat = (np.abs(ds - dt) < inlier_threshold).astype(np.float32)  # (K, K)
+    degree = compat.sum(axis=1) * w
+    seeds = np.argsort(-degree, kind="stable")[: min(n_seeds, K)]  # (S,)
+    members = compat[seeds]  # (S, K) consistent with the seed
+    second = (members @ compat) * members  # (S, K) consistency within the seed's set
+    m = min(group_size, K)
+    top = np.argsort(-second, axis=1, kind="stable")[:, :m]  # (S, m)
+    hyps.append(batched_kabsch(src[top], tgt[top], w[top] * (np.take_along_axis(second, top, 1) > 0)))
+
+    # random minimal triplets (RANSAC), drawn deterministically
+    rng = np.random.default_rng(seed)
+    tri = np.stack([rng.choice(K, 3, replace=False) for _ in range(n_random)]) if n_random else None
+    if tri is not None:
+        hyps.append(batched_kabsch(src[tri], tgt[tri]))
+    T_all = np.concatenate(hyps)
+    inl = _count_inliers(T_all, src, tgt, inlier_threshold)  # (M, K)
+    best = int(np.argmax((inl * w[None]).sum(axis=1)))
+    T = T_all[best]
+    mask = inl[best]
+    # local optimisation: re-fit on inliers with a shrinking Cauchy-like weight
+    for it in range(refine_iterations):
+        if mask.sum() < 3:
+            break
+        moved = src @ T[:3, :3].T + T[:3, 3]
+        r2 = np.sum((moved - tgt) ** 2, axis=1)
+        rw = w * mask / (1.0 + r2 / (inlier_threshold * inlier_threshold))
+        T_new = weighted_kabsch(src, tgt, rw)
+        mask_new = _count_inliers(T_new[None], src, tgt, inlier_threshold)[0]
+        if mask_new.sum() < mask.sum():
+            break
+        T, mask = T_new, mask_new
+    return PoseEstimate(T, mask, K)

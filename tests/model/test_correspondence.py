@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+
+from model.geometry.correspondence import batched_kabsch, consistent_pose, mutual_matches, weighted_kabsch
+from model.geometry.metrics import rotation_error_deg, translation_error_m
+from model.geometry.transforms import random_rotation, random_transform, transform_points
+
+
+def test_kabsch_exact(rng):
+    T = random_transform(rng, 3.0)
+    x = rng.normal(size=(50, 3))
+    np.testing.assert_allclose(weighted_kabsch(x, transform_points(T, x)), T, atol=1e-10)
+
+
+def test_kabsch_weights_ignore_outliers(rng):
+    T = random_transform(rng, 3.0)
+    x = rng.normal(size=(50, 3))
+    y = transform_points(T, x)
+    y[:10] += rng.normal(size=(10, 3)) * 5
+    w = np.ones(50)
+    w[:10] = 0
+    np.testing.assert_allclose(weighted_kabsch(x, y, w), T, atol=1e-10)
+
+
+def test_kabsch_never_reflects(rng):
+    # a planar configuration admits a reflection with the same residual; we want det +1
+    x = np.c_[rng.normal(size=(20, 2)), np.zeros(20)]
+    T = batched_kabsch(x[None], x[None] * [1, 1, -1])[0]
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+
+
+def test_mutual_matches_identity_features(rng):
+    f = rng.normal(size=(100, 16))
+    perm = rng.permutation(100)
+    i, j, s = mutual_matches(f, f[perm])
+    np.testing.assert_array_equal(perm[j], i)
+    assert np.allclose(s, 1.0, atol=1e-5)
+
+
+def test_mutual_matches_tops_up_when_few_are_mutual():
+    # every source row prefers target 0: one mutual match only
+    fs = np.tile([1.0, 0.0], (10, 1)) + np.linspace(0, 0.1, 10)[:, None] * [0, 1]
+    ft = np.array([[1.0, 0.0], [0.0, 1.0]])
+    i, j, _ = mutual_matches(fs, ft, min_matches=5)
+    assert len(i) == 5 and len(np.unique(i)) == 5
+
+
+@pytest.mark.parametrize("inlier_share", [0.5, 0.2, 0.1])
+def test_consistent_pose_with_outliers(rng, inlier_share):
+    T = random_transform(rng, 5.0)
+    K = 400
+    x = rng.uniform(-5, 5, size=(K, 3))
+    y = transform_points(T, x) + rng.normal(scale=0.02, size=(K, 3))
+    n_out = int(K * (1 - inlier_share))
+    y[:n_out] = rng.uniform(-5, 5, size=(n_out, 3))  # wrong matches
+    est = consistent_pose(x, y, inlier_threshold=0.1)
+    assert rotation_error_deg(est.T, T) < 0.5
+    assert translation_error_m(est.T, T) < 0.05
+    assert est.inliers[n_out:].mean() > 0.9 and est.inliers[:n_out].mean() < 0.05
+
+
+def test_consistent_pose_degenerate_inputs():
+    est = consistent_pose(np.zeros((2, 3)), np.zeros((2, 3)), 0.1)
+    assert np.allclose(est.T, np.eye(4)) and est.n_correspondences == 2
+    # all points identical: finite, no crash
+    est = consistent_pose(np.ones((10, 3)), np.ones((10, 3)) * 2, 0.1)
+    assert np.all(np.isfinite(est.T))

@@ -1,0 +1,71 @@
+"""The torch-free pipeline end to end with an oracle engine on the real pairs.
+
+The oracle's features are random Fourier features of the ground-truth-aligned
+coordinates, so matching them is what a perfect descriptor would give: this checks the
+preprocessing, solver, refinement and frame bookkeeping without a trained network.
+"""
+
+import numpy as np
+import pytest
+
+from model.geometry.metrics import rotation_error_deg, translation_error_m
+from model.geometry.pointio import read_points
+from model.geometry.profiles import PROFILES
+from model.geometry.registration import EngineOutput, register
+from model.geometry.transforms import compose, invert_transform, matrix_to_quaternion, random_rotation, make_transform
+
+
+class OracleEngine:
+    """Knows the canonical ground truth; returns it and oracle features."""
+
+    def __init__(self, T_can_holder: dict, length_scale: float, rng: np.random.Generator):
+        self.holder = T_can_holder
+        self.W = rng.normal(size=(3, 32)) / length_scale
+
+    def features(self, p: np.ndarray) -> np.ndarray:
+        z = p @ self.W
+        return np.concatenate([np.sin(z), np.cos(z)], axis=-1).astype(np.float32)
+
+    def __call__(self, src: np.ndarray, tgt: np.ndarray) -> EngineOutput:
+        T = self.holder["T_can"]
+        moved = src[0].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        return EngineOutput(
+            matrix_to_quaternion(T[:3, :3])[None], T[:3, 3][None],
+            self.features(moved)[None], self.features(tgt[0].astype(np.float64))[None],
+        )
+
+
+@pytest.mark.parametrize("idx", range(7))
+def test_register_real_pairs_with_oracle(real_pairs, idx, monkeypatch):
+    import model.geometry.registration as reg
+
+    pair = real_pairs[idx]
+    prof = PROFILES[pair["profile"]]
+    src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
+    rng = np.random.default_rng(idx)
+    # move the source by a known random motion, compose the ground truth
+    M = make_transform(random_rotation(rng), rng.normal(size=3) * 2.0)
+    src_moved = (src.astype(np.float64) @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
+    T_gt = compose(pair["T"], invert_transform(M))
+    holder: dict = {}
+    orig = reg.prepare_pair
+
+    def spy(*a, **k):
+        p = orig(*a, **k)
+        holder["T_can"] = p.to_canonical(T_gt)
+        return p
+
+    monkeypatch.setattr(reg, "prepare_pair", spy)
+    engine = OracleEngine(holder, length_scale=4 * prof.voxel_size, rng=rng)
+    for solver in ("regression", "correspondence"):
+        res = register(src_moved, tgt, engine, prof, solver=solver, refine_pose=True)
+        re, te = rotation_error_deg(res.T_target_source, T_gt), translation_error_m(res.T_target_source, T_gt)
+        assert re < prof.max_re_deg / 3 and te < prof.max_te_m / 3, (solver, re, te)
+        assert res.fitness > 0.3 and res.refined and res.solver == solver
+        assert set(res.timings_ms) >= {"preprocess", "inference", "solve", "refine", "total"}
+        assert "fitness=" in repr(res)
+
+
+def test_unknown_solver():
+    with pytest.raises(ValueError, match="unknown solver"):
+        register(np.zeros((10, 3)), np.zeros((10, 3)), lambda a, b: None, "indoor", solver="magic")
