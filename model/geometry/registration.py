@@ -41,6 +41,7 @@ __all__ = [
     "SOLVERS",
     "DEFAULT_SOLVER",
     "solve",
+    "correspondence_pose",
     "refine",
     "register",
     "sample_spacing",
@@ -102,6 +103,20 @@ def sample_spacing(points: np.ndarray) -> float:
     return float(np.median(pos)) if len(pos) else 0.0
 
 
+def correspondence_pose(
+    source_points: np.ndarray, target_points: np.ndarray,
+    source_features: np.ndarray, target_features: np.ndarray, voxel_size: float,
+) -> tuple[np.ndarray, dict]:
+    """Pose from per-point features of the N network points (any common frame pair)."""
+    i, j, score = mutual_matches(source_features, target_features)
+    # inliers within about one sample spacing: the two clouds are sampled
+    # independently, so true partners are up to a spacing apart
+    spacing = max(sample_spacing(source_points), voxel_size)
+    est = consistent_pose(source_points[i], target_points[j], inlier_threshold=1.5 * spacing,
+                          weights=np.maximum(score, 1e-3))
+    return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
+
+
 def solve(pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = DEFAULT_SOLVER) -> tuple[np.ndarray, dict]:
     """Pose in the caller's frames from the network outputs of one pair of the batch.
 
@@ -112,14 +127,10 @@ def solve(pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = D
         T_can = make_transform(quaternion_to_matrix(q), np.asarray(out.translation[index], np.float64))
         return pair.to_caller(T_can), {}
     if solver == "correspondence":
-        i, j, score = mutual_matches(out.source_features[index], out.target_features[index])
-        src = pair.source.caller_points[i]
-        tgt = pair.target.caller_points[j]
-        # inliers within about one sample spacing: the two clouds are sampled
-        # independently, so true partners are up to a spacing apart
-        spacing = max(sample_spacing(pair.source.caller_points), pair.profile.voxel_size)
-        est = consistent_pose(src, tgt, inlier_threshold=1.5 * spacing, weights=np.maximum(score, 1e-3))
-        return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
+        return correspondence_pose(
+            pair.source.caller_points, pair.target.caller_points,
+            out.source_features[index], out.target_features[index], pair.profile.voxel_size,
+        )
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
 
 

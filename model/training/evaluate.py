@@ -1,0 +1,160 @@
+"""``equigspr evaluate``: the paper's metrics over real and synthetic pairs, per solver.
+
+Cases: the real pairs of a pairs.json (``../shared/data``), each under ``--motions``
+known random rigid motions of the source (``model.data.cases``), and optionally
+``--synthetic`` held-out synthetic pairs. Methods: the regression head and the
+correspondence solver, each with and without ICP, all from one network pass per case.
+Columns as in the paper's tables: RE (deg) and TE (cm) averaged over successful cases
+(PointDSC convention), RR, F1 (mean; definition in ``model.geometry.metrics``) and the
+median time per pair (preprocess + network + solver (+ ICP)).
+The engine is a PyTorch checkpoint (``--checkpoint``) or an ONNX file (``--onnx``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from model.data.cases import Case, real_cases
+from model.geometry.metrics import evaluate_pair
+from model.geometry.preprocess import prepare_pair
+from model.geometry.profiles import get_profile
+from model.geometry.registration import EngineOutput, refine, solve
+
+__all__ = ["TorchEngine", "evaluate_cases", "summarise", "markdown_table", "main"]
+
+METHODS = ("regression", "regression+icp", "correspondence", "correspondence+icp")
+DEFAULT_PAIRS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "pairs.json"
+
+
+class TorchEngine:
+    """A PyTorch EquiGSPR as an ``Engine`` (numpy in, numpy out)."""
+
+    def __init__(self, net, threads: int | None = None):
+        import torch
+
+        self.torch = torch
+        self.net = net.eval()
+        if threads:
+            torch.set_num_threads(threads)
+
+    def __call__(self, source_points: np.ndarray, target_points: np.ndarray) -> EngineOutput:
+        with self.torch.no_grad():
+            o = self.net(self.torch.from_numpy(np.ascontiguousarray(source_points, np.float32)),
+                         self.torch.from_numpy(np.ascontiguousarray(target_points, np.float32)))
+        return EngineOutput(o.quaternion.numpy(), o.translation.numpy(),
+                            o.source_features.numpy(), o.target_features.numpy())
+
+
+def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: bool = True) -> list[dict]:
+    """One row per (case, method): metrics and time. ``engines`` maps profile -> Engine."""
+    rows = []
+    try:
+        from tqdm import tqdm
+
+        it = tqdm(cases, desc="evaluate", disable=not progress)
+    except ImportError:  # pragma: no cover
+        it = cases
+    for case in it:
+        prof = get_profile(case.profile)
+        src, tgt, origin = case.load()
+        t0 = time.perf_counter()
+        pair = prepare_pair(src, tgt, prof, source_origin=origin)
+        t1 = time.perf_counter()
+        out = engines[case.profile](pair.source.points[None], pair.target.points[None])
+        t2 = time.perf_counter()
+        tree = cKDTree(pair.target.voxels)
+        cache = {"tree": tree}
+        for method in methods:
+            solver, _, icp = method.partition("+")
+            t3 = time.perf_counter()
+            T, info = solve(pair, out, 0, solver)
+            t4 = time.perf_counter()
+            if icp:
+                T, _ = refine(pair, T, cache)
+            t5 = time.perf_counter()
+            m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
+            rows.append({
+                "case": case.id, "profile": case.profile, "method": method, **m.as_dict(),
+                "time_ms": (t1 - t0 + t2 - t1 + t4 - t3 + t5 - t4) * 1e3,
+                "network_ms": (t2 - t1) * 1e3, "solve_ms": (t4 - t3) * 1e3, "icp_ms": (t5 - t4) * 1e3,
+            })
+    return rows
+
+
+def summarise(rows: list[dict], group: str = "") -> list[dict]:
+    by = defaultdict(list)
+    for r in rows:
+        by[(r["profile"], r["method"])].append(r)
+    out = []
+    for (profile, method), rs in sorted(by.items()):
+        ok = [r for r in rs if r["success"]]
+        out.append({
+            "set": group, "profile": profile, "method": method, "cases": len(rs),
+            "RE_deg": float(np.mean([r["re_deg"] for r in ok])) if ok else float("nan"),
+            "TE_cm": float(np.mean([r["te_m"] for r in ok]) * 100) if ok else float("nan"),
+            "RR": float(np.mean([r["success"] for r in rs])),
+            "F1": float(np.mean([r["f1"] for r in rs])),
+            "time_ms": float(np.median([r["time_ms"] for r in rs])),
+        })
+    return out
+
+
+def markdown_table(summary: list[dict]) -> str:
+    lines = ["| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time (ms) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        lines.append(f"| {s['set']} | {s['profile']} | {s['method']} | {s['cases']} | {s['RE_deg']:.2f} | "
+                     f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | {s['time_ms']:.0f} |")
+    return "\n".join(lines)
+
+
+def _engine_for(args: argparse.Namespace, profile: str):
+    ckpt = getattr(args, f"{profile}_checkpoint", None)
+    onnx = getattr(args, f"{profile}_onnx", None)
+    if onnx:
+        from service.engine import OnnxEngine
+
+        return OnnxEngine(onnx, providers=["CPUExecutionProvider"], threads=args.threads)
+    if ckpt:
+        from .train import load_checkpoint
+
+        net, _ = load_checkpoint(ckpt)
+        return TorchEngine(net, args.threads)
+    return None
+
+
+def main(args: argparse.Namespace) -> int:
+    engines = {p: e for p in ("indoor", "outdoor") if (e := _engine_for(args, p)) is not None}
+    if not engines:
+        raise SystemExit("give --indoor-checkpoint/--outdoor-checkpoint or --indoor-onnx/--outdoor-onnx")
+    cases = real_cases(args.pairs, args.motions, args.seed, profiles=sorted(engines))
+    rows = evaluate_cases(cases, engines, progress=not args.no_progress)
+    summary = summarise(rows, "real")
+    table = markdown_table(summary)
+    print(table)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items() if k != "func"},
+                                   "summary": summary, "rows": rows}, indent=1))
+    return 0
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--indoor-checkpoint", type=Path)
+    ap.add_argument("--outdoor-checkpoint", type=Path)
+    ap.add_argument("--indoor-onnx", type=Path)
+    ap.add_argument("--outdoor-onnx", type=Path)
+    ap.add_argument("--pairs", type=Path, default=DEFAULT_PAIRS)
+    ap.add_argument("--motions", type=int, default=10, help="random rigid motions per real pair")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, help="JSON with every row and the summary")
+    ap.add_argument("--no-progress", action="store_true")

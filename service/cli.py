@@ -1,0 +1,87 @@
+"""``equigspr``: the console script.
+
+The serving commands (serve, register, batch) never import torch; the training-side
+commands (train, evaluate, export) import their modules lazily, so the service image
+works with the serve extra alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _train(args: argparse.Namespace) -> int:
+    from model.training.config import load_config
+    from model.training.train import train
+
+    overrides = {
+        "profile": args.profile, "out_dir": args.out, "steps": args.steps, "batch_size": args.batch_size,
+        "lr": args.lr, "train_pairs": args.train_pairs, "threads": args.threads, "seed": args.seed,
+        "feature_weight": args.feature_weight, "data": args.data, "data_root": args.data_root,
+        "workers": args.workers,
+    }
+    for kv in args.set or []:
+        key, _, value = kv.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    cfg = load_config(args.config, **overrides)
+    best = train(cfg, progress=not args.no_progress)
+    print(f"best checkpoint: {best}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from model.training.evaluate import main as evaluate_main
+
+    return evaluate_main(args)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from export.onnx_export import main as export_main
+
+    return export_main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="equigspr", description="Equi-GSPR point cloud registration")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a model (needs the train extra)")
+    t.add_argument("--config", type=Path, help="JSON or YAML file of TrainConfig fields")
+    t.add_argument("--profile", choices=["indoor", "outdoor"])
+    t.add_argument("--out", type=Path, help="run directory (checkpoints, log.csv, curve.png)")
+    t.add_argument("--steps", type=int)
+    t.add_argument("--batch-size", type=int)
+    t.add_argument("--lr", type=float)
+    t.add_argument("--train-pairs", type=int)
+    t.add_argument("--threads", type=int)
+    t.add_argument("--workers", type=int)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--feature-weight", type=float)
+    t.add_argument("--data", choices=["synthetic", "3dmatch", "kitti", "json"])
+    t.add_argument("--data-root", type=Path)
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="any other TrainConfig field")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=_train)
+
+    from model.training.evaluate import add_arguments as add_eval_arguments  # torch-free at import
+
+    e = sub.add_parser("evaluate", help="RE / TE / RR / F1 per solver on real pairs with random motions")
+    add_eval_arguments(e)
+    e.set_defaults(func=_evaluate)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
