@@ -74,6 +74,16 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="RE / TE / RR / F1 per solver on real pairs with random motions")
     add_eval_arguments(e)
     e.set_defaults(func=_evaluate)
+
+    x = sub.add_parser("export", help="checkpoint -> ONNX with a parity check (needs the train extra)")
+    x.add_argument("checkpoint", type=Path)
+    x.add_argument("-o", "--output", type=Path, required=True)
+    x.add_argument("--opset", type=int, default=17)
+    x.add_argument("--random", type=int, default=50, help="random inputs in the parity check")
+    x.add_argument("--pairs", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json",
+                   help="pairs.json whose pairs of the model's profile join the parity check")
+    x.add_argument("--version", help="model_version metadata (default: <profile>-step<N>)")
+    x.set_defaults(func=_export)
     return ap
 
 
