@@ -243,7 +243,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         step += 1
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(total.detach()):.3f}", rot=f"{float(losses['rot']):.2f}", facc=f"{float(f_acc):.2f}")
+            bar.set_postfix(loss=f"{float(total.detach()):.3f}", rot=f"{float(losses['rot'].detach()):.2f}", facc=f"{float(f_acc):.2f}")
         if step % cfg.log_every == 0:
             writer.writerow({"kind": "train", "step": step, "time_s": round(time.time() - t_start, 1),
                              "lr": lr_at(step), "total": float(total), "rot": float(losses["rot"]),

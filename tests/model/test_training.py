@@ -1,0 +1,126 @@
+"""Training loop, augmentation, objectives and evaluation plumbing (small and fast)."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from model.data.cases import real_cases
+from model.geometry.transforms import make_transform, random_rotation
+from model.training.config import load_config
+from model.training.data import PairPool, augment_batch, partner_labels
+from model.training.evaluate import TorchEngine, evaluate_cases, markdown_table, summarise
+from model.training.objectives import feature_matching_loss
+from model.training.train import load_checkpoint, train
+
+from ..conftest import SHARED_DATA
+
+
+def tiny_pool(rng, P=3, N=64):
+    src = rng.normal(size=(P, N, 3)).astype(np.float32)
+    src -= src.mean(1, keepdims=True)
+    T = np.stack([make_transform(random_rotation(rng), rng.normal(size=3)) for _ in range(P)])
+    tgt = np.einsum("pij,pnj->pni", T[:, :3, :3], src) + T[:, None, :3, 3]
+    # the canonical convention: target centred too
+    c = tgt.mean(1, keepdims=True)
+    tgt = (tgt - c).astype(np.float32)
+    T[:, :3, 3] -= c[:, 0]
+    labels = np.stack([partner_labels(src[p], tgt[p], T[p], 0.01) for p in range(P)])
+    return PairPool(src, tgt, T, labels)
+
+
+@pytest.mark.parametrize("mode", ["full", "yaw"])
+def test_augmentation_keeps_ground_truth(rng, mode):
+    pool = tiny_pool(rng)
+    assert np.all(pool.labels == np.arange(64))  # exact copies: partner i is i
+    src, tgt, T, labels = augment_batch(pool, np.array([0, 1, 2, 0]), rng, mode)
+    moved = np.einsum("bij,bnj->bni", T[:, :3, :3], src.astype(np.float64)) + T[:, None, :3, 3]
+    np.testing.assert_allclose(moved, tgt, atol=1e-4)
+    np.testing.assert_allclose(src.mean(1), 0, atol=1e-5)
+    np.testing.assert_array_equal(labels, pool.labels[[0, 1, 2, 0]])
+
+
+def test_outdoor_rotations_are_yaw_with_small_tilt(rng):
+    from model.training.data import _rotations
+
+    R = _rotations(rng, 2000, "yaw", 5.0)
+    tilt = np.degrees(np.arccos(np.clip(R[:, 2, 2], -1, 1)))  # angle between z and R z
+    assert tilt.max() <= 5.0 + 1e-9 and tilt.mean() > 1.0
+    yaw = np.degrees(np.arctan2(R[:, 1, 0], R[:, 0, 0]))
+    assert yaw.min() < -170 and yaw.max() > 170  # the full circle
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+
+
+def test_feature_matching_loss():
+    g = torch.Generator().manual_seed(0)
+    f = torch.randn(2, 50, 16, generator=g)
+    perm = torch.randperm(50, generator=g)
+    labels = torch.stack([torch.argsort(perm)] * 2)  # source i matches target position of i
+    good, acc = feature_matching_loss(f, f[:, perm], labels, 0.05)
+    bad, acc_bad = feature_matching_loss(f, torch.randn(2, 50, 16, generator=g), labels, 0.05)
+    assert float(acc) == 1.0 and float(good) < 0.1 < float(bad)
+    none, _ = feature_matching_loss(f, f, torch.full((2, 50), -1), 0.05)
+    assert float(none) == 0.0
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    if not (SHARED_DATA / "pairs.json").exists():
+        pytest.skip("needs ../shared/data")
+    tmp = tmp_path_factory.mktemp("run")
+    cfg = load_config(None, profile="indoor", out_dir=tmp / "run", data="json", data_root=SHARED_DATA / "pairs.json",
+                      cache_dir=tmp / "cache", steps=4, batch_size=2, val_every=2, checkpoint_every=2, log_every=1,
+                      samples_per_pair=1, val_pairs=1, warmup_steps=1, threads=1)
+    best = train(cfg, progress=False)
+    return cfg, best
+
+
+def test_training_writes_everything(tiny_run):
+    cfg, best = tiny_run
+    out = cfg.out_dir
+    for name in ("best.pt", "last.pt", "log.csv", "curve.png", "config.json"):
+        assert (out / name).exists(), name
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert [int(r["step"]) for r in rows if r["kind"] == "train"] == [1, 2, 3, 4]
+    assert sum(r["kind"] == "val" for r in rows) == 2
+    assert all(np.isfinite(float(r["total"])) for r in rows if r["kind"] == "train")
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["train"]["steps"] == 4 and conf["network"]["graph"] == "ball" and len(conf["digest"]) == 16
+    net, ckpt = load_checkpoint(best)
+    assert ckpt["profile"] == "indoor" and ckpt["step"] in (2, 4)
+
+
+def test_training_resumes(tiny_run):
+    cfg, _ = tiny_run
+    more = cfg.model_copy(update={"steps": 6})
+    train(more, progress=False)
+    rows = list(csv.DictReader((cfg.out_dir / "log.csv").open()))
+    steps = [int(r["step"]) for r in rows if r["kind"] == "train"]
+    assert steps == [1, 2, 3, 4, 5, 6]  # appended, continued from 4
+    _, ckpt = load_checkpoint(cfg.out_dir / "last.pt")
+    assert ckpt["step"] == 6
+
+
+def test_evaluate_plumbing(tiny_run):
+    net, _ = load_checkpoint(tiny_run[1])
+    cases = real_cases(SHARED_DATA / "pairs.json", motions=2, profiles=["indoor"])[:2]
+    assert np.allclose(cases[0].motion, np.eye(4)) and not np.allclose(cases[1].motion, np.eye(4))
+    rows = evaluate_cases(cases, {"indoor": TorchEngine(net)}, progress=False)
+    assert len(rows) == 2 * 4
+    assert {r["method"] for r in rows} == {"regression", "regression+icp", "correspondence", "correspondence+icp"}
+    assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 for r in rows)
+    table = markdown_table(summarise(rows, "real"))
+    assert table.count("\n") == 2 + 4 - 1
+
+
+def test_summarise_by_hand():
+    rows = [
+        {"profile": "indoor", "method": "m", "re_deg": 1.0, "te_m": 0.1, "success": True, "f1": 0.5, "time_ms": 10},
+        {"profile": "indoor", "method": "m", "re_deg": 3.0, "te_m": 0.2, "success": True, "f1": 1.0, "time_ms": 30},
+        {"profile": "indoor", "method": "m", "re_deg": 90.0, "te_m": 5.0, "success": False, "f1": 0.0, "time_ms": 20},
+    ]
+    s = summarise(rows, "x")[0]
+    assert s["RE_deg"] == 2.0 and s["TE_cm"] == pytest.approx(15.0) and s["RR"] == pytest.approx(2 / 3)
+    assert s["F1"] == 0.5 and s["time_ms"] == 20 and s["cases"] == 3
