@@ -45,7 +45,7 @@ class TrainConfig(BaseSettings):
     # loss: the paper's L_rot + L_trans + beta L_reg, plus an optional feature-matching
     # term on the per-point invariant features (InfoNCE over ground-truth partners)
     beta: float = 0.05
-    trans_weight: float = 1.0
+    trans_weight: float = Field(1.0, description="weight of L_trans; outdoor uses 0.01, i.e. the squared error in units of 10 m, so metres-scale offsets do not drown the other terms")
     feature_weight: float = Field(1.0, ge=0, description="0 trains the paper's loss alone")
     feature_temperature: float = 0.07
     match_radius_factor: float = Field(1.5, description="partners within factor * max(voxel, spacing)")

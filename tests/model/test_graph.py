@@ -1,0 +1,140 @@
+import numpy as np
+import pytest
+import torch
+
+from model.network.graph import (
+    ball_query,
+    gather_neighbours,
+    knn_graph,
+    masked_mean,
+    mean_weights,
+    pairwise_sq_distances,
+)
+
+
+def brute_sq_dists(x: np.ndarray) -> np.ndarray:
+    d = ((x[:, :, None, :] - x[:, None, :, :]) ** 2).sum(-1)
+    n = x.shape[1]
+    d[:, np.arange(n), np.arange(n)] = np.inf
+    return d
+
+
+@pytest.fixture
+def cloud():
+    g = np.random.default_rng(3)
+    return torch.from_numpy(g.standard_normal((2, 60, 3)))
+
+
+def test_pairwise_sq_distances(cloud):
+    d = pairwise_sq_distances(cloud).numpy()
+    ref = ((cloud[:, :, None] - cloud[:, None]) ** 2).sum(-1).numpy()
+    np.testing.assert_allclose(d, ref, atol=1e-12)
+
+
+def test_knn_matches_brute_force(cloud):
+    k = 7
+    idx, mask = knn_graph(cloud, k)
+    assert idx.shape == (2, 60, k) and idx.dtype == torch.long and mask.dtype == torch.bool
+    assert bool(mask.all())
+    ref = brute_sq_dists(cloud.numpy())
+    ref_idx = np.argsort(ref, axis=-1)[..., :k]
+    np.testing.assert_array_equal(idx.numpy(), ref_idx)  # no ties in random data
+    assert not (idx == torch.arange(60).view(1, -1, 1)).any()  # self excluded
+
+
+def test_ball_query_matches_brute_force(cloud):
+    k, radius = 6, 0.9
+    idx, mask = ball_query(cloud, radius, k)
+    ref = brute_sq_dists(cloud.numpy())
+    order = np.argsort(ref, axis=-1)
+    for b in range(2):
+        for i in range(60):
+            inside = [j for j in order[b, i] if ref[b, i, j] <= radius**2][:k]
+            n_valid = int(mask[b, i].sum())
+            assert n_valid == len(inside)
+            assert mask[b, i, :n_valid].all() and not mask[b, i, n_valid:].any()  # valid first
+            np.testing.assert_array_equal(idx[b, i, :n_valid].numpy(), inside)
+            # padded slots point at the nearest neighbour (a valid index)
+            assert (idx[b, i, n_valid:] == order[b, i, 0]).all()
+    counts = mask.sum(-1)
+    assert counts.min() < k and counts.max() == k  # both padded and full rows exercised
+
+
+def test_ball_query_isolated_node():
+    x = torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.0, 0.1, 0], [10.0, 0, 0]]])
+    idx, mask = ball_query(x, 0.5, 3)
+    assert not mask[0, 4].any()  # no point within 0.5 m of the far point
+    assert (idx[0, 4] == 2).all()  # padded with its nearest neighbour
+    assert mask[0, 0].all()
+
+
+def test_duplicates_are_deterministic_and_exclude_self():
+    g = np.random.default_rng(5)
+    base = g.standard_normal((20, 3))
+    x = torch.from_numpy(np.repeat(base, 3, axis=0)[None]).float()  # every point three times
+    idx1, _ = knn_graph(x, 8)
+    idx2, _ = knn_graph(x.clone(), 8)
+    assert torch.equal(idx1, idx2)
+    assert not (idx1 == torch.arange(60).view(1, -1, 1)).any()
+    # the selected distances are the brute-force ones (which duplicate is taken is free)
+    d_sel = ((gather_neighbours(x, idx1) - x.unsqueeze(2)) ** 2).sum(-1).sort(-1).values.numpy()
+    ref = np.sort(brute_sq_dists(x.double().numpy()), axis=-1)[..., :8]
+    np.testing.assert_allclose(d_sel, ref, atol=1e-5)
+    assert (d_sel[..., :2] < 1e-10).all()  # both copies of itself come first
+    bidx, bmask = ball_query(x, 0.3, 8)
+    assert bool(bmask[..., :2].all())
+
+
+def test_all_identical_points():
+    x = torch.zeros(1, 10, 3)
+    idx, mask = knn_graph(x, 4)
+    assert not (idx == torch.arange(10).view(1, -1, 1)).any()
+    idx, mask = ball_query(x, 0.1, 4)
+    assert bool(mask.all())
+
+
+def test_gather_neighbours_with_batch_offsets():
+    t = torch.arange(2 * 5 * 2, dtype=torch.float64).reshape(2, 5, 2)
+    idx = torch.tensor([[[1, 2], [0, 0], [4, 3], [2, 2], [1, 0]], [[4, 4], [3, 2], [0, 1], [1, 1], [2, 3]]])
+    out = gather_neighbours(t, idx)
+    assert out.shape == (2, 5, 2, 2)
+    for b in range(2):
+        for i in range(5):
+            for j in range(2):
+                assert torch.equal(out[b, i, j], t[b, idx[b, i, j]])
+
+
+def test_masked_mean_semantics():
+    v = torch.arange(12, dtype=torch.float64).reshape(1, 2, 3, 2)
+    mask = torch.tensor([[[True, False, True], [False, False, False]]])
+    m = masked_mean(v, mean_weights(mask, v.dtype))
+    np.testing.assert_allclose(m[0, 0].numpy(), (v[0, 0, 0] + v[0, 0, 2]).numpy() / 2)
+    assert torch.equal(m[0, 1], torch.zeros(2, dtype=torch.float64))  # no valid slot -> 0
+    np.testing.assert_allclose(masked_mean(v, None).numpy(), v.mean(2).numpy())
+
+
+def test_k_must_be_smaller_than_n():
+    with pytest.raises(ValueError):
+        knn_graph(torch.zeros(1, 4, 3), 4)
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_export_path_matches_eager(duplicates):
+    """Tracing/export uses TopK k+1 and drops self; eager masks the diagonal: same graph."""
+    g = np.random.default_rng(8)
+    base = g.standard_normal((1, 40, 3))
+    x = torch.from_numpy(np.repeat(base, 2, axis=1) if duplicates else base)
+    traced = torch.jit.trace(lambda p: knn_graph(p, 6)[0], (x,))
+    traced_ball = torch.jit.trace(lambda p: ball_query(p, 0.8, 6), (x,))
+    eager, traced_idx = knn_graph(x, 6)[0], traced(x)
+    assert not (traced_idx == torch.arange(x.shape[1]).view(1, -1, 1)).any()
+    d = lambda i: ((gather_neighbours(x, i) - x.unsqueeze(2)) ** 2).sum(-1)  # noqa: E731
+    torch.testing.assert_close(d(traced_idx), d(eager))  # same distances (ties: either copy)
+    if not duplicates:
+        assert torch.equal(traced_idx, eager)
+    bi, bm = traced_ball(x)
+    ei, em = ball_query(x, 0.8, 6)
+    assert torch.equal(bm, em)
+    torch.testing.assert_close(d(bi), d(ei))
