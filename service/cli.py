@@ -47,9 +47,39 @@ def _export(args: argparse.Namespace) -> int:
     return export_main(args)
 
 
+def _serve(args: argparse.Namespace) -> int:
+    # torch-free: service.app imports onnxruntime, numpy, fastapi only
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    from pydantic import ValidationError
+
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:  # a bad EQUIGSPR_* value: say which, without a traceback
+        for err in exc.errors():
+            name = str(err["loc"][0]) if err.get("loc") else "?"
+            print(f"equigspr serve: EQUIGSPR_{name.upper()}: {err['msg']}", file=sys.stderr)
+        return 2
+    # one process, concurrency inside (event loop + micro-batching + worker threads): scale
+    # out with replicas, not workers, so each process keeps one model copy per profile
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, workers=1,
+                log_config=None, access_log=False, log_level=settings.log_level.lower(),
+                timeout_graceful_shutdown=10)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="equigspr", description="Equi-GSPR point cloud registration")
     sub = ap.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("serve", help="run the HTTP registration service (settings: EQUIGSPR_* environment)")
+    s.add_argument("--host", help="bind address (default EQUIGSPR_HOST or 127.0.0.1)")
+    s.add_argument("--port", type=int, help="TCP port (default EQUIGSPR_PORT or 8000)")
+    s.set_defaults(func=_serve)
 
     t = sub.add_parser("train", help="train a model (needs the train extra)")
     t.add_argument("--config", type=Path, help="JSON or YAML file of TrainConfig fields")
@@ -68,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="any other TrainConfig field")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=_train)
+
+    from service.client_cli import add_client_commands
+
+    add_client_commands(sub)  # register, batch, odometry (torch-free)
 
     from model.training.evaluate import add_arguments as add_eval_arguments  # torch-free at import
 

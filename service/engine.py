@@ -4,7 +4,8 @@
 (CUDA first when asked for and available, CPU after it), checks which providers the
 session really got (onnxruntime falls back silently when CUDA cannot load), and reads
 the model's settings from its ``metadata_props``. Calling it runs one batch:
-``engine(source (B, N, 3), target (B, N, 3)) -> EngineOutput``.
+``engine(source (B, N, 3), target (B, N, 3)) -> EngineOutput``. ``allow_spinning``
+sets onnxruntime's intra-op spin-waiting (None: onnxruntime's default, on).
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ class OnnxEngine:
         providers: list[str] | None = None,
         threads: int | None = None,
         require: str | None = None,
+        allow_spinning: bool | None = None,
     ):
         path = Path(path)
         if not path.exists():
@@ -86,6 +88,10 @@ class OnnxEngine:
         if threads:
             so.intra_op_num_threads = threads
             so.inter_op_num_threads = 1
+        if allow_spinning is not None:
+            # spinning worker threads burn the cycles that the service's CPU stages
+            # (preprocess, solver, ICP), running next to the session, need
+            so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
         self.session = ort.InferenceSession(str(path), so, providers=resolve_providers(requested))
         got = tuple(self.session.get_providers())
         if require and require not in got:

@@ -1,0 +1,1 @@
+"""HTTP routers, one per concern: registration, health (healthz/readyz/metrics), models."""

@@ -1,0 +1,147 @@
+"""Request and response models of the HTTP contract (DESIGN.md, "HTTP contract").
+
+Field names, units and frames are the contract's: metres, ``T_target_source`` maps
+source points into the target frame (y = R x + t), quaternions Hamilton (w, x, y, z)
+with w >= 0. Unknown fields in a request are refused (422), so a misspelt option is an
+error rather than silently ignored.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "FiniteFloat",
+    "PointArray",
+    "RegisterRequest",
+    "RegisterOptions",
+    "BatchRequest",
+    "ModelRef",
+    "Timings",
+    "RegisterResponse",
+    "ErrorBody",
+    "ErrorResponse",
+    "BatchItem",
+    "BatchResponse",
+]
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+ProfileName = Literal["indoor", "outdoor"]
+SolverName = Literal["regression", "correspondence"]
+
+
+class PointArray(BaseModel):
+    """An (n, 3) cloud: base64 of the little-endian row-major array, compressed as named."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    data: str = Field(description="base64 (standard alphabet, padded) of the (count, 3) little-endian "
+                      "row-major array, compressed as `compression` says",
+                      json_schema_extra={"contentEncoding": "base64"})
+    dtype: Literal["float32", "float16"] = Field("float32", description="element type of the array")
+    count: int = Field(ge=0, description="number of points (rows)")
+    compression: Literal["none", "zstd", "lz4"] = Field(
+        "none", description="compression of the raw bytes before base64 (lz4 = lz4 frame format)")
+    origin: Optional[list[FiniteFloat]] = Field(
+        None, min_length=3, max_length=3, description="sensor origin [x, y, z] in m, in the cloud's frame; points are ordered by "
+        "distance from it (default [0, 0, 0])")
+
+
+class RegisterOptions(BaseModel):
+    """The options of a registration, shared by the JSON and the multipart forms."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    profile: Optional[ProfileName] = Field(
+        None, description="sensor profile (voxel size, thresholds); default: the server's `default_profile`")
+    refine: Optional[bool] = Field(
+        None, description="run ICP refinement after the solver; default: the server's `refine_default`")
+    solver: Optional[SolverName] = Field(
+        None, description="pose solver; default: the server's `default_solver`")
+
+
+class RegisterRequest(RegisterOptions):
+    """`POST /register` as JSON: two clouds and the options."""
+
+    source: PointArray = Field(description="the cloud to move (its frame is the pose's source frame)")
+    target: PointArray = Field(description="the fixed cloud (its frame is the pose's target frame)")
+
+
+class RegisterUpload(BaseModel):
+    """`POST /register` as multipart/form-data (documentation of the form; parsed by hand)."""
+
+    source: bytes = Field(json_schema_extra={"format": "binary"},
+                          description="source cloud file: .ply, .pcd, .npy or KITTI .bin (by extension, else sniffed)")
+    target: bytes = Field(json_schema_extra={"format": "binary"}, description="target cloud file, as `source`")
+    profile: Optional[ProfileName] = None
+    refine: Optional[bool] = None
+    solver: Optional[SolverName] = None
+
+
+class BatchRequest(BaseModel):
+    """`POST /register/batch`: several registrations in one request (bounded by `max_batch_pairs`)."""
+
+    pairs: list[RegisterRequest] = Field(description="the registrations, each as the JSON body of /register")
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+    execution_provider: str = Field(description="onnxruntime execution provider that ran the network")
+
+
+class Timings(BaseModel):
+    """Server-side milliseconds per stage. ``inference`` includes the wait for the micro-batch;
+    ``total`` runs from the received body to the response, so it also holds scoring."""
+
+    decode: float
+    preprocess: float
+    inference: float
+    solve: float
+    refine: float
+    total: float
+
+
+class RegisterResponse(BaseModel):
+    T_target_source: list[list[float]] = Field(
+        description="4x4 rigid transform mapping source points into the target frame (row-major)")
+    rotation_wxyz: list[float] = Field(description="the rotation as a unit quaternion (w, x, y, z), w >= 0")
+    translation: list[float] = Field(description="the translation in m")
+    fitness: float = Field(description="share of the source's voxels with a target voxel within the "
+                           "profile's tau after alignment (0..1)")
+    inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
+    solver: SolverName
+    refined: bool
+    model: ModelRef
+    timings_ms: Timings
+    request_id: str
+
+
+class ErrorBody(BaseModel):
+    code: str = Field(description="stable machine-readable error code")
+    message: str
+    field: Optional[str] = Field(description="the offending request field (e.g. `source.data`, "
+                                 "`pairs[3].source.count`), null when none")
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorBody
+
+
+class BatchItem(BaseModel):
+    """One entry of a batch answer: ``status`` is the HTTP status this pair would have
+    had alone; exactly one of ``result`` and ``error`` is set."""
+
+    status: int
+    result: Optional[RegisterResponse] = None
+    error: Optional[ErrorBody] = None
+
+
+class BatchResponse(BaseModel):
+    results: list[BatchItem] = Field(description="one entry per pair, in request order")
+
+
+def error_payload(code: str, message: str, field: str | None = None) -> dict[str, Any]:
+    return {"error": {"code": code, "message": message, "field": field}}

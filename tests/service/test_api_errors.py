@@ -1,0 +1,292 @@
+"""Every bad input -> the right 4xx in the error shape with the field named; body limit
+(413), API key (401), overload (503 + Retry-After), internal errors (500, logged, the
+process and the other requests unharmed)."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zstandard
+
+from model.geometry import pointio
+from service.codecs import encode_point_array
+
+from .fakes import GateEngine, PoisonEngine, box_scene, make_settings, running_app
+
+pytestmark = pytest.mark.anyio
+
+RNG = np.random.default_rng(7)
+SRC = box_scene(RNG, 3000)
+TGT = box_scene(RNG, 3000)
+GOOD = {"source": encode_point_array(SRC), "target": encode_point_array(TGT)}
+
+
+def check_error(r, status: int, code: str | None = None, field: str | None = "?") -> dict:
+    assert r.status_code == status, (r.status_code, r.text)
+    body = r.json()
+    assert set(body) == {"error"} and set(body["error"]) == {"code", "message", "field"}, body
+    err = body["error"]
+    assert isinstance(err["message"], str) and err["message"]
+    if code is not None:
+        assert err["code"] == code, err
+    if field != "?":
+        assert err["field"] == field, err
+    assert "x-request-id" in r.headers
+    return err
+
+
+def with_source(**changes) -> dict:
+    return {**GOOD, "source": {**GOOD["source"], **changes}}
+
+
+def b64(raw: bytes) -> str:
+    return base64.b64encode(raw).decode()
+
+
+def nan_cloud(value: float) -> dict:
+    pts = SRC.copy()
+    pts[5] = value
+    return encode_point_array(pts)
+
+
+RAW = SRC.tobytes()
+
+JSON_CASES = {
+    "bad base64": (with_source(data="not base64 !"), 400, "invalid_base64", "source.data"),
+    "corrupt zstd": (with_source(compression="zstd", data=b64(b"\x28\xb5\x2f\xfd" + b"junk" * 10)), 400,
+                     "decompression_failed", "source.data"),
+    "claims lz4, is raw": (with_source(compression="lz4"), 400, "decompression_failed", "source.data"),
+    "count too large": (with_source(count=3001), 400, "count_mismatch", "source.data"),
+    "count too small": (with_source(count=2999), 400, "count_mismatch", "source.data"),
+    "odd byte length": (with_source(data=b64(RAW[:-2]), count=3000), 400, "byte_length", "source.data"),
+    "odd decompressed length": (with_source(data=b64(zstandard.ZstdCompressor().compress(RAW[:-2])),
+                                            compression="zstd"), 400, "byte_length", "source.data"),
+    "NaN": ({**GOOD, "target": nan_cloud(np.nan)}, 422, "non_finite", "target.data"),
+    "Inf": ({**GOOD, "target": nan_cloud(np.inf)}, 422, "non_finite", "target.data"),
+    "too few points": ({**GOOD, "target": encode_point_array(np.zeros((10, 3), np.float32) + 1)}, 422,
+                       "too_few_points", "target.data"),
+    "zero points": (with_source(data="", count=0), 422, "too_few_points", "source.data"),
+    "too many points": (with_source(count=10**7), 422, "too_many_points", "source.count"),
+    "negative count": (with_source(count=-1), 422, None, "source.count"),
+    "unknown dtype": (with_source(dtype="float64"), 422, "invalid_choice", "source.dtype"),
+    "unknown compression": (with_source(compression="gzip"), 422, "invalid_choice", "source.compression"),
+    "unknown profile": ({**GOOD, "profile": "underwater"}, 422, "invalid_choice", "profile"),
+    "unknown solver": ({**GOOD, "solver": "magic"}, 422, "invalid_choice", "solver"),
+    "refine not bool": ({**GOOD, "refine": "sometimes"}, 422, None, "refine"),
+    "missing target": ({"source": GOOD["source"]}, 422, "missing_field", "target"),
+    "missing data": ({**GOOD, "source": {"count": 3}}, 422, "missing_field", "source.data"),
+    "unknown field": ({**GOOD, "colour": "red"}, 422, "unknown_field", "colour"),
+    "origin NaN": (with_source(origin=[0, float("nan"), 0]), 422, None, "source.origin[1]"),
+    "origin length": (with_source(origin=[0, 0]), 422, None, "source.origin"),
+    "source not object": ({**GOOD, "source": [1, 2, 3]}, 422, None, "source"),
+    "body not object": ([1, 2], 422, None, None),
+    "coordinate out of range": ({**GOOD, "target": encode_point_array(TGT + 5e6)}, 422, "coordinate_out_of_range",
+                                "target.data"),
+}
+
+
+async def test_json_bad_inputs() -> None:
+    async with running_app() as (client, _):
+        for name, (body, status, code, field) in JSON_CASES.items():
+            r = await client.post("/register", content=json.dumps(body, allow_nan=True),
+                                  headers={"content-type": "application/json"})
+            try:
+                check_error(r, status, code, field)
+            except AssertionError as exc:
+                raise AssertionError(f"case {name!r}: {exc}") from None
+        # the same inputs inside a batch: per-item errors, the field under pairs[i]
+        bodies = [v[0] for v in JSON_CASES.values() if isinstance(v[0], dict)] + [GOOD]
+        r = await client.post("/register/batch", content=json.dumps({"pairs": bodies}, allow_nan=True),
+                              headers={"content-type": "application/json"})
+        # too many for the default limit of 16: refused as a whole
+        check_error(r, 422, "too_many_pairs", "pairs")
+        for start in range(0, len(bodies), 16):
+            chunk = bodies[start:start + 16]
+            r = await client.post("/register/batch", content=json.dumps({"pairs": chunk}, allow_nan=True),
+                                  headers={"content-type": "application/json"})
+            assert r.status_code == 200, r.text
+            for j, item in enumerate(r.json()["results"]):
+                i = start + j
+                if i == len(bodies) - 1:
+                    assert item["status"] == 200
+                    continue
+                name, (_, status, code, field) = [(k, v) for k, v in JSON_CASES.items() if isinstance(v[0], dict)][i]
+                assert item["status"] == status and item["result"] is None, (name, item)
+                assert item["error"]["field"] == (f"pairs[{j}].{field}" if field else f"pairs[{j}]"), (name, item)
+                if code:
+                    assert item["error"]["code"] == code, (name, item)
+
+
+async def test_malformed_requests() -> None:
+    async with running_app() as (client, _):
+        check_error(await client.post("/register", content=b"{\"source\": ", headers={"content-type": "application/json"}),
+                    400, "invalid_json", None)
+        check_error(await client.post("/register", content=b"\xff\xfe", headers={"content-type": "application/json"}),
+                    400, "invalid_json", None)
+        check_error(await client.post("/register", content=b"source=1", headers={"content-type": "text/plain"}),
+                    415, "unsupported_media_type", None)
+        check_error(await client.post("/register", content=b"x=1",
+                                      headers={"content-type": "application/x-www-form-urlencoded"}), 415)
+        check_error(await client.post("/register/batch", files={"source": ("a.ply", b"x")}), 415, "unsupported_media_type")
+        check_error(await client.post("/register/batch", json={"pairs": "all"}), 422, None, "pairs")
+        check_error(await client.post("/register/batch", json={"pears": []}), 422, None, "pairs")
+        check_error(await client.get("/nowhere"), 404, "not_found", None)
+        check_error(await client.get("/register"), 405, "method_not_allowed", None)
+        check_error(await client.delete("/v1/models"), 405, "method_not_allowed", None)
+        # python-multipart reads a broken body as an empty form: the files are missing
+        check_error(await client.post("/register", content=b"--x\r\nbroken",
+                                      headers={"content-type": "multipart/form-data; boundary=x"}),
+                    422, "missing_field", "source")
+        check_error(await client.post("/register", content=b"--x\r\nbroken",
+                                      headers={"content-type": "multipart/form-data"}), 400, "invalid_multipart", None)
+
+
+def files_of(tmp_path: Path, src: np.ndarray = SRC, tgt: np.ndarray = TGT, ext: str = "ply") -> dict:
+    out = {}
+    for name, pts in (("source", src), ("target", tgt)):
+        p = tmp_path / f"{name}.{ext}"
+        {"ply": pointio.write_ply, "pcd": pointio.write_pcd, "npy": pointio.write_npy, "bin": pointio.write_bin}[ext](p, pts)
+        out[name] = (p.name, p.read_bytes(), "application/octet-stream")
+    return out
+
+
+async def test_multipart_bad_inputs(tmp_path: Path) -> None:
+    good = files_of(tmp_path)
+    ply = good["source"][1]
+    async with running_app() as (client, _):
+        async def post(files, data=None):
+            return await client.post("/register", files=files, data=data or {})
+
+        check_error(await post({**good, "source": ("a.ply", b"", "x")}), 400, "empty_file", "source")
+        check_error(await post({**good, "target": ("t.xyz", b"1 2 3\n4 5 6\n", "x")}), 415, "unknown_format", "target")
+        check_error(await post({**good, "target": ("blob", b"\x00\x01\x02garbage", "x")}), 415, "unknown_format", "target")
+        check_error(await post({**good, "source": ("a.ply", ply[: len(ply) // 2], "x")}), 400, "invalid_file", "source")
+        check_error(await post({**good, "source": ("a.pcd", b"VERSION 0.7\nFIELDS x y\n", "x")}), 400, "invalid_file", "source")
+        check_error(await post({**good, "source": ("a.bin", b"\0" * 15, "x")}), 400, "invalid_file", "source")
+        check_error(await post({**good, "source": ("a.npy", b"\x93NUMPY\x01\x00garbage", "x")}), 400, "invalid_file", "source")
+        check_error(await post({"source": good["source"]}), 422, "missing_field", "target")
+        check_error(await post({"target": good["target"]}, {"source": "inline text"}), 422, None, "source")
+        check_error(await post(good, {"profile": "moon"}), 422, "invalid_choice", "profile")
+        check_error(await post(good, {"solver": "magic"}), 422, "invalid_choice", "solver")
+        check_error(await post(good, {"refine": "perhaps"}), 422, None, "refine")
+        check_error(await post(good, {"colour": "red"}), 422, "unknown_field", "colour")
+        few = files_of(tmp_path, SRC, np.ones((5, 3), np.float32), "npy")
+        check_error(await post(few), 422, "too_few_points", "target")
+        # NaN rows in files are invalid returns (PCL's convention), dropped by preprocessing
+        nan_src = SRC.copy()
+        nan_src[:100] = np.nan
+        r = await post(files_of(tmp_path, nan_src, TGT, "pcd"))
+        assert r.status_code == 200, r.text
+
+
+async def test_too_many_points_and_body_limit(tmp_path: Path) -> None:
+    settings = make_settings(max_points=2000, max_body_bytes=200_000)
+    async with running_app(settings) as (client, _):
+        check_error(await client.post("/register", json=GOOD), 422 if len(json.dumps(GOOD)) < 200_000 else 413)
+        small = {"source": encode_point_array(SRC[:2500]), "target": encode_point_array(TGT[:1500])}
+        check_error(await client.post("/register", json=small), 422, "too_many_points", "source.count")
+        files = files_of(tmp_path, SRC[:2500], TGT[:1500], "bin")
+        check_error(await client.post("/register", files=files), 422, "too_many_points", "source")
+
+        big = json.dumps({"source": encode_point_array(SRC), "target": encode_point_array(np.tile(TGT, (5, 1)))}).encode()
+        assert len(big) > 200_000
+        # declared length over the limit: refused before reading
+        check_error(await client.post("/register", content=big, headers={"content-type": "application/json"}),
+                    413, "body_too_large", None)
+
+        # no Content-Length (chunked): refused once the streamed bytes pass the limit
+        sent = 0
+
+        async def stream():
+            nonlocal sent
+            for i in range(0, len(big), 16384):
+                sent += 16384
+                yield big[i:i + 16384]
+
+        r = await client.post("/register", content=stream(), headers={"content-type": "application/json"})
+        check_error(r, 413, "body_too_large", None)
+        r = await client.post("/register/batch", content=stream(), headers={"content-type": "application/json"})
+        check_error(r, 413, "body_too_large", None)
+        boundary = b"BOUNDARY"
+        mp = (b"--BOUNDARY\r\nContent-Disposition: form-data; name=\"source\"; filename=\"a.bin\"\r\n\r\n"
+              + b"\0" * 400_000 + b"\r\n--BOUNDARY--\r\n")
+
+        async def mp_stream():
+            for i in range(0, len(mp), 65536):
+                yield mp[i:i + 65536]
+
+        r = await client.post("/register", content=mp_stream(),
+                              headers={"content-type": "multipart/form-data; boundary=" + boundary.decode()})
+        check_error(r, 413, "body_too_large", None)
+        assert (await client.get("/healthz")).status_code == 200
+
+
+async def test_api_key() -> None:
+    async with running_app(make_settings(api_key="s3cret")) as (client, _):
+        for path, method in (("/register", "post"), ("/v1/register", "post"), ("/register/batch", "post"),
+                             ("/v1/models", "get")):
+            kwargs = {"json": GOOD} if method == "post" else {}
+            r = await getattr(client, method)(path, **kwargs)
+            check_error(r, 401, "unauthorized", None)
+            assert r.headers["www-authenticate"] == "Bearer"
+            r = await getattr(client, method)(path, headers={"Authorization": "Bearer wrong"}, **kwargs)
+            check_error(r, 401, "unauthorized", None)
+            r = await getattr(client, method)(path, headers={"Authorization": "Basic s3cret"}, **kwargs)
+            check_error(r, 401, "unauthorized", None)
+        ok = {"Authorization": "Bearer s3cret"}
+        assert (await client.post("/register", json=GOOD, headers=ok)).status_code == 200
+        assert (await client.get("/v1/models", headers=ok)).status_code == 200
+        for path in ("/healthz", "/readyz", "/metrics", "/openapi.json"):  # open for probes and scrapers
+            assert (await client.get(path)).status_code == 200, path
+
+
+async def test_overload_gives_503_with_retry_after() -> None:
+    gate = GateEngine("indoor")
+    async with running_app(make_settings(max_in_flight=1, retry_after_s=3), {"indoor": gate}) as (client, _):
+        held = asyncio.create_task(client.post("/register", json=GOOD))
+        for _ in range(500):
+            if gate.entered.is_set():
+                break
+            await asyncio.sleep(0.01)
+        assert gate.entered.is_set()
+        r = await client.post("/register", json=GOOD)
+        check_error(r, 503, "overloaded", None)
+        assert r.headers["retry-after"] == "3"
+        check_error(await client.post("/register/batch", json={"pairs": [GOOD]}), 503, "overloaded")
+        # probes are not counted against the limit
+        assert (await client.get("/healthz")).status_code == 200
+        assert (await client.get("/readyz")).status_code == 200
+        assert 'equigspr_rejected_total{reason="overloaded"} 2.0' in (await client.get("/metrics")).text
+        gate.release()
+        assert (await held).status_code == 200
+        assert (await client.post("/register", json=GOOD)).status_code == 200  # the slot was released
+
+
+async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.CaptureFixture) -> None:
+    """A pair that breaks the engine fails alone (even batched with others), as a 500 in
+    the error shape, logged with its request id; the app keeps serving."""
+    engine = PoisonEngine("indoor")
+    rng = np.random.default_rng(3)
+    clouds = [(box_scene(rng, 2500), box_scene(rng, 2500)) for _ in range(6)]
+    engine.poison_pair(*clouds[2])
+    # a long window: the six requests form one batch as soon as all six have arrived
+    settings = make_settings(batch_max_wait_ms=1000, batch_max_size=6, log_level="INFO")
+    async with running_app(settings, {"indoor": engine}) as (client, _):
+        capsys.readouterr()
+        rs = await asyncio.gather(*(client.post("/register", json={"source": encode_point_array(s),
+                                                                    "target": encode_point_array(t)},
+                                                headers={"X-Request-ID": f"req-{i}"})
+                                    for i, (s, t) in enumerate(clouds)))
+        assert [r.status_code for r in rs] == [200, 200, 500, 200, 200, 200]
+        err = check_error(rs[2], 500, "internal_error", None)
+        assert "req-2" in err["message"] and "poisoned" not in err["message"]  # no internals leak
+        assert max(engine.calls) > 1  # the poisoned pair was batched with others, then isolated
+        assert (await client.get("/healthz")).status_code == 200
+    logs = [json.loads(x) for x in capsys.readouterr().err.splitlines() if x.startswith("{")]
+    errors = [x for x in logs if x["level"] == "ERROR" and x.get("request_id") == "req-2"]
+    assert errors and "poisoned pair" in errors[0]["exc"]
