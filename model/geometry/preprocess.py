@@ -103,24 +103,28 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
         raise ValueError("voxel_size must be positive")
     if len(points) == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
-    grid = np.floor(points.astype(np.float64) / voxel_size).astype(np.int64)  # (n, 3)
+    grid = np.floor(points.astype(np.float64) * (1.0 / voxel_size)).astype(np.int64)  # (n, 3)
     span = grid.max(axis=0) - grid.min(axis=0)
     if np.all(span < (1 << 21)):
         # absolute coordinates wrapped to 21 bits: unique while the span fits, and the
         # key (hence the sample) depends on where a voxel is, not on the cloud's extent
         g = grid & _MASK21
         packed = (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
-        keys, inverse = np.unique(packed, return_inverse=True)
     else:
-        uniq, inverse = np.unique(grid, axis=0, return_inverse=True)
-        keys = (uniq[:, 0] * 73856093) ^ (uniq[:, 1] * 19349663) ^ (uniq[:, 2] * 83492791)
-    inverse = inverse.reshape(-1)
-    m = len(keys)
-    counts = np.bincount(inverse, minlength=m).astype(np.float64)
-    centroids = np.empty((m, 3), np.float64)
-    for axis in range(3):
-        centroids[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=m)
-    centroids /= counts[:, None]
+        _, inv = np.unique(grid, axis=0, return_inverse=True)
+        packed = inv.reshape(-1).astype(np.int64)
+    # one sort, then segment sums: cheaper than np.unique(return_inverse) + bincounts
+    order = np.argsort(packed, kind="stable")
+    sk = packed[order]
+    starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+    counts = np.diff(np.r_[starts, len(sk)]).astype(np.float64)
+    sums = np.add.reduceat(points[order].astype(np.float64), starts, axis=0)  # (m, 3)
+    centroids = sums / counts[:, None]
+    if np.all(span < (1 << 21)):
+        keys = sk[starts]
+    else:
+        ug = grid[order[starts]]
+        keys = (ug[:, 0] * 73856093) ^ (ug[:, 1] * 19349663) ^ (ug[:, 2] * 83492791)
     return centroids.astype(np.float32), keys.astype(np.int64)
 
 

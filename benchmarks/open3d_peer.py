@@ -1,0 +1,91 @@
+"""The classical peer on the same cases: Open3D FPFH + RANSAC at the same 1024 points.
+
+Same cases as ``equigspr evaluate`` (``model.data.cases.real_cases``: the real pairs under
+known random motions, same seed), same preprocessing (``prepare_pair``: the network's
+1024 points), same metrics (``model.geometry.metrics.evaluate_pair`` on the voxelised
+clouds). FPFH radius 5x and normal radius 2x the sample spacing; RANSAC on mutual
+feature matches off, distance threshold 1.5x the sample spacing (the same inlier
+threshold as our correspondence solver), 10k and 100k iterations, confidence 0.999.
+
+Open3D is a benchmark-only dependency (never needed to serve); it needs Debian's
+libusb-1.0-0. Run in an environment that has it, with this repository on PYTHONPATH:
+
+    apt-get install -y libusb-1.0-0
+    python3 -m venv /tmp/o3d && /tmp/o3d/bin/pip install open3d==0.20.0 -e .
+    /tmp/o3d/bin/python benchmarks/open3d_peer.py --motions 10 --out docs/open3d_peer.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from model.data.cases import real_cases
+from model.geometry.metrics import evaluate_pair
+from model.geometry.preprocess import prepare_pair
+from model.geometry.profiles import get_profile
+from model.geometry.registration import sample_spacing
+from model.training.evaluate import DEFAULT_PAIRS, markdown_table, summarise
+
+
+def fpfh(points: np.ndarray, spacing: float):
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * spacing, max_nn=30))
+    f = o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * spacing, max_nn=100))
+    return pcd, f
+
+
+def ransac(src, tgt, fs, ft, threshold: float, iterations: int) -> np.ndarray:
+    reg = o3d.pipelines.registration
+    res = reg.registration_ransac_based_on_feature_matching(
+        src, tgt, fs, ft, False, threshold, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(threshold)],
+        reg.RANSACConvergenceCriteria(iterations, 0.999))
+    return np.asarray(res.transformation)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pairs", type=Path, default=DEFAULT_PAIRS)
+    ap.add_argument("--motions", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--iterations", type=int, nargs="+", default=[10_000, 100_000])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    o3d.utility.random.seed(args.seed)
+    rows = []
+    for case in real_cases(args.pairs, args.motions, args.seed):
+        prof = get_profile(case.profile)
+        src, tgt, origin = case.load()
+        t0 = time.perf_counter()
+        pair = prepare_pair(src, tgt, prof, source_origin=origin)
+        sp = max(sample_spacing(pair.source.caller_points), prof.voxel_size)
+        ps, fs = fpfh(pair.source.caller_points, sp)
+        pt, ft = fpfh(pair.target.caller_points, sp)
+        t1 = time.perf_counter()
+        tree = cKDTree(pair.target.voxels)
+        for it in args.iterations:
+            t2 = time.perf_counter()
+            T = ransac(ps, pt, fs, ft, 1.5 * sp, it)
+            t3 = time.perf_counter()
+            m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
+            rows.append({"case": case.id, "profile": case.profile, "method": f"open3d-fpfh-ransac-{it // 1000}k",
+                         **m.as_dict(), "time_ms": (t1 - t0 + t3 - t2) * 1e3})
+        print(case.id, " ".join(f"{r['method']}:{'ok' if r['success'] else 'fail'}" for r in rows[-len(args.iterations):]),
+              flush=True)
+    summary = summarise(rows, "real")
+    print(markdown_table(summary))
+    if args.out:
+        args.out.write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
