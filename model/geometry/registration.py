@@ -11,6 +11,9 @@ Solvers:
   caller's frames.
 - ``correspondence``: mutual nearest neighbours of the per-point invariant features,
   then robust weighted Kabsch (``correspondence.consistent_pose``).
+- ``auto``: both of the above from the same network pass; keeps the pose whose fitness
+  (share of source voxels within tau of the target) is higher. Costs one extra
+  nearest-neighbour query of the voxelised source.
 Refinement: point-to-plane ICP on the voxelised clouds (``icp.point_to_plane_icp``).
 """
 
@@ -30,8 +33,8 @@ from .preprocess import N_POINTS, PreparedPair, prepare_pair
 from .profiles import Profile, get_profile
 from .transforms import make_transform, matrix_to_quaternion, quaternion_to_matrix
 
-SolverName = Literal["regression", "correspondence"]
-SOLVERS: tuple[str, ...] = ("regression", "correspondence")
+SolverName = Literal["regression", "correspondence", "auto"]
+SOLVERS: tuple[str, ...] = ("regression", "correspondence", "auto")
 DEFAULT_SOLVER: SolverName = "correspondence"
 
 __all__ = [
@@ -131,6 +134,16 @@ def solve(pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = D
             pair.source.caller_points, pair.target.caller_points,
             out.source_features[index], out.target_features[index], pair.profile.voxel_size,
         )
+    if solver == "auto":
+        tree = cKDTree(pair.target.voxels)
+        best: tuple[float, np.ndarray, dict] | None = None
+        for name in ("correspondence", "regression"):
+            T, info = solve(pair, out, index, name)
+            fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, pair.profile.tau, tree)
+            if best is None or fit > best[0]:
+                best = (fit, T, {**info, "chosen": name, "fitness_before_refine": fit})
+        assert best is not None
+        return best[1], best[2]
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
 
 

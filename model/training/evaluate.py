@@ -29,7 +29,7 @@ from model.geometry.registration import EngineOutput, refine, solve
 
 __all__ = ["TorchEngine", "evaluate_cases", "summarise", "markdown_table", "main"]
 
-METHODS = ("regression", "regression+icp", "correspondence", "correspondence+icp")
+METHODS = ("regression", "regression+icp", "correspondence", "correspondence+icp", "auto", "auto+icp")
 DEFAULT_PAIRS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "pairs.json"
 
 

@@ -57,7 +57,7 @@ def test_register_real_pairs_with_oracle(real_pairs, idx, monkeypatch):
 
     monkeypatch.setattr(reg, "prepare_pair", spy)
     engine = OracleEngine(holder, length_scale=4 * prof.voxel_size, rng=rng)
-    for solver in ("regression", "correspondence"):
+    for solver in ("regression", "correspondence", "auto"):
         res = register(src_moved, tgt, engine, prof, solver=solver, refine_pose=True)
         re, te = rotation_error_deg(res.T_target_source, T_gt), translation_error_m(res.T_target_source, T_gt)
         assert re < prof.max_re_deg / 3 and te < prof.max_te_m / 3, (solver, re, te)
@@ -69,3 +69,34 @@ def test_register_real_pairs_with_oracle(real_pairs, idx, monkeypatch):
 def test_unknown_solver():
     with pytest.raises(ValueError, match="unknown solver"):
         register(np.zeros((10, 3)), np.zeros((10, 3)), lambda a, b: None, "indoor", solver="magic")
+
+
+def test_auto_keeps_the_better_candidate(real_pairs, monkeypatch):
+    """A regression head that answers identity on a moved pair loses to good features."""
+    import model.geometry.registration as reg
+
+    pair = next(p for p in real_pairs if p["id"] == "indoor-1-0")
+    src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
+    rng = np.random.default_rng(7)
+    M = make_transform(random_rotation(rng), [1.0, 0.5, 0.0])
+    src_moved = (src.astype(np.float64) @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
+    T_gt = compose(pair["T"], invert_transform(M))
+    holder: dict = {}
+    orig = reg.prepare_pair
+
+    def spy(*a, **k):
+        p = orig(*a, **k)
+        holder["T_can"] = p.to_canonical(T_gt)
+        return p
+
+    monkeypatch.setattr(reg, "prepare_pair", spy)
+    oracle = OracleEngine(holder, 0.2, rng)
+
+    def wrong_head(s, t):
+        o = oracle(s, t)
+        return EngineOutput(np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)), o.source_features, o.target_features)
+
+    res = register(src_moved, tgt, wrong_head, "indoor", solver="auto", refine_pose=False)
+    assert rotation_error_deg(res.T_target_source, T_gt) < 5.0
+    reg_only = register(src_moved, tgt, wrong_head, "indoor", solver="regression", refine_pose=False)
+    assert reg_only.fitness < res.fitness

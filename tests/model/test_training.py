@@ -108,11 +108,12 @@ def test_evaluate_plumbing(tiny_run):
     cases = real_cases(SHARED_DATA / "pairs.json", motions=2, profiles=["indoor"])[:2]
     assert np.allclose(cases[0].motion, np.eye(4)) and not np.allclose(cases[1].motion, np.eye(4))
     rows = evaluate_cases(cases, {"indoor": TorchEngine(net)}, progress=False)
-    assert len(rows) == 2 * 4
-    assert {r["method"] for r in rows} == {"regression", "regression+icp", "correspondence", "correspondence+icp"}
+    assert len(rows) == 2 * 6
+    assert {r["method"] for r in rows} == {"regression", "regression+icp", "correspondence", "correspondence+icp",
+                                           "auto", "auto+icp"}
     assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 for r in rows)
     table = markdown_table(summarise(rows, "real"))
-    assert table.count("\n") == 2 + 4 - 1
+    assert table.count("\n") == 2 + 6 - 1
 
 
 def test_summarise_by_hand():
