@@ -137,8 +137,21 @@ def main(args: argparse.Namespace) -> int:
     cases = real_cases(args.pairs, args.motions, args.seed, profiles=sorted(engines))
     rows = evaluate_cases(cases, engines, progress=not args.no_progress)
     summary = summarise(rows, "real")
+    for peer in args.peer or []:
+        summary += json.loads(Path(peer).read_text())["summary"]
     table = markdown_table(summary)
     print(table)
+    if args.markdown:
+        import shlex
+        import sys
+
+        cmd = "equigspr evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        Path(args.markdown).write_text(
+            f"# Registration results\n\nMade by `{cmd}` on {len(cases)} cases (the real pairs of "
+            f"`{args.pairs.name}`, each under {args.motions} known random rigid motions of the source, the first "
+            "being the identity; `model.data.cases`). RE and TE are averaged over the successful cases, F1 over all "
+            "(definitions in `model/geometry/metrics.py`); time is the median per pair: preprocessing, network, "
+            "solver and ICP where named, on this machine's CPU.\n\n" + table + "\n")
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -157,4 +170,6 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, help="JSON with every row and the summary")
+    ap.add_argument("--markdown", type=Path, help="write the table and the command to this markdown file")
+    ap.add_argument("--peer", type=Path, action="append", help="JSON of benchmarks/open3d_peer.py to add to the table")
     ap.add_argument("--no-progress", action="store_true")
