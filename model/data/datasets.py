@@ -74,7 +74,22 @@ def parse_gt_log(text: str) -> list[tuple[int, int, np.ndarray]]:
     return out
 
 
-class ThreeDMatchPairs:
+class _SampleList:
+    """A list of samples with len, indexing and iteration."""
+
+    samples: list[RegistrationSample]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, k: int) -> RegistrationSample:
+        return self.samples[k]
+
+    def __iter__(self) -> Iterator[RegistrationSample]:
+        return iter(self.samples)
+
+
+class ThreeDMatchPairs(_SampleList):
     """All gt.log pairs of the scenes under ``root`` (or of ``scenes``)."""
 
     def __init__(self, root: str | Path, scenes: list[str] | None = None):
@@ -94,15 +109,6 @@ class ThreeDMatchPairs:
                     source_path=frag_dir / f"cloud_bin_{j}.ply", target_path=frag_dir / f"cloud_bin_{i}.ply",
                     T_target_source=T, meta={"scene": scene},
                 ))
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __getitem__(self, k: int) -> RegistrationSample:
-        return self.samples[k]
-
-    def __iter__(self) -> Iterator[RegistrationSample]:
-        return iter(self.samples)
 
 
 def read_kitti_calib(path: str | Path) -> np.ndarray:
@@ -126,7 +132,7 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     return P
 
 
-class KittiOdometryPairs:
+class KittiOdometryPairs(_SampleList):
     """Scan pairs of KITTI odometry sequences with LiDAR-frame ground truth.
 
     ``refine``: ``None`` keeps the published poses; ``"icp"`` refines each pair with
@@ -175,9 +181,6 @@ class KittiOdometryPairs:
                     ))
                 i = j
 
-    def __len__(self) -> int:
-        return len(self.samples)
-
     def __getitem__(self, k: int) -> RegistrationSample:
         s = self.samples[k]
         if self.refine == "icp" and not s.meta["refined"]:
@@ -206,7 +209,7 @@ class KittiOdometryPairs:
         return res.T
 
 
-class JsonPairs:
+class JsonPairs(_SampleList):
     """The pairs.json format of ``../shared/data``."""
 
     def __init__(self, path: str | Path, profiles: list[str] | None = None):
@@ -222,12 +225,3 @@ class JsonPairs:
             for e in entries
             if profiles is None or e["profile"] in profiles
         ]
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __getitem__(self, k: int) -> RegistrationSample:
-        return self.samples[k]
-
-    def __iter__(self) -> Iterator[RegistrationSample]:
-        return iter(self.samples)

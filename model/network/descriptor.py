@@ -44,8 +44,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .frames import dot_cf, neighbourhood_centre_cf, smooth_normalize_cf
-from .graph import gather_neighbours, gather_neighbours_cf, masked_mean, mean_weights
+from .frames import Vec, dot_cf, vec_normalize, vec_sub
+from .graph import SlotGraph, gather_slots, gather_slots_cf, slot_centre_cf, slot_graph, slot_mean, slot_sum
 
 __all__ = [
     "PointDescriptor",
@@ -69,8 +69,17 @@ class PointDescriptor(nn.Module):
     out_dim: int
 
     def forward(  # pragma: no cover - interface
-        self, points: Tensor, idx: Tensor, mask: Tensor | None, supplied: Tensor | None = None
+        self,
+        points: Tensor,
+        idx: Tensor,
+        mask: Tensor | None,
+        supplied: Tensor | None = None,
+        graph: SlotGraph | None = None,
+        geometry: tuple[Vec, Vec] | None = None,
     ) -> Tensor:
+        """``graph``: the slot-major form of (idx, mask), built by the caller once per
+        forward; ``geometry``: neighbour positions 3 x (k, M) and centres 3 x (M,) of
+        ``points`` (component tuples) computed by the caller (both optional, for speed)."""
         raise NotImplementedError
 
 
@@ -84,20 +93,34 @@ def point_invariants_cf(p: Tensor, p_nb: Tensor, centre: Tensor, mask: Tensor | 
     Returns:
         (B, N, 6): [fill, |m - x|, sqrt(tr C), mean |x_k - x_i|, ||C||_F / tr C, 27 det C / tr^3 C].
     """
-    k = p_nb.shape[-1]
-    w = torch.ones_like(p_nb[0]) if mask is None else mask.to(p.dtype)  # (B, N, k)
-    count = w.sum(-1)  # (B, N)
+    bsz, n, k = p_nb.shape[1], p_nb.shape[2], p_nb.shape[3]
+    valid = None if mask is None else mask.permute(2, 0, 1).reshape(k, -1).to(p.dtype)
+    out = _point_invariants_slots(
+        tuple(p.reshape(3, -1).unbind(0)), tuple(p_nb.permute(0, 3, 1, 2).reshape(3, k, -1).unbind(0)),
+        tuple(centre.reshape(3, -1).unbind(0)), valid, eps, k,
+    )
+    return out.reshape(bsz, n, N_POINT_INVARIANTS)
+
+
+def _point_invariants_slots(p: Vec, p_nb: Vec, centre: Vec, valid: Tensor | None, eps: float, k: int) -> Tensor:
+    """``point_invariants_cf`` in the slot-major layout, vectors as component tuples:
+    p 3 x (M,), p_nb 3 x (k, M), centre 3 x (M,), valid (k, M) float 0/1 or None (all
+    valid), k slots -> (M, 6)."""
     # covariance about m_i of {x_i} U valid neighbours: 6 entries, each a masked sum over k
-    dc_self = p - centre  # (3, B, N)
-    dc = p_nb - centre.unsqueeze(-1)  # (3, B, N, k)
-    dcw = dc * w  # (3, B, N, k), zero on invalid slots
-    x0, x1, x2 = dc_self.unbind(0)
-    d0, d1, d2 = dc.unbind(0)
-    w0, w1, w2 = dcw.unbind(0)
+    dc_self = vec_sub(p, centre)  # 3 x (M,)
+    dc = vec_sub(p_nb, centre)  # 3 x (k, M)
+    dcw = dc if valid is None else tuple(d * valid for d in dc)  # 3 x (k, M), zero on invalid slots
+    if valid is None:
+        count = torch.full_like(p[0], float(k))  # (M,)
+    else:
+        count = slot_sum(valid, k)  # (M,)
+    x0, x1, x2 = dc_self
+    d0, d1, d2 = dc
+    w0, w1, w2 = dcw
     inv = 1.0 / (count + 1.0)
 
     def cov(si: Tensor, sj: Tensor, di: Tensor, wj: Tensor) -> Tensor:
-        return (si * sj + (di * wj).sum(-1)) * inv  # (B, N)
+        return (si * sj + slot_sum(di * wj, k)) * inv  # (M,)
 
     xx, yy, zz = cov(x0, x0, d0, w0), cov(x1, x1, d1, w1), cov(x2, x2, d2, w2)
     xy, xz, yz = cov(x0, x1, d0, w1), cov(x0, x2, d0, w2), cov(x1, x2, d1, w2)
@@ -106,9 +129,9 @@ def point_invariants_cf(p: Tensor, p_nb: Tensor, centre: Tensor, mask: Tensor | 
     det = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz)
     spread = torch.sqrt(tr + eps)
     offset = torch.sqrt(dot_cf(dc_self, dc_self) + eps)
-    d = p_nb - p.unsqueeze(-1)  # (3, B, N, k)
-    dist = torch.sqrt(dot_cf(d, d) + eps)  # (B, N, k)
-    mean_dist = (dist * w).sum(-1) / count.clamp_min(1.0)
+    d = vec_sub(p_nb, p)  # 3 x (k, M)
+    dist = torch.sqrt(dot_cf(d, d) + eps)  # (k, M)
+    mean_dist = slot_sum(dist if valid is None else dist * valid, k) / count.clamp_min(1.0)
     aniso = fro / (tr + eps)
     spher = 27.0 * det / (tr * tr * tr + eps)
     return torch.stack([count / k, offset, spread, mean_dist, aniso, spher], dim=-1)
@@ -121,12 +144,19 @@ def edge_invariants_cf(p: Tensor, p_nb: Tensor, centre: Tensor, eps: float) -> T
 
     The axis distance is |d x u| = sqrt(|d|^2 |u|^2 - (d.u)^2) (Lagrange's identity,
     clamped at 0 against rounding), which needs no cross product."""
-    d = p_nb - p.unsqueeze(-1)  # (3, B, N, k)
-    u = smooth_normalize_cf(centre - p, eps).unsqueeze(-1)  # (3, B, N, 1)
-    r2 = dot_cf(d, d)  # (B, N, k)
-    proj = dot_cf(d, u)  # (B, N, k)
+    p, p_nb, centre = (tuple(t.unbind(0)) for t in (p.unsqueeze(-1), p_nb, centre.unsqueeze(-1)))
+    return _edge_invariants(p, p_nb, centre, eps, dim=-1)
+
+
+def _edge_invariants(p: Vec, p_nb: Vec, centre: Vec, eps: float, dim: int) -> Tensor:
+    """``edge_invariants_cf`` on component tuples, node components broadcastable to the
+    neighbours', stacked along ``dim`` (-1: (..., 3); 0: (3, ...) component-first)."""
+    d = vec_sub(p_nb, p)
+    u = vec_normalize(vec_sub(centre, p), eps)  # broadcast over the slots
+    r2 = dot_cf(d, d)
+    proj = dot_cf(d, u)
     q2 = (r2 * dot_cf(u, u) - proj * proj).clamp_min(0.0)
-    return torch.stack([torch.sqrt(r2 + eps), proj, torch.sqrt(q2 + eps)], dim=-1)
+    return torch.stack([torch.sqrt(r2 + eps), proj, torch.sqrt(q2 + eps)], dim=dim)
 
 
 def _to_cf(points: Tensor, p_nb: Tensor, centre: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -166,27 +196,40 @@ class PointNetDescriptor(PointDescriptor):
         dims = [N_POINT_INVARIANTS] + [out_dim] * (layers - 1)
         # f_h(h_k, rel) = W_out SiLU(W_node h_k + W_edge rel + b) + b_out, split so that
         # W_node runs per node (then gathered) and only W_edge (3 -> hidden) per edge,
-        # accumulated onto the gathered term in the same Gemm (addmm).
+        # accumulated onto the gathered term in the same Gemm (addmm). Edges are
+        # slot-major (k, M, hidden), see model.network.graph.SlotGraph.
         self.node_lin = nn.ModuleList(nn.Linear(d, hidden) for d in dims)
         self.edge_lin = nn.ModuleList(nn.Linear(N_EDGE_INVARIANTS, hidden, bias=False) for _ in dims)
         self.out_lin = nn.ModuleList(nn.Linear(hidden, out_dim) for _ in dims)
         self.hidden = hidden
 
     def forward(
-        self, points: Tensor, idx: Tensor, mask: Tensor | None, supplied: Tensor | None = None
+        self,
+        points: Tensor,
+        idx: Tensor,
+        mask: Tensor | None,
+        supplied: Tensor | None = None,
+        graph: SlotGraph | None = None,
+        geometry: tuple[Vec, Vec] | None = None,
     ) -> Tensor:
-        n, k = idx.shape[1], idx.shape[2]
-        pc = points.permute(2, 0, 1)  # (3, B, N), component-first geometry
-        p_nb = gather_neighbours_cf(pc, idx)  # (3, B, N, k)
-        centre = neighbourhood_centre_cf(pc, p_nb, mask)  # (3, B, N)
-        weights = mean_weights(mask, points.dtype)  # (B, N, k, 1) or None
-        h = point_invariants_cf(pc, p_nb, centre, mask, self.eps)  # (B, N, 6)
-        rel = edge_invariants_cf(pc, p_nb, centre, self.eps).reshape(-1, N_EDGE_INVARIANTS)  # (B*N*k, 3)
+        if graph is None:
+            graph = slot_graph(idx, mask, points.dtype)
+        k = graph.k
+        rows = points.reshape(-1, 3)  # (M, 3)
+        pv = tuple(rows.unbind(1))  # 3 x (M,), vectors as component tuples
+        if geometry is None:
+            p_nb = gather_slots_cf(rows, graph)  # 3 x (k, M)
+            centre = slot_centre_cf(pv, p_nb, graph)  # 3 x (M,)
+        else:
+            p_nb, centre = geometry
+        h = _point_invariants_slots(pv, p_nb, centre, graph.valid, self.eps, k)  # (M, 6)
+        rel = _edge_invariants(pv, p_nb, centre, self.eps, dim=0)  # (3, k, M)
+        rel = rel.reshape(N_EDGE_INVARIANTS, -1)  # (3, E), component-first
         for node_lin, edge_lin, out_lin in zip(self.node_lin, self.edge_lin, self.out_lin):
-            hk = gather_neighbours(node_lin(h), idx).reshape(-1, self.hidden)  # (B*N*k, hidden)
-            z = torch.addmm(hk, rel, edge_lin.weight.t()).reshape(-1, n, k, self.hidden)  # one Gemm
-            h = out_lin(masked_mean(F.silu(z), weights))  # (B, N, out_dim)
-        return h
+            hk = gather_slots(node_lin(h), graph)  # (E, hidden), slot-major
+            z = torch.addmm(hk, rel.t(), edge_lin.weight.t()).reshape(k, -1, self.hidden)  # one Gemm
+            h = out_lin(slot_mean(F.silu(z), graph, self.hidden))  # (M, out_dim)
+        return h.reshape(points.shape[0], -1, self.out_dim)
 
 
 class SuppliedDescriptor(PointDescriptor):
@@ -207,7 +250,13 @@ class SuppliedDescriptor(PointDescriptor):
         )
 
     def forward(
-        self, points: Tensor, idx: Tensor, mask: Tensor | None, supplied: Tensor | None = None
+        self,
+        points: Tensor,
+        idx: Tensor,
+        mask: Tensor | None,
+        supplied: Tensor | None = None,
+        graph: SlotGraph | None = None,
+        geometry: tuple[Vec, Vec] | None = None,
     ) -> Tensor:
         if supplied is None:
             raise ValueError("SuppliedDescriptor needs the per-point descriptors (supplied=...)")

@@ -40,13 +40,21 @@ layer, while frames and centres are recomputed from the updated coordinates. Rea
 fixed shapes and one TopK per cloud (the paper's "neighbouring search of x_i" is not
 said to be repeated), and coordinates move by at most a few length scales.
 
-Performance: phi_m's first Linear on [h_i, h_k, s_ik] is split into W_i h_i + (W_k h)_k
-+ W_s s_ik, with W_i h and W_k h computed per node (one MatMul) and W_k h gathered, so
-the (B, N, k, 2C + 7) concatenation is never built and the bias is added per node;
-W_s s_ik is accumulated onto the gathered term in the same Gemm (addmm). Edge MLPs run
-on the flattened (B*N*k, C) view, where Linear maps to one Gemm with a fused bias.
-Geometry runs in the component-first layout (3, B, N, k) of :mod:`.frames`.
-Inputs are in length_scale units (the network scales them once).
+Performance (same function, the order of float operations aside): phi_m's first Linear on
+[h_i, h_k, s_ik] is split into W_i h_i + (W_k h)_k + W_s s_ik, with W_i h and W_k h
+computed per node (one MatMul) and W_k h gathered, so the (B, N, k, 2C + 7) concatenation
+is never built and the bias is added per node; W_s s_ik is accumulated onto the gathered
+term in the same Gemm (addmm, s stored component-first (7, E) so it is built by plain
+block copies). phi_x runs as one Gemm with the edges as columns, (4, C) x (C, E): its
+output is already component-first, so the coefficients and the attention logits are
+contiguous rows (a Gather of the 4th column of an (E, 4) tensor was 1 ms per layer in
+onnxruntime). Every edge tensor is slot-major, (k, M, ...) with M = B * N
+(:class:`~model.network.graph.SlotGraph`): node terms broadcast over contiguous blocks
+and means over the neighbours are one MatMul. Geometry works on vectors stored as
+tuples of component planes (:mod:`.frames`, ``vec_``).
+Layer 0 may reuse the neighbour positions and centres that the descriptor computed on
+the same points (``geometry``). Inputs are in length_scale units (the network scales
+them once).
 """
 
 from __future__ import annotations
@@ -55,27 +63,28 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .frames import dot_cf, edge_frames_cf, neighbourhood_centre_cf
-from .graph import gather_neighbours, gather_neighbours_cf, masked_mean, mean_weights
+from .frames import Vec, dot_cf, edge_frames_vec, vec_sub
+from .graph import SlotGraph, gather_slots, gather_slots_cf, slot_centre_cf, slot_graph, slot_mean, slot_sum
 
 __all__ = ["EquivariantGraphLayer", "N_EDGE_SCALARS", "edge_scalars_cf", "masked_softmax"]
 
 N_EDGE_SCALARS = 7
 
 
-def masked_softmax(logits: Tensor, mask: Tensor | None) -> Tensor:
-    """Softmax over the last axis restricted to valid slots; all-invalid rows give zeros.
+def masked_softmax(logits: Tensor, mask: Tensor | None, dim: int = -1) -> Tensor:
+    """Softmax over axis ``dim`` restricted to valid slots; all-invalid rows give zeros.
 
-    logits (B, N, k), mask (B, N, k) bool or None -> (B, N, k). The max is taken over
+    logits (B, N, k), mask (B, N, k) bool (or float 0/1) or None -> (B, N, k); any layout
+    with the slots along ``dim`` (the network uses (k, M), dim=0). The max is taken over
     valid slots only (invalid ones are lowered by a finite 1e4, not -inf, so no NaN can
     appear), then invalid slots are zeroed and the row renormalised.
     """
     if mask is None:
-        return torch.softmax(logits, dim=-1)
+        return torch.softmax(logits, dim=dim)
     valid = mask.to(logits.dtype)
     shifted = logits - 1e4 * (1.0 - valid)
-    p = torch.exp(shifted - shifted.amax(-1, keepdim=True).detach()) * valid
-    return p / p.sum(-1, keepdim=True).clamp_min(1e-30)
+    p = torch.exp(shifted - shifted.amax(dim, keepdim=True).detach()) * valid
+    return p / p.sum(dim, keepdim=True).clamp_min(1e-30)
 
 
 def edge_scalars_cf(u: Tensor, v: Tensor, dm: Tensor, a: Tensor, b: Tensor, c: Tensor) -> Tensor:
@@ -89,8 +98,14 @@ def edge_scalars_cf(u: Tensor, v: Tensor, dm: Tensor, a: Tensor, b: Tensor, c: T
         (B, N, k, 7). The distance is u.a - v.a = (x_i - x_k).a (= |x_i - x_k| up to the
         frame's eps guard), which costs one subtraction instead of another norm.
     """
-    ua, va, uc = dot_cf(u, a), dot_cf(v, a), dot_cf(u, c)  # each (B, N, k)
-    return torch.stack([ua - va, ua, va, uc, dot_cf(dm, a), dot_cf(dm, b), dot_cf(dm, c)], dim=-1)
+    return _edge_scalars(u, v, dm, a, b, c, dim=-1)
+
+
+def _edge_scalars(u: Vec, v: Vec, dm: Vec, a: Vec, b: Vec, c: Vec, dim: int) -> Tensor:
+    """The 7 invariants stacked along ``dim`` (-1: (B, N, k, 7); 0: (7, ...) component-first);
+    vectors as (3, ...) tensors or tuples of components."""
+    ua, va, uc = dot_cf(u, a), dot_cf(v, a), dot_cf(u, c)  # each (..., k)
+    return torch.stack([ua - va, ua, va, uc, dot_cf(dm, a), dot_cf(dm, b), dot_cf(dm, c)], dim=dim)
 
 
 class EquivariantGraphLayer(nn.Module):
@@ -105,9 +120,11 @@ class EquivariantGraphLayer(nn.Module):
 
     Shapes:
         forward(h (B, N, C), x (B, N, 3), idx (B, N, k) long, mask (B, N, k) bool | None,
-        weights (B, N, k, 1) | None = mean_weights(mask)) -> (h' (B, N, C), x' (B, N, 3)).
-        ``mask=None`` means every slot is valid (kNN). ``weights`` may be passed to reuse
-        the masked-mean weights across layers.
+        weights (B, N, k, 1) | None = mean_weights(mask), graph: SlotGraph | None,
+        geometry: (x_nb 3 x (k, M), centre 3 x (M,)) | None) -> (h' (B, N, C), x' (B, N, 3)).
+        ``mask=None`` means every slot is valid (kNN). ``graph`` (the slot-major form of
+        idx, mask and weights, built once per forward by the encoder) replaces them when
+        given; ``geometry`` reuses neighbour positions and centres of the same x.
     """
 
     def __init__(
@@ -150,40 +167,46 @@ class EquivariantGraphLayer(nn.Module):
         idx: Tensor,
         mask: Tensor | None = None,
         weights: Tensor | None = None,
+        graph: SlotGraph | None = None,
+        geometry: tuple[Vec, Vec] | None = None,
     ) -> tuple[Tensor, Tensor]:
-        n, k = idx.shape[1], idx.shape[2]
-        eh = self.edge_hidden
-        if weights is None:
-            weights = mean_weights(mask, x.dtype)
+        eh, ch = self.edge_hidden, self.channels
+        if graph is None:
+            graph = slot_graph(idx, mask, x.dtype, weights)
+        k = graph.k
 
-        # geometry, component-first (3, B, N, k): neighbours, centres, frames, invariants
-        xc = x.permute(2, 0, 1)  # (3, B, N)
-        x_nb = gather_neighbours_cf(xc, idx)  # (3, B, N, k)
-        centre = neighbourhood_centre_cf(xc, x_nb, mask)  # (3, B, N)
-        centre_nb = gather_neighbours_cf(centre, idx)  # (3, B, N, k)
-        u = (xc - centre).unsqueeze(-1)  # (3, B, N, 1)   x_i - m_i
-        v = x_nb - centre.unsqueeze(-1)  # (3, B, N, k)   x_k - m_i
-        a, b, c = edge_frames_cf(u, v, self.eps)  # each (3, B, N, k)
-        s = edge_scalars_cf(u, v, centre_nb - centre.unsqueeze(-1), a, b, c)  # (B, N, k, 7)
+        # geometry, vectors as tuples of (k, M) / (M,) components: neighbours, centres,
+        # frames, invariants
+        x_rows = x.reshape(-1, 3)  # (M, 3)
+        xv = tuple(x_rows.unbind(1))  # 3 x (M,)
+        if geometry is None:
+            x_nb = gather_slots_cf(x_rows, graph)  # 3 x (k, M)
+            centre = slot_centre_cf(xv, x_nb, graph)  # 3 x (M,)
+        else:
+            x_nb, centre = geometry  # computed on the same x (layer 0: the descriptor's)
+        centre_nb = gather_slots_cf(torch.stack(centre, dim=1), graph)  # 3 x (k, M)
+        u = vec_sub(xv, centre)  # x_i - m_i, 3 x (M,), broadcast over the slots
+        v = vec_sub(x_nb, centre)  # x_k - m_i, 3 x (k, M)
+        a, b, c = edge_frames_vec(u, v, self.eps)  # 3 x (k, M) each
+        s = _edge_scalars(u, v, vec_sub(centre_nb, centre), a, b, c, dim=0).reshape(N_EDGE_SCALARS, -1)  # (7, E)
 
-        # phi_m: SiLU(W_i h_i + b + (W_k h)_k + W_s s_ik) -> Linear -> SiLU
-        node_terms = self.msg_node(h)  # (B, N, 2 eh)
-        hi = node_terms[..., :eh]  # (B, N, eh)
-        hk = gather_neighbours(node_terms[..., eh:], idx).reshape(-1, eh)  # (B*N*k, eh)
-        z = torch.addmm(hk, s.reshape(-1, N_EDGE_SCALARS), self.msg_edge.weight.t())  # (B*N*k, eh), one Gemm
-        z = F.silu(z.reshape(-1, n, k, eh) + hi.unsqueeze(2)).reshape(-1, eh)  # (B*N*k, eh): 2-D for Gemm
-        m = F.silu(self.msg_out(z))  # (B*N*k, C)
+        # phi_m: SiLU(W_i h_i + b + (W_k h)_k + W_s s_ik) -> Linear -> SiLU, edges slot-major
+        node_terms = self.msg_node(h).reshape(-1, 2 * eh)  # (M, 2 eh)
+        hk = gather_slots(node_terms[:, eh:], graph)  # (E, eh)
+        z = torch.addmm(hk, s.t(), self.msg_edge.weight.t())  # (E, eh), one Gemm
+        z = F.silu(z.reshape(k, -1, eh) + node_terms[:, :eh]).reshape(-1, eh)  # (E, eh): 2-D for Gemm
+        m = F.silu(self.msg_out(z))  # (E, C)
 
-        # phi_x: frame coefficients and attention logits
-        head = self.coord_head(m).reshape(-1, n, k, 4)  # (B, N, k, 4)
-        attn = masked_softmax(head[..., 3], mask)  # (B, N, k)
-        # bounded coefficients times attention; tanh on the contiguous head
-        wc = (torch.tanh(head)[..., :3] * (self.max_step * attn).unsqueeze(-1)).permute(3, 0, 1, 2)  # (3, B, N, k)
-        step = (a * wc[0] + b * wc[1] + c * wc[2]).sum(-1)  # (3, B, N)
-        x_new = x + step.permute(1, 2, 0)  # (B, N, 3)
+        # phi_x with the edges as columns: (4, C) x (C, E) -> coefficients and logits as rows
+        head = torch.addmm(self.coord_head.bias.unsqueeze(1), self.coord_head.weight, m.t()).reshape(4, k, -1)
+        h0, h1, h2, logit = head.unbind(0)  # (k, M) each
+        sa = self.max_step * masked_softmax(logit, graph.valid, dim=0)  # (k, M)
+        w0, w1, w2 = torch.tanh(h0) * sa, torch.tanh(h1) * sa, torch.tanh(h2) * sa  # bounded x attention
+        step = [slot_sum(a[j] * w0 + b[j] * w1 + c[j] * w2, k) for j in range(3)]  # 3 x (M,)
+        x_new = x + torch.stack(step, dim=-1).reshape(x.shape)  # (B, N, 3)
 
         # phi_h on invariant messages
-        m_mean = masked_mean(m.reshape(-1, n, k, self.channels), weights)  # (B, N, C)
+        m_mean = slot_mean(m.reshape(k, -1, ch), graph, ch).reshape(h.shape)  # (B, N, C)
         h_new = h + self.node_mlp(torch.cat([h, m_mean], dim=-1))  # (B, N, C)
         return h_new, x_new
 

@@ -39,7 +39,7 @@ from .config import NetworkConfig
 from .decoder import PoseDecoder
 from .descriptor import PointDescriptor, PointNetDescriptor, SuppliedDescriptor
 from .egnn_layer import EquivariantGraphLayer
-from .graph import GraphBuilder, gather_neighbours, masked_mean, mean_weights
+from .graph import GraphBuilder, gather_slots_cf, slot_centre_cf, slot_graph, slot_mean_cf
 from .lrft import LowRankFeatureTransform
 from .similarity import SimilarityMatcher
 
@@ -71,7 +71,8 @@ class EquiGSPREncoder(nn.Module):
     def __init__(self, config: NetworkConfig) -> None:
         super().__init__()
         self.config = config
-        self.graph = GraphBuilder(config.graph, config.k, config.radius)
+        # slots in any order: every block only reduces over (valid) slots
+        self.graph = GraphBuilder(config.graph, config.k, config.radius, ordered=False)
         self.descriptor: PointDescriptor
         if config.descriptor == "pointnet":
             self.descriptor = PointNetDescriptor(
@@ -90,15 +91,19 @@ class EquiGSPREncoder(nn.Module):
         cfg = self.config
         idx, mask = self.graph(points)  # (B, N, k), radius in metres
         valid = None if cfg.graph == "knn" else mask  # kNN: every slot valid, skip masking
+        graph = slot_graph(idx, valid, points.dtype, k=cfg.k)  # slot-major form, shared by every block
         p = points / cfg.length_scale  # (B, N, 3), local units
-        h = self.descriptor(p, idx, valid, descriptors)  # (B, N, C)
-        weights = mean_weights(valid, p.dtype)  # (B, N, k, 1) or None, shared by all layers
+        # neighbour positions and centres of p (component tuples): used by the descriptor and by layer 0
+        rows = p.reshape(-1, 3)
+        p_nb = gather_slots_cf(rows, graph)  # 3 x (k, M)
+        geometry = (p_nb, slot_centre_cf(tuple(rows.unbind(1)), p_nb, graph))
+        h = self.descriptor(p, idx, valid, descriptors, graph=graph, geometry=geometry)  # (B, N, C)
         x = p
-        for layer in self.layers:
-            h, x = layer(h, x, idx, valid, weights)
-        x_mean = masked_mean(gather_neighbours(x, idx), weights)  # (B, N, 3)
+        for i, layer in enumerate(self.layers):
+            h, x = layer(h, x, idx, valid, graph=graph, geometry=geometry if i == 0 else None)
+        x_mean = torch.stack(slot_mean_cf(gather_slots_cf(x.reshape(-1, 3), graph), graph), dim=-1).reshape(x.shape)
         if valid is not None:
-            x_mean = torch.where(valid.any(-1, keepdim=True), x_mean, x)
+            x_mean = torch.where((graph.count > 0).reshape(x.shape[:-1]).unsqueeze(-1), x_mean, x)
         H = torch.cat([h, x_mean * (cfg.length_scale / cfg.coord_scale)], dim=-1)  # (B, N, C + 3)
         return EncoderOutput(h, x * cfg.length_scale, H)
 

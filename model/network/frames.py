@@ -27,11 +27,14 @@ with finite gradients (bounded by 1 / sqrt(eps)), equal to v / |v| up to a relat
 eps / (2 |v|^2) for normal edges, and it shrinks a degenerate axis to zero instead of
 producing NaN, so the projections onto that axis fade out continuously.
 
-Layouts. The public functions take the usual (..., 3) layout. The network's hot path
-uses the component-first layout (3, B, N, k) (functions with ``_cf``): every component
-is a contiguous plane, so dot and cross products are plain elementwise ops on
-contiguous memory (no strided Slice / ReduceSum over a trailing axis of size 3, which
-dominated onnxruntime's profile), and the components of a gather are one Gather.
+Layouts. The public functions take the usual (..., 3) layout; the ``_cf`` functions the
+component-first layout (3, B, N, k): every component is a contiguous plane, so dot and
+cross products are plain elementwise ops on contiguous memory (no strided Slice /
+ReduceSum over a trailing axis of size 3, which dominated onnxruntime's profile). The
+network's hot path goes one step further (functions with ``vec_``): a vector is a tuple
+of its three component tensors, so no op ever splits or stacks components (in
+onnxruntime every ``v[0]`` of a (3, ...) tensor is a Split that copies, and every stack a
+Concat); the three planes of a gather are split once. Same formulas, same numbers.
 """
 
 from __future__ import annotations
@@ -50,6 +53,12 @@ __all__ = [
     "smooth_normalize_cf",
     "neighbourhood_centre_cf",
     "edge_frames_cf",
+    "Vec",
+    "vec_sub",
+    "vec_scale",
+    "vec_cross",
+    "vec_normalize",
+    "edge_frames_vec",
 ]
 
 
@@ -123,9 +132,7 @@ def dot_cf(u: Tensor, v: Tensor) -> Tensor:
 
 def cross_cf(u: Tensor, v: Tensor) -> Tensor:
     """Cross product over the leading component axis, broadcasting: -> (3, ...)."""
-    u0, u1, u2 = u.unbind(0)
-    v0, v1, v2 = v.unbind(0)
-    return torch.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], dim=0)
+    return torch.stack(vec_cross(tuple(u.unbind(0)), tuple(v.unbind(0))), dim=0)
 
 
 def smooth_normalize_cf(v: Tensor, eps: float) -> Tensor:
@@ -152,7 +159,39 @@ def edge_frames_cf(u: Tensor, v: Tensor, eps: float) -> tuple[Tensor, Tensor, Te
     Returns:
         a, b, c, each (3, B, N, k).
     """
-    a = smooth_normalize_cf(u - v, eps)  # (3, B, N, k)
-    b = smooth_normalize_cf(cross_cf(u, v), eps)  # (3, B, N, k)
-    c = cross_cf(a, b)  # (3, B, N, k)
+    a, b, c = edge_frames_vec(tuple(u.unbind(0)), tuple(v.unbind(0)), eps)
+    return torch.stack(a, dim=0), torch.stack(b, dim=0), torch.stack(c, dim=0)
+
+
+# --- vectors as tuples of component tensors (the network's hot path) ---------------
+
+Vec = tuple[Tensor, Tensor, Tensor]
+
+
+def vec_sub(u: Vec, v: Vec) -> Vec:
+    """u - v, broadcasting each component."""
+    return (u[0] - v[0], u[1] - v[1], u[2] - v[2])
+
+
+def vec_scale(v: Vec, s: Tensor) -> Vec:
+    """v * s for a scalar field s (broadcast)."""
+    return (v[0] * s, v[1] * s, v[2] * s)
+
+
+def vec_cross(u: Vec, v: Vec) -> Vec:
+    """u x v, broadcasting each component."""
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def vec_normalize(v: Vec, eps: float) -> Vec:
+    """v / sqrt(|v|^2 + eps) (``smooth_normalize``)."""
+    return vec_scale(v, torch.rsqrt(dot_cf(v, v) + eps))
+
+
+def edge_frames_vec(u: Vec, v: Vec, eps: float) -> tuple[Vec, Vec, Vec]:
+    """``edge_frames_cf`` on tuples: u = x_i - m_i (broadcast over the neighbours),
+    v = x_k - m_i -> a, b, c."""
+    a = vec_normalize(vec_sub(u, v), eps)
+    b = vec_normalize(vec_cross(u, v), eps)
+    c = vec_cross(a, b)
     return a, b, c

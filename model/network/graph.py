@@ -18,16 +18,43 @@ always the brute-force one (tested).
 
 Reductions over the neighbour axis take a validity mask; ``mask=None`` means "all slots
 valid" (kNN), which lets the network skip the masking arithmetic.
+
+Scan order (speed only). TopK scans each row of the (N, N) distance matrix in column
+order and keeps a heap of the best k; every candidate that beats the heap's worst costs a
+re-heapify with unpredictable branches. The network's points are ordered by range, so a
+row meets its neighbours (which have similar ranges) in a long run of ever closer points
+and re-heapifies at almost every one of them. The candidates are therefore scanned in a
+fixed pseudo-random order (column j holds point (j * a) mod N, a coprime to N near
+N / golden ratio) and the indices mapped back: the same neighbours, sorted the same way,
+with 2x cheaper TopK in onnxruntime and PyTorch on real scans.
+
+Slot-major layout (the network's hot path, :class:`SlotGraph`). Edge tensors are stored
+(k, M, ...) with M = B * N: slot j of every node is one contiguous block. Broadcasting a
+node tensor (M, C) or (3, 1, M) over the slots is then a loop over k large contiguous
+blocks (onnxruntime's broadcast over a trailing axis of k = 16 costs 3x more), and a mean
+over the slots is one (1, k) x (k, M * C) MatMul, 5x cheaper than a batched
+(1, k) x (k, C) MatMul per node.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+import warnings
+from typing import Literal, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 __all__ = [
+    "SlotGraph",
+    "slot_graph",
+    "gather_slots",
+    "gather_slots_cf",
+    "slot_mean",
+    "slot_mean_cf",
+    "slot_centre_cf",
+    "scan_order",
     "pairwise_sq_distances",
     "knn_graph",
     "ball_query",
@@ -61,56 +88,106 @@ def pairwise_sq_distances(x: Tensor, y: Tensor | None = None) -> Tensor:
     return torch.matmul(xa, ya.transpose(1, 2))  # (B, N, M)
 
 
+_SCAN_CACHE: dict[tuple[int, torch.device], Tensor] = {}
 _SELF_CACHE: dict[tuple[int, torch.dtype, torch.device], Tensor] = {}
 
 
+def _scan_multiplier(n: int) -> int:
+    """a of ``scan_order``: the integer coprime to n nearest above n / golden ratio."""
+    a = max(1, int(round(n * (math.sqrt(5.0) - 1.0) / 2.0)))
+    while math.gcd(a, n) != 1:
+        a += 1
+    return a
+
+
+def scan_order(n: int, device: torch.device | None = None) -> Tensor:
+    """The fixed candidate order of the neighbour search (see module docstring): (N,) long,
+    entry j = (j * a) mod n, a coprime to n (``_scan_multiplier``)."""
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    if torch.jit.is_tracing():
+        # not cached: every trace invocation must record the same ops (the trace checker
+        # compares two of them); a constant after export either way, as intended
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            return torch.from_numpy((np.arange(n, dtype=np.int64) * _scan_multiplier(n)) % n).to(dev)
+    key = (n, dev)
+    if key not in _SCAN_CACHE:
+        _SCAN_CACHE[key] = torch.from_numpy((np.arange(n, dtype=np.int64) * _scan_multiplier(n)) % n).to(dev)
+    return _SCAN_CACHE[key]
+
+
+def _static_int(v) -> int:
+    """A size as a Python int. While tracing, sizes are traced tensors; the sizes used
+    here (N) are fixed at export (LRFT's A is N x r), so a constant is what is wanted."""
+    if isinstance(v, int):
+        return v
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return int(v)
+
+
 def _self_penalty(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """Cached (N, N) matrix with +inf on the diagonal and 0 elsewhere (eager mode only)."""
+    """Cached (N, N) matrix, +inf where column j (in scan order) is node i itself, else 0
+    (eager mode only)."""
     key = (n, dtype, device)
     if key not in _SELF_CACHE:
         ar = torch.arange(n, device=device)
-        eye = ar.unsqueeze(0) == ar.unsqueeze(1)  # (N, N)
-        _SELF_CACHE[key] = torch.zeros((n, n), dtype=dtype, device=device).masked_fill(eye, float("inf"))
+        is_self = scan_order(n, device).unsqueeze(0) == ar.unsqueeze(1)  # (N, N)
+        _SELF_CACHE[key] = torch.zeros((n, n), dtype=dtype, device=device).masked_fill(is_self, float("inf"))
     return _SELF_CACHE[key]
 
 
-def _drop_self(vals: Tensor, idx: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """From k + 1 sorted candidates, drop node i itself where present, else the last one."""
-    n = idx.shape[1]
+def _drop_self(vals: Tensor, idx: Tensor, k: int, ordered: bool = True, n: int | None = None) -> tuple[Tensor, Tensor]:
+    """From k + 1 candidates, drop node i itself where present, else the last one (sorted
+    candidates) or the farthest one (``ordered=False``: candidates in any order)."""
+    n = idx.shape[1] if n is None else n
     node = torch.arange(n, device=idx.device).view(1, n, 1)
     slot = torch.arange(k + 1, device=idx.device)
     # position of self in the row (k + 1 when absent): keep the slots before it, shift the rest
     pos = torch.where(idx == node, slot, torch.full_like(slot, k + 1)).amin(-1, keepdim=True)  # (B, N, 1)
+    if not ordered:
+        pos = torch.where(pos > k, vals.argmax(-1, keepdim=True), pos)
     before = slot[:k] < pos  # (B, N, k)
     return torch.where(before, vals[..., :k], vals[..., 1:]), torch.where(before, idx[..., :k], idx[..., 1:])
 
 
-def _nearest_others(x: Tensor, k: int) -> tuple[Tensor, Tensor]:
+def _nearest_others(x: Tensor, k: int, ordered: bool = True) -> tuple[Tensor, Tensor]:
     """(idx (B, N, k) long, sq. distances (B, N, k)) of the k nearest points j != i.
 
     Self is excluded by index, so a duplicate of i at distance 0 is a neighbour while i
-    is not. Two equivalent implementations, chosen for speed:
+    is not. Candidates are scanned in ``scan_order`` (columns of the distance matrix are
+    the points in that order; TopK positions are mapped back through it). Two equivalent
+    implementations, chosen for speed:
 
-    - eager: +inf on the diagonal, added inside the distance MatMul (baddbmm with a
-      cached matrix, no extra pass), then TopK k. PyTorch's CPU TopK switches to a slower
-      algorithm above k = N / 64, so TopK k + 1 would cost twice as much at N = 1024, k = 16.
+    - eager: +inf where the column is node i itself, added inside the distance MatMul
+      (baddbmm with a cached matrix, no extra pass), then TopK k. PyTorch's CPU TopK
+      switches to a slower algorithm above k = N / 64, so TopK k + 1 would cost twice as
+      much at N = 1024, k = 16.
     - tracing / export: TopK k + 1, then drop self (or the last candidate when self is
       not among them: then k + 1 points coincide with i and any k of them are right).
       No (N, N) constant in the ONNX file and no (N, N) pass at run time.
 
-    Both select the same neighbours up to the order of exactly tied distances.
+    Both select the same neighbours up to the order of exactly tied distances. Sorted by
+    increasing distance unless ``ordered=False``, which lets the exported TopK skip its
+    final sort (12 % of its time in onnxruntime; PyTorch's sorts for free and stays sorted).
     """
     n = x.shape[1]
     if not torch.jit.is_tracing() and k >= n:
         raise ValueError(f"k={k} neighbours need more than {n} points")
+    n_int = _static_int(n)
+    order = scan_order(n_int, x.device)  # (N,) constant
+    a = _scan_multiplier(n_int)
     xa, ya = _augment(x, x)
+    ya = ya.index_select(1, order)  # candidates in scan order
     if torch.jit.is_tracing() or torch.compiler.is_compiling():
         d2 = torch.matmul(xa, ya.transpose(1, 2))  # (B, N, N)
-        vals, idx = torch.topk(d2, k + 1, dim=-1, largest=False, sorted=True)  # (B, N, k+1)
-        vals, idx = _drop_self(vals, idx, k)
+        vals, pos = torch.topk(d2, k + 1, dim=-1, largest=False, sorted=ordered)  # (B, N, k+1)
+        # column -> point: (pos * a) mod N, elementwise (a Gather of single int64s is slower)
+        vals, idx = _drop_self(vals, torch.fmod(pos * a, n_int), k, ordered, n_int)
     else:
-        d2 = torch.baddbmm(_self_penalty(n, x.dtype, x.device), xa, ya.transpose(1, 2))  # (B, N, N)
-        vals, idx = torch.topk(d2, k, dim=-1, largest=False, sorted=True)  # (B, N, k)
+        d2 = torch.baddbmm(_self_penalty(n_int, x.dtype, x.device), xa, ya.transpose(1, 2))  # (B, N, N)
+        vals, pos = torch.topk(d2, k, dim=-1, largest=False, sorted=True)  # (B, N, k)
+        idx = order[pos]
     return idx, vals.clamp_min(0.0)
 
 
@@ -128,33 +205,38 @@ def knn_graph(x: Tensor, k: int) -> tuple[Tensor, Tensor]:
     return idx, torch.ones_like(idx, dtype=torch.bool)
 
 
-def ball_query(x: Tensor, radius: float, k: int) -> tuple[Tensor, Tensor]:
+def ball_query(x: Tensor, radius: float, k: int, ordered: bool = True) -> tuple[Tensor, Tensor]:
     """The k nearest other points within ``radius`` (inclusive), padded to k slots.
 
     Args:
         x: points (B, N, 3).
         radius: ball radius, same unit as x.
         k: slots per node, k < N.
+        ordered: False lets the slots come in any order, padded slots holding the index
+            of some point outside the ball (still valid, but masked); for consumers that
+            only reduce over valid slots (the network), as it spares the sort when exported.
 
     Returns:
         idx (B, N, k) long: valid neighbours first, by increasing distance; padded slots
         repeat the nearest neighbour's index (valid even if that one is outside the ball).
         mask (B, N, k) bool: True for real neighbours. A node may have no valid slot.
     """
-    idx, d2 = _nearest_others(x, k)
+    idx, d2 = _nearest_others(x, k, ordered)
     mask = d2 <= radius * radius  # (B, N, k); sorted, so valid slots come first
-    idx = torch.where(mask, idx, idx[..., :1])
+    if ordered:
+        idx = torch.where(mask, idx, idx[..., :1])
     return idx, mask
 
 
 def build_graph(
-    x: Tensor, kind: Literal["knn", "ball"], k: int, radius: float
+    x: Tensor, kind: Literal["knn", "ball"], k: int, radius: float, ordered: bool = True
 ) -> tuple[Tensor, Tensor]:
-    """``knn_graph`` or ``ball_query`` by name."""
+    """``knn_graph`` or ``ball_query`` by name (``ordered``: see ``ball_query``)."""
     if kind == "knn":
-        return knn_graph(x, k)
+        idx, _ = _nearest_others(x, k, ordered)
+        return idx, torch.ones_like(idx, dtype=torch.bool)
     if kind == "ball":
-        return ball_query(x, radius, k)
+        return ball_query(x, radius, k, ordered)
     raise ValueError(f"unknown graph kind {kind!r}")
 
 
@@ -214,6 +296,110 @@ def masked_mean(values: Tensor, weights: Tensor | None) -> Tensor:
     return torch.matmul(weights.transpose(-1, -2), values).squeeze(-2)  # (B, N, C)
 
 
+# --- slot-major layout (the network's hot path) -------------------------------------
+
+
+class SlotGraph(NamedTuple):
+    """A neighbourhood graph in the slot-major layout (see module docstring).
+
+    flat: (k * M,) long, row of slot (j, b, i) in a (B * N, ...) node table, ordered
+        slot-major (j outermost), M = B * N.
+    k: slots per node.
+    valid: (k, M) float 0/1 of real neighbours, or None (all valid, kNN).
+    count: (M,) float, valid slots per node, or None.
+    weights: (k, M) float, valid / max(count, 1), the masked-mean weights, or None.
+    cache: per-forward cache (weights expanded to a feature width, shared by layers).
+    """
+
+    flat: Tensor
+    k: int
+    valid: Tensor | None
+    count: Tensor | None
+    weights: Tensor | None
+    cache: dict
+
+
+def slot_graph(
+    idx: Tensor, mask: Tensor | None, dtype: torch.dtype, weights: Tensor | None = None, k: int | None = None
+) -> SlotGraph:
+    """SlotGraph of idx (B, N, k) long and mask (B, N, k) bool | None (all valid).
+
+    ``weights`` (B, N, k, 1), from ``mean_weights``, may be given; by default they are
+    computed from the mask. ``k`` (a Python int, e.g. the configuration's) keeps the
+    slot count a constant in an exported graph.
+    """
+    bsz, n = idx.shape[0], idx.shape[1]
+    k = idx.shape[2] if k is None else k
+    offset = torch.arange(bsz, device=idx.device).view(-1, 1, 1) * n  # (B, 1, 1)
+    flat = (idx + offset).permute(2, 0, 1).reshape(-1)  # (k * B * N,)
+    if mask is None:
+        return SlotGraph(flat, k, None, None, None, {})
+    valid = mask.permute(2, 0, 1).reshape(k, -1).to(dtype)  # (k, M)
+    count = slot_sum(valid, k)  # (M,)
+    if weights is None:
+        w = valid / count.clamp_min(1.0)
+    else:
+        w = weights.squeeze(-1).permute(2, 0, 1).reshape(k, -1).to(dtype)
+    return SlotGraph(flat, k, valid, count, w, {})
+
+
+def gather_slots(table: Tensor, graph: SlotGraph) -> Tensor:
+    """Neighbour rows of a node table: (M, C) -> (k * M, C), slot-major."""
+    return table.index_select(0, graph.flat)
+
+
+def gather_slots_cf(rows: Tensor, graph: SlotGraph) -> tuple[Tensor, Tensor, Tensor]:
+    """Neighbour 3-vectors as a tuple of components: rows (M, 3) -> 3 x (k, M).
+
+    A row Gather, one transpose and one split (onnxruntime's Gather along a non-leading
+    axis, or of single elements, copies element by element and is 2.5x slower)."""
+    planes = rows.index_select(0, graph.flat).t().reshape(3, graph.k, -1)  # (3, k, M)
+    return tuple(planes.unbind(0))
+
+
+def slot_mean(values: Tensor, graph: SlotGraph, width: int | None = None) -> Tensor:
+    """Mean over the valid slots: values (k, M, C) -> (M, C); nodes without valid slot -> 0.
+
+    One (1, k) x (k, M * C) MatMul. With a mask the values are first multiplied by the
+    weights expanded to (k, M, C), built once per width and forward as a rank-1 product
+    (E, 1) x (1, C) (exact: w * 1) and kept in ``graph.cache`` (onnxruntime's Expand and
+    broadcasting Mul over a trailing axis are 5x slower). ``width`` = C as a Python int
+    (the cache key; while tracing, sizes are tensors).
+    """
+    k = graph.k
+    c = values.shape[-1] if width is None else width
+    flat = values.reshape(k, -1)
+    if graph.weights is None:
+        return torch.matmul(values.new_full((1, k), 1.0 / k), flat).reshape(-1, c)
+    key = ("expanded", c if isinstance(c, int) else _static_int(c))
+    if key not in graph.cache:
+        graph.cache[key] = torch.matmul(graph.weights.reshape(-1, 1), values.new_ones((1, c))).reshape(k, -1)
+    return torch.matmul(values.new_ones((1, k)), flat * graph.cache[key]).reshape(-1, c)
+
+
+def slot_sum(values: Tensor, k: int | None = None) -> Tensor:
+    """Sum over the slots of a scalar field: (k, M) -> (M,), as a (1, k) x (k, M) MatMul
+    (onnxruntime's ReduceSum over a leading axis is several times slower). ``k`` as a
+    Python int keeps the (1, k) ones a constant in an exported graph."""
+    return torch.matmul(values.new_ones((1, values.shape[0] if k is None else k)), values).reshape(-1)
+
+
+def slot_mean_cf(values: tuple[Tensor, ...], graph: SlotGraph) -> tuple[Tensor, ...]:
+    """Mean over the valid slots of each component: 3 x (k, M) -> 3 x (M,)."""
+    if graph.weights is None:
+        return tuple(slot_sum(v, graph.k) * (1.0 / graph.k) for v in values)
+    return tuple(slot_sum(v * graph.weights, graph.k) for v in values)
+
+
+def slot_centre_cf(x: tuple[Tensor, ...], x_nb: tuple[Tensor, ...], graph: SlotGraph) -> tuple[Tensor, ...]:
+    """Neighbourhood centre m_i (node and its valid neighbours), per component:
+    x 3 x (M,), x_nb 3 x (k, M) -> 3 x (M,)."""
+    if graph.valid is None:
+        return tuple((xj + slot_sum(nj, graph.k)) / (graph.k + 1) for xj, nj in zip(x, x_nb))
+    denom = 1.0 + graph.count  # (M,)
+    return tuple((xj + slot_sum(nj * graph.valid, graph.k)) / denom for xj, nj in zip(x, x_nb))
+
+
 class GraphBuilder(nn.Module):
     """Module wrapper of ``build_graph`` (so cost tables can attribute its MatMul + TopK).
 
@@ -221,18 +407,20 @@ class GraphBuilder(nn.Module):
         kind: "knn" or "ball".
         k: neighbours per node.
         radius: ball radius (same unit as the points passed to ``forward``).
+        ordered: see ``ball_query`` (the network passes False: it only reduces over slots).
 
     Shapes: points (B, N, 3) -> idx (B, N, k) long, mask (B, N, k) bool.
     """
 
-    def __init__(self, kind: Literal["knn", "ball"], k: int, radius: float) -> None:
+    def __init__(self, kind: Literal["knn", "ball"], k: int, radius: float, ordered: bool = True) -> None:
         super().__init__()
         self.kind = kind
         self.k = k
         self.radius = radius
+        self.ordered = ordered
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        return build_graph(points, self.kind, self.k, self.radius)
+        return build_graph(points, self.kind, self.k, self.radius, self.ordered)
 
     def extra_repr(self) -> str:
         return f"kind={self.kind}, k={self.k}, radius={self.radius}"

@@ -35,18 +35,10 @@ class OracleEngine:
         )
 
 
-@pytest.mark.parametrize("idx", range(7))
-def test_register_real_pairs_with_oracle(real_pairs, idx, monkeypatch):
+def record_canonical_truth(monkeypatch, T_gt: np.ndarray) -> dict:
+    """Make register's preprocessing store the canonical ground truth for the oracle."""
     import model.geometry.registration as reg
 
-    pair = real_pairs[idx]
-    prof = PROFILES[pair["profile"]]
-    src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
-    rng = np.random.default_rng(idx)
-    # move the source by a known random motion, compose the ground truth
-    M = make_transform(random_rotation(rng), rng.normal(size=3) * 2.0)
-    src_moved = (src.astype(np.float64) @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
-    T_gt = compose(pair["T"], invert_transform(M))
     holder: dict = {}
     orig = reg.prepare_pair
 
@@ -56,6 +48,20 @@ def test_register_real_pairs_with_oracle(real_pairs, idx, monkeypatch):
         return p
 
     monkeypatch.setattr(reg, "prepare_pair", spy)
+    return holder
+
+
+@pytest.mark.parametrize("idx", range(7))
+def test_register_real_pairs_with_oracle(real_pairs, idx, monkeypatch):
+    pair = real_pairs[idx]
+    prof = PROFILES[pair["profile"]]
+    src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
+    rng = np.random.default_rng(idx)
+    # move the source by a known random motion, compose the ground truth
+    M = make_transform(random_rotation(rng), rng.normal(size=3) * 2.0)
+    src_moved = (src.astype(np.float64) @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
+    T_gt = compose(pair["T"], invert_transform(M))
+    holder = record_canonical_truth(monkeypatch, T_gt)
     engine = OracleEngine(holder, length_scale=4 * prof.voxel_size, rng=rng)
     for solver in ("regression", "correspondence", "auto"):
         res = register(src_moved, tgt, engine, prof, solver=solver, refine_pose=True)
@@ -73,23 +79,13 @@ def test_unknown_solver():
 
 def test_auto_keeps_the_better_candidate(real_pairs, monkeypatch):
     """A regression head that answers identity on a moved pair loses to good features."""
-    import model.geometry.registration as reg
-
     pair = next(p for p in real_pairs if p["id"] == "indoor-1-0")
     src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
     rng = np.random.default_rng(7)
     M = make_transform(random_rotation(rng), [1.0, 0.5, 0.0])
     src_moved = (src.astype(np.float64) @ M[:3, :3].T + M[:3, 3]).astype(np.float32)
     T_gt = compose(pair["T"], invert_transform(M))
-    holder: dict = {}
-    orig = reg.prepare_pair
-
-    def spy(*a, **k):
-        p = orig(*a, **k)
-        holder["T_can"] = p.to_canonical(T_gt)
-        return p
-
-    monkeypatch.setattr(reg, "prepare_pair", spy)
+    holder = record_canonical_truth(monkeypatch, T_gt)
     oracle = OracleEngine(holder, 0.2, rng)
 
     def wrong_head(s, t):
