@@ -2,7 +2,8 @@
 HTTP/1.1, 32 requests in flight each answered with its own pose, micro-batching
 visible in the engine's call log and in /metrics, the body limit on a real socket, and
 the real pairs of ../shared/data registered within their profile's thresholds (with the
-oracle engine: the shipped models are placeholders until trained)."""
+oracle engine, so the test checks the service's plumbing, not the model's accuracy, which
+`docs/results.md` measures)."""
 
 from __future__ import annotations
 

@@ -45,7 +45,7 @@ async def test_cuda_requested_falls_back_to_cpu_and_says_so() -> None:
             assert m["voxel_size"] == {"indoor": 0.05, "outdoor": 0.3}[profile]
         assert (await client.get("/readyz")).json()["models"] == {"indoor": "CPUExecutionProvider",
                                                                  "outdoor": "CPUExecutionProvider"}
-        # the real network answers (placeholder weights: only the shape of the answer is checked)
+        # the real network answers (only the shape of the answer is checked here)
         rng = np.random.default_rng(0)
         from service.codecs import encode_point_array
 
