@@ -245,10 +245,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
             bar.update(1)
             bar.set_postfix(loss=f"{float(total.detach()):.3f}", rot=f"{float(losses['rot'].detach()):.2f}", facc=f"{float(f_acc):.2f}")
         if step % cfg.log_every == 0:
+            vals = {k: float(v.detach()) for k, v in
+                    (("total", total), ("rot", losses["rot"]), ("trans", losses["trans"]), ("reg", losses["reg"]),
+                     ("feature", f_loss), ("feature_acc", f_acc))}
             writer.writerow({"kind": "train", "step": step, "time_s": round(time.time() - t_start, 1),
-                             "lr": lr_at(step), "total": float(total), "rot": float(losses["rot"]),
-                             "trans": float(losses["trans"]), "reg": float(losses["reg"]),
-                             "feature": float(f_loss), "feature_acc": float(f_acc)})
+                             "lr": lr_at(step), **vals})
             log_f.flush()
         if step % cfg.val_every == 0 or step == cfg.steps:
             m = validate(net, val_batches, cfg.profile)
