@@ -22,7 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from model.data.cases import Case, real_cases
-from model.geometry.metrics import evaluate_pair
+from model.geometry.metrics import evaluate_pair, fitness_and_rmse
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
 from model.geometry.registration import EngineOutput, refine, solve
@@ -80,8 +80,9 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
                 T, _ = refine(pair, T, cache)
             t5 = time.perf_counter()
             m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
+            fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, prof.tau, tree)
             rows.append({
-                "case": case.id, "profile": case.profile, "method": method, **m.as_dict(),
+                "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
                 "time_ms": (t1 - t0 + t2 - t1 + t4 - t3 + t5 - t4) * 1e3,
                 "network_ms": (t2 - t1) * 1e3, "solve_ms": (t4 - t3) * 1e3, "icp_ms": (t5 - t4) * 1e3,
             })
@@ -103,6 +104,23 @@ def summarise(rows: list[dict], group: str = "") -> list[dict]:
             "F1": float(np.mean([r["f1"] for r in rs])),
             "time_ms": float(np.median([r["time_ms"] for r in rs])),
         })
+    return out
+
+
+def fitness_separation(rows: list[dict]) -> list[dict]:
+    """Per (profile, method): the fitness (what the service returns) of successes and
+    failures, to tell whether a fitness threshold can reject wrong poses."""
+    by = defaultdict(list)
+    for r in rows:
+        if "fitness" in r:
+            by[(r["profile"], r["method"])].append(r)
+    out = []
+    for (profile, method), rs in sorted(by.items()):
+        ok = [r["fitness"] for r in rs if r["success"]]
+        bad = [r["fitness"] for r in rs if not r["success"]]
+        out.append({"profile": profile, "method": method, "successes": len(ok), "failures": len(bad),
+                    "min_fitness_success": min(ok) if ok else float("nan"),
+                    "max_fitness_failure": max(bad) if bad else float("nan")})
     return out
 
 
@@ -151,7 +169,15 @@ def main(args: argparse.Namespace) -> int:
             f"`{args.pairs.name}`, each under {args.motions} known random rigid motions of the source, the first "
             "being the identity; `model.data.cases`). RE and TE are averaged over the successful cases, F1 over all "
             "(definitions in `model/geometry/metrics.py`); time is the median per pair: preprocessing, network, "
-            "solver and ICP where named, on this machine's CPU.\n\n" + table + "\n")
+            "solver and ICP where named, on this machine's CPU.\n\n" + table + "\n"
+            + "\n## Fitness of successes and failures\n\nThe service returns `fitness` (share of source voxels "
+            "with a target voxel within tau after alignment). Where the lowest fitness of a success is above the "
+            "highest fitness of a failure, a threshold between them rejects every wrong pose here.\n\n"
+            "| profile | method | successes | failures | min fitness of a success | max fitness of a failure |\n"
+            "|---|---|---|---|---|---|\n"
+            + "".join(f"| {f['profile']} | {f['method']} | {f['successes']} | {f['failures']} | "
+                      f"{f['min_fitness_success']:.3f} | {f['max_fitness_failure']:.3f} |\n"
+                      for f in fitness_separation(rows)))
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)

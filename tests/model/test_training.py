@@ -11,7 +11,7 @@ from model.data.cases import real_cases
 from model.geometry.transforms import make_transform, random_rotation
 from model.training.config import load_config
 from model.training.data import PairPool, augment_batch, partner_labels
-from model.training.evaluate import TorchEngine, evaluate_cases, markdown_table, summarise
+from model.training.evaluate import TorchEngine, evaluate_cases, fitness_separation, markdown_table, summarise
 from model.training.objectives import feature_matching_loss
 from model.training.train import load_checkpoint, train
 
@@ -111,7 +111,7 @@ def test_evaluate_plumbing(tiny_run):
     assert len(rows) == 2 * 6
     assert {r["method"] for r in rows} == {"regression", "regression+icp", "correspondence", "correspondence+icp",
                                            "auto", "auto+icp"}
-    assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 for r in rows)
+    assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 and 0 <= r["fitness"] <= 1 for r in rows)
     table = markdown_table(summarise(rows, "real"))
     assert table.count("\n") == 2 + 6 - 1
 
@@ -125,3 +125,16 @@ def test_summarise_by_hand():
     s = summarise(rows, "x")[0]
     assert s["RE_deg"] == 2.0 and s["TE_cm"] == pytest.approx(15.0) and s["RR"] == pytest.approx(2 / 3)
     assert s["F1"] == 0.5 and s["time_ms"] == 20 and s["cases"] == 3
+
+
+def test_fitness_separation_by_hand():
+    rows = [
+        {"profile": "indoor", "method": "m", "success": True, "fitness": 0.8},
+        {"profile": "indoor", "method": "m", "success": True, "fitness": 0.6},
+        {"profile": "indoor", "method": "m", "success": False, "fitness": 0.3},
+        {"profile": "outdoor", "method": "m", "success": True, "fitness": 0.9},
+    ]
+    sep = {(f["profile"], f["method"]): f for f in fitness_separation(rows)}
+    assert sep[("indoor", "m")]["min_fitness_success"] == 0.6 and sep[("indoor", "m")]["max_fitness_failure"] == 0.3
+    assert sep[("indoor", "m")]["successes"] == 2 and sep[("indoor", "m")]["failures"] == 1
+    assert np.isnan(sep[("outdoor", "m")]["max_fitness_failure"])
