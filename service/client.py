@@ -34,7 +34,6 @@ The module imports ``zstandard`` / ``lz4`` only when that compression is used.
 from __future__ import annotations
 
 import asyncio
-import base64
 import email.utils
 import json
 import logging
@@ -54,6 +53,7 @@ from model.geometry.pointio import read_points
 from model.geometry.preprocess import as_points, clean_points
 from model.geometry.transforms import matrix_to_quaternion, rotation_angle_deg, transform_points
 
+from .codecs import decode_point_array, encode_point_array
 from .client_errors import (
     AuthenticationError,
     EquiGSPRError,
@@ -113,38 +113,6 @@ def load_points(points: PointsLike) -> np.ndarray:
     return as_points(points)
 
 
-def _compress(raw: bytes, compression: str, level: int | None) -> bytes:
-    if compression == "none":
-        return raw
-    if compression == "zstd":
-        import zstandard
-
-        # level 3 (zstd's default) compresses a float32 cloud to about 80 % in a few ms;
-        # higher levels buy a few per cent for many times the CPU. The frame records the
-        # content size, so the service can bound its allocation before decompressing.
-        return zstandard.ZstdCompressor(level=3 if level is None else level, write_content_size=True).compress(raw)
-    if compression == "lz4":
-        import lz4.frame
-
-        # the lz4 *frame* format (self-describing, with the content size), not a raw block
-        return lz4.frame.compress(raw, compression_level=0 if level is None else level, store_size=True)
-    raise ValueError(f"unknown compression {compression!r}; expected one of {list(COMPRESSIONS)}")
-
-
-def _decompress(data: bytes, compression: str) -> bytes:
-    if compression == "none":
-        return data
-    if compression == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(data)
-    if compression == "lz4":
-        import lz4.frame
-
-        return lz4.frame.decompress(data)
-    raise ValueError(f"unknown compression {compression!r}; expected one of {list(COMPRESSIONS)}")
-
-
 def encode_points(
     points: PointsLike,
     *,
@@ -172,34 +140,22 @@ def encode_points(
         wire = np.ascontiguousarray(arr, dtype=DTYPES[dtype])
     if dtype == "float16" and not np.isfinite(wire).all() and np.isfinite(arr).all():
         raise ValueError("coordinates beyond the float16 range (|x| > 65504); send float32")
-    out: dict[str, Any] = {
-        "data": base64.b64encode(_compress(wire.tobytes(), compression, level)).decode("ascii"),
-        "dtype": dtype,
-        "count": int(len(arr)),
-        "compression": compression,
-    }
+    o = None
     if origin is not None:
         o = np.asarray(origin, dtype=np.float64).reshape(-1)
         if o.shape != (3,) or not np.isfinite(o).all():
             raise ValueError(f"origin must be three finite numbers, got {origin!r}")
-        out["origin"] = [float(v) for v in o]
-    return out
+    return encode_point_array(wire, dtype, compression, None if o is None else o.tolist(), level)
 
 
 def decode_points(obj: Mapping[str, Any]) -> np.ndarray:
     """The (n, 3) float32 array of a ``PointArray`` dict (inverse of ``encode_points``).
 
-    For tests and tools; the service has its own hardened decoder (service/codecs.py).
+    The service's own bounded decoder (``service.codecs.decode_point_array``); raises
+    ``CodecError`` (a ValueError).
     """
-    dtype = obj.get("dtype", "float32")
-    if dtype not in DTYPES:
-        raise ValueError(f"unknown dtype {dtype!r}")
-    raw = _decompress(base64.b64decode(obj["data"], validate=True), obj.get("compression", "none"))
-    arr = np.frombuffer(raw, dtype=DTYPES[dtype])
-    count = int(obj["count"])
-    if arr.size != 3 * count:
-        raise ValueError(f"count is {count} but the data holds {arr.size / 3:g} points")
-    return arr.reshape(count, 3).astype(np.float32)
+    return decode_point_array(obj["data"], int(obj["count"]), obj.get("dtype", "float32"),
+                              obj.get("compression", "none"))
 
 
 # ----------------------------------------------------------------------------------

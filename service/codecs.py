@@ -163,7 +163,8 @@ def encode_point_array(
     origin: Sequence[float] | None = None,
     level: int | None = None,
 ) -> dict:
-    """An (n, 3) array -> a PointArray dict for the JSON body (client side)."""
+    """An (n, 3) array -> a PointArray dict for the JSON body: the one encoder of the wire
+    format (the client's ``encode_points`` adds file reading and validation on top)."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {pts.shape}")
@@ -173,11 +174,14 @@ def encode_point_array(
     if compression == "zstd":
         import zstandard
 
-        raw = zstandard.ZstdCompressor(level=3 if level is None else level).compress(raw)
+        # level 3 (zstd's default): about 80 % of a float32 cloud in a few ms; the frame
+        # records the content size, so the receiver can bound its allocation
+        raw = zstandard.ZstdCompressor(level=3 if level is None else level, write_content_size=True).compress(raw)
     elif compression == "lz4":
         import lz4.frame
 
-        raw = lz4.frame.compress(raw, compression_level=0 if level is None else level)
+        # the lz4 *frame* format (self-describing, with the content size), not a raw block
+        raw = lz4.frame.compress(raw, compression_level=0 if level is None else level, store_size=True)
     elif compression != "none":
         raise ValueError(f"compression must be one of {list(COMPRESSIONS)}")
     out = {"data": base64.b64encode(raw).decode("ascii"), "dtype": dtype, "count": int(len(pts)),
