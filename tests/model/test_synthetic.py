@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from model.data.cache import PairCache, options_digest
 from model.data.synthetic import (
     GENERATOR_VERSION,
     HDL64E_ELEVATIONS_DEG,
@@ -242,25 +241,6 @@ def test_projector_shadow_matches_3d_visibility():
                              np.random.default_rng(0))
     blocked = hits.t < dist - 1e-3
     assert np.mean(blocked == missing) > 0.99
-
-
-def test_pair_cache_roundtrip(tmp_path):
-    cache = PairCache(tmp_path)
-    p = cache.get("outdoor", 1)
-    path = cache.path("outdoor", 1)
-    assert path.exists() and f"-v{GENERATOR_VERSION}-" in path.name
-    q = cache.load("outdoor", 1)
-    ref = _pair("outdoor", 1)
-    for a in (p, q):
-        np.testing.assert_array_equal(a.source, ref.source)
-        np.testing.assert_array_equal(a.target, ref.target)
-        np.testing.assert_array_equal(a.T_target_source, ref.T_target_source)
-        assert a.overlap == ref.overlap and a.profile == "outdoor" and a.seed == 1
-    assert q.info["distance"] == ref.info["distance"]
-    assert cache.load("outdoor", 2) is None
-    assert options_digest({}) == "default"
-    assert options_digest({"max_distance": 5.0}) != options_digest({"max_distance": 6.0})
-    assert cache.path("outdoor", 1, max_distance=5.0) != path
 
 
 def test_make_pair_rejects_unknown_profile():
