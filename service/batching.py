@@ -9,6 +9,12 @@ inference executor: a dedicated thread, so the event loop never blocks on
 onnxruntime. While a batch runs, new pairs queue up and form the next batch: under
 load the batches grow by themselves, at low load a pair waits at most ``max_wait_ms``.
 
+Announced arrivals: with ``wait_for_announced=True`` the collector waits only while
+some caller has announced a pair that is still on its way (``with batcher.incoming():``
+around its preprocessing). A lone request then runs at once instead of waiting
+``max_wait_ms`` for company that is not coming, and under load the batch waits for the
+pairs that are still being preprocessed.
+
 Isolation: a failing batch is retried pair by pair, so one pair that breaks the
 network fails alone; a pair whose caller went away (cancelled future) is dropped
 before the run.
@@ -18,10 +24,11 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -67,6 +74,7 @@ class MicroBatcher:
         max_wait_ms: float = 5.0,
         name: str = "",
         on_batch: Callable[[int, float], None] | None = None,
+        wait_for_announced: bool = False,
     ):
         self.engine = engine
         self.executor = executor
@@ -77,6 +85,8 @@ class MicroBatcher:
         self._queue: asyncio.Queue[_Item] | None = None
         self._task: asyncio.Task | None = None
         self._closed = False
+        self.wait_for_announced = wait_for_announced
+        self._announced = 0  # pairs on their way (inside ``incoming()``), not yet queued
 
     # -- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -103,6 +113,19 @@ class MicroBatcher:
                     item.future.set_exception(BatcherClosed("the server is shutting down"))
 
     # -- API -------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def incoming(self) -> Iterator[None]:
+        """Announce a pair that will be submitted soon (wrap its preprocessing in this)."""
+        self._announced += 1
+        try:
+            yield
+        finally:
+            self._announced -= 1
+
+    @property
+    def announced(self) -> int:
+        return self._announced
+
     async def submit(self, source: np.ndarray, target: np.ndarray) -> BatchedOutput:
         """Queue one pair of (N, 3) float32 clouds; its outputs when its batch has run."""
         if self._closed:
@@ -127,6 +150,8 @@ class MicroBatcher:
                 if not queue.empty():
                     items.append(queue.get_nowait())
                     continue
+                if self.wait_for_announced and self._announced == 0:
+                    break  # nobody else is on the way: run now
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     break

@@ -25,7 +25,8 @@ import numpy as np
 from model.geometry.pointio import PointCloudFormatError
 from model.geometry.preprocess import TooFewPointsError
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import DEFAULT_SOLVER, SOLVERS, register
+from model.geometry.registration import SOLVERS, default_solver, register
+from model.geometry.threads import limit_blas_threads
 
 from .client import PointsLike, RegistrationResponse, load_points
 from .client_errors import EquiGSPRError, RequestError
@@ -41,7 +42,8 @@ class LocalRegistrar:
     ``models_dir`` holds ``indoor.onnx`` and ``outdoor.onnx``; a profile's model is
     opened on first use (so an indoor-only run never loads the outdoor model).
     ``providers`` / ``threads`` go to ``OnnxEngine`` (default: CUDA when it works, else
-    CPU; onnxruntime's own thread count).
+    CPU; onnxruntime's own thread count). ``blas_threads`` limits numpy's BLAS threads in
+    this process (as the service does, see ``model.geometry.threads``; ``None``: leave it).
     """
 
     def __init__(
@@ -50,10 +52,12 @@ class LocalRegistrar:
         *,
         providers: list[str] | None = None,
         threads: int | None = None,
+        blas_threads: int | None = 1,
     ) -> None:
         self.models_dir = Path(models_dir)
         self.providers = providers
         self.threads = threads
+        limit_blas_threads(blas_threads)
         self._engines: dict[str, Any] = {}
         self._lock = threading.Lock()  # one engine per profile even when called from threads
 
@@ -98,7 +102,7 @@ class LocalRegistrar:
         target_origin: Sequence[float] | np.ndarray | None = None,
     ) -> RegistrationResponse:
         """See ``service.client.Client.register``."""
-        solver = solver or DEFAULT_SOLVER
+        solver = solver or default_solver(profile)
         if solver not in SOLVERS:
             raise RequestError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}",
                                code="invalid_solver", field="solver")

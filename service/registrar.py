@@ -31,7 +31,8 @@ from scipy.spatial import cKDTree
 from model.geometry.metrics import fitness_and_rmse
 from model.geometry.preprocess import N_POINTS, PreparedPair, TooFewPointsError, prepare_cloud
 from model.geometry.profiles import PROFILES, Profile
-from model.geometry.registration import SOLVERS, EngineOutput, refine, solve
+from model.geometry.registration import SOLVERS, EngineOutput, refined_pose, solve
+from model.geometry.threads import limit_blas_threads
 from model.geometry.transforms import make_transform, matrix_to_quaternion
 
 from .batching import BatcherClosed, MicroBatcher
@@ -114,6 +115,7 @@ class Registrar:
     async def start(self) -> None:
         """Load (or adopt) the engines, start the batchers, warm up in the background."""
         self._ready = asyncio.Event()
+        limit_blas_threads(self.settings.blas_threads)
         if self._injected is None:
             engines = await anyio.to_thread.run_sync(load_engines, self.settings)
         else:
@@ -139,7 +141,7 @@ class Registrar:
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="equigspr-infer")
         for profile, engine in self.engines.items():
             b = MicroBatcher(engine, self._executor, self.settings.batch_max_size, self.settings.batch_max_wait_ms,
-                             name=profile, on_batch=self._on_batch(profile))
+                             name=profile, on_batch=self._on_batch(profile), wait_for_announced=True)
             b.start()
             self.batchers[profile] = b
         if self.settings.warmup:
@@ -263,9 +265,10 @@ class Registrar:
                 raise ApiError(422, "too_few_points", f"{field.split('.')[0]}: {exc}", field) from None
 
         try:
-            async with anyio.create_task_group() as tg:
-                tg.start_soon(prep, "source", pair.source, pair.source_origin, pair.source_field)
-                tg.start_soon(prep, "target", pair.target, pair.target_origin, pair.target_field)
+            with self.batchers[profile].incoming():  # this pair will join a micro-batch soon
+                async with anyio.create_task_group() as tg:
+                    tg.start_soon(prep, "source", pair.source, pair.source_origin, pair.source_field)
+                    tg.start_soon(prep, "target", pair.target, pair.target_origin, pair.target_field)
         except BaseExceptionGroup as eg:  # surface the first real error (ApiError) as itself
             raise _first(eg) from None
         prepared_pair = PreparedPair(source=prepared["source"], target=prepared["target"], profile=prof)
@@ -304,16 +307,16 @@ class Registrar:
             needed = (out.quaternion, out.translation) if solver == "regression" else (out.source_features, out.target_features)
             if not all(np.isfinite(a).all() for a in needed):
                 raise RegistrationFailed("the network gave non-finite outputs for this pair")
-            T, _info = solve(pair, out, 0, solver)
+            cache: dict = {}
+            T, info = solve(pair, out, 0, solver, cache)
         if not np.isfinite(T).all():
             raise RegistrationFailed(f"the {solver} solver found no valid pose for this pair")
         T = _nearest_rigid(T)
         t1 = time.perf_counter()
-        cache: dict = {}
         refined = False
         if refine_pose:
             with np.errstate(all="ignore"):
-                T_ref, _res = refine(pair, T, cache)
+                T_ref = refined_pose(pair, T, info, cache)
             if np.isfinite(T_ref).all():
                 T, refined = _nearest_rigid(T_ref), True
             else:

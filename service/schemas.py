@@ -29,7 +29,7 @@ __all__ = [
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 ProfileName = Literal["indoor", "outdoor"]
-SolverName = Literal["regression", "correspondence"]
+SolverName = Literal["regression", "correspondence", "auto", "fpfh", "hybrid"]  # = registration.SOLVERS
 
 
 class PointArray(BaseModel):
@@ -59,7 +59,7 @@ class RegisterOptions(BaseModel):
     refine: Optional[bool] = Field(
         None, description="run ICP refinement after the solver; default: the server's `refine_default`")
     solver: Optional[SolverName] = Field(
-        None, description="pose solver; default: the server's `default_solver`")
+        None, description="pose solver; default: the server's `default_solver`, else the profile's (indoor `hybrid`, outdoor `correspondence`)")
 
 
 class RegisterRequest(RegisterOptions):

@@ -19,7 +19,6 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from model.geometry.registration import DEFAULT_SOLVER
 
 __all__ = ["Settings", "get_default_settings", "settings_table", "PROVIDER_ALIASES", "MODELS_DIR"]
 
@@ -71,6 +70,10 @@ class Settings(BaseSettings):
         False, description="Let onnxruntime's intra-op threads spin-wait between runs (its default). Off here: "
         "the CPU stages run next to the session and need those cycles (measured: network -28 %, solver "
         "throughput +20 % with spinning off under load).")
+    blas_threads: int = Field(
+        1, ge=0, description="Threads numpy's BLAS may use inside one CPU stage (0: the library's default, one per "
+        "core). 1: requests already run in parallel worker threads next to onnxruntime, and small matrix "
+        "products with more BLAS threads only contend (measured: `benchmarks/geometry_speed.py`).")
     cpu_threads: int = Field(
         default_factory=_default_cpu_threads, ge=1,
         description="Worker threads for the CPU stages (decode, preprocess, solve, refine) that run off the event "
@@ -79,8 +82,9 @@ class Settings(BaseSettings):
     # -- micro-batching ------------------------------------------------------------
     batch_max_size: int = Field(8, ge=1, le=256, description="Most pairs of one profile run in one onnxruntime session call (micro-batch).")
     batch_max_wait_ms: float = Field(
-        5.0, ge=0.0, le=1000.0, description="Longest a pair waits for others to join its micro-batch, in ms, counted "
-        "from its arrival (pairs queued while the session was busy go at once).")
+        20.0, ge=0.0, le=1000.0, description="Longest a pair waits for others to join its micro-batch, in ms, counted "
+        "from its arrival. It waits only while other requests of its profile are still being preprocessed (they "
+        "announce themselves), so a lone request never waits; pairs queued while the session was busy go at once.")
 
     # -- limits --------------------------------------------------------------------
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="Largest request body in bytes (Content-Length and streamed bytes); larger -> 413.")
@@ -105,8 +109,10 @@ class Settings(BaseSettings):
 
     # -- registration defaults -----------------------------------------------------
     default_profile: Literal["indoor", "outdoor"] = Field("indoor", description="Profile used when a request names none (e.g. `curl -F source=@a.ply -F target=@b.ply`).")
-    default_solver: Literal["regression", "correspondence"] = Field(
-        DEFAULT_SOLVER, description="Solver used when a request names none (default: `model.geometry.registration.DEFAULT_SOLVER`).")
+    default_solver: Literal["regression", "correspondence", "auto", "fpfh", "hybrid"] | None = Field(
+        None, description="Solver used when a request names none, for every profile. Unset: each profile's "
+        "measured default (`model.geometry.registration.DEFAULT_SOLVERS`: indoor `hybrid`, outdoor "
+        "`correspondence`; `docs/results.md`).")
     refine_default: bool = Field(True, description="Whether ICP refinement runs when a request does not say (`refine` omitted).")
     warmup: bool = Field(True, description="Run one dummy batch per model after loading; /readyz answers 503 until it is done.")
 

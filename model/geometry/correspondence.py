@@ -61,6 +61,22 @@ def _normalise(f: np.ndarray) -> np.ndarray:
     return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
 
 
+def _best_partner(a: np.ndarray, b: np.ndarray, block_elems: int = 1 << 21) -> tuple[np.ndarray, np.ndarray]:
+    """For each row of a (n, C): the row of b (m, C) with the largest dot product, and it.
+
+    Row blocks keep each piece of the (n, m) product small enough to stay in cache.
+    """
+    best = np.empty(len(a), np.int64)
+    value = np.empty(len(a), np.float32)
+    step = max(1, block_elems // max(len(b), 1))
+    for r0 in range(0, len(a), step):
+        S = a[r0:r0 + step] @ b.T  # (rows, m)
+        jb = np.argmax(S, axis=1)
+        best[r0:r0 + len(S)] = jb
+        value[r0:r0 + len(S)] = S[np.arange(len(S)), jb]
+    return best, value
+
+
 def mutual_matches(
     feat_src: np.ndarray, feat_tgt: np.ndarray, min_matches: int = 64
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -69,11 +85,11 @@ def mutual_matches(
     When fewer than ``min_matches`` are mutual, the best one-way matches (by score)
     are added so a pose can still be estimated; mutual ones always come first.
     """
-    S = _normalise(feat_src) @ _normalise(feat_tgt).T  # (Ns, Nt)
-    j_of_i = np.argmax(S, axis=1)
-    i_of_j = np.argmax(S, axis=0)
-    score = S[np.arange(len(S)), j_of_i]
-    mutual = i_of_j[j_of_i] == np.arange(len(S))
+    a, b = _normalise(feat_src), _normalise(feat_tgt)
+    ns = len(a)
+    j_of_i, score = _best_partner(a, b)
+    i_of_j, _ = _best_partner(b, a)  # a second product beats an argmax down the columns
+    mutual = i_of_j[j_of_i] == np.arange(ns)
     idx = np.flatnonzero(mutual)
     if len(idx) < min_matches:
         rest = np.flatnonzero(~mutual)
@@ -142,7 +158,8 @@ def consistent_pose(
 
     # random minimal triplets (RANSAC), drawn deterministically
     rng = np.random.default_rng(seed)
-    tri = np.stack([rng.choice(K, 3, replace=False) for _ in range(n_random)]) if n_random else None
+    # three distinct indices per row: the 3 smallest of K uniform keys
+    tri = np.argpartition(rng.random((n_random, K)), 2, axis=1)[:, :3] if n_random else None
     if tri is not None:
         hyps.append(batched_kabsch(src[tri], tgt[tri]))
     T_all = np.concatenate(hyps)

@@ -6,6 +6,10 @@ sum_i w_i (n_j . (R x_i + t - y_j))^2 linearised in a small rotation, with Geman
 weights (scale shrinking from ``max_distance`` to ``min_distance``) so outliers and
 non-overlapping parts fade out instead of pulling the pose. A small Levenberg damping
 keeps the 6x6 system solvable on degenerate geometry (a single plane, a corridor).
+
+Cost: target normals are computed lazily (``TargetIndex``), only for target points that
+some source point was matched to; with a few thousand source points that is a fraction
+of a 20k-voxel LiDAR scan, and the normals were the largest cost of refinement.
 """
 
 from __future__ import annotations
@@ -17,20 +21,57 @@ from scipy.spatial import cKDTree
 
 from .transforms import make_transform
 
-__all__ = ["estimate_normals", "IcpResult", "point_to_plane_icp"]
+__all__ = ["estimate_normals", "TargetIndex", "IcpResult", "point_to_plane_icp"]
+
+NORMAL_NEIGHBOURS = 12
 
 
-def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = None) -> np.ndarray:
-    """Unit normals (m, 3) from the smallest eigenvector of each k-neighbourhood."""
-    points = np.asarray(points, np.float64)
+def _normals_at(points: np.ndarray, tree: cKDTree, rows: np.ndarray, k: int) -> np.ndarray:
+    """Unit normals (len(rows), 3) of points[rows]: smallest eigenvector of each k-neighbourhood."""
     k = min(k, len(points))
-    tree = tree if tree is not None else cKDTree(points)
-    _, idx = tree.query(points, k=k)
-    nb = points[idx]  # (m, k, 3)
+    # threads pay off only for big queries (each call starts its own)
+    _, idx = tree.query(points[rows], k=k, workers=2 if len(rows) > 4000 else 1)
+    nb = points[idx.reshape(len(rows), k)]  # (q, k, 3)
     nb = nb - nb.mean(axis=1, keepdims=True)
-    C = np.einsum("mki,mkj->mij", nb, nb)  # (m, 3, 3)
+    C = np.swapaxes(nb, 1, 2) @ nb  # (q, 3, 3)
     _, vecs = np.linalg.eigh(C)
     return vecs[:, :, 0]
+
+
+def estimate_normals(points: np.ndarray, k: int = NORMAL_NEIGHBOURS, tree: cKDTree | None = None) -> np.ndarray:
+    """Unit normals (m, 3) from the smallest eigenvector of each k-neighbourhood."""
+    points = np.asarray(points, np.float64)
+    tree = tree if tree is not None else cKDTree(points)
+    return _normals_at(points, tree, np.arange(len(points)), k)
+
+
+class TargetIndex:
+    """The target cloud for ICP and scoring: KD-tree plus normals computed on demand.
+
+    ``normals(rows)`` computes and caches the normals of the rows not seen before, so
+    repeated ICP runs against one target (several hypotheses) share the work.
+    """
+
+    def __init__(self, points: np.ndarray, k: int = NORMAL_NEIGHBOURS, tree: cKDTree | None = None):
+        self.points = np.asarray(points, np.float64)  # (m, 3)
+        self.tree = tree if tree is not None else cKDTree(self.points)
+        self.k = k
+        self._normals = np.zeros((len(self.points), 3))
+        self._known = np.zeros(len(self.points), bool)
+
+    def normals(self, rows: np.ndarray) -> np.ndarray:
+        """Unit normals (len(rows), 3) of the target points ``rows``."""
+        rows = np.asarray(rows, np.int64)
+        new = np.unique(rows[~self._known[rows]])
+        if len(new):
+            self._normals[new] = _normals_at(self.points, self.tree, new, self.k)
+            self._known[new] = True
+        return self._normals[rows]
+
+    @property
+    def n_normals(self) -> int:
+        """How many normals have been computed so far (for benchmarks)."""
+        return int(self._known.sum())
 
 
 def _skew_rotation(w: np.ndarray) -> np.ndarray:
@@ -54,33 +95,36 @@ class IcpResult:
 
 def point_to_plane_icp(
     source: np.ndarray,
-    target: np.ndarray,
+    target: np.ndarray | TargetIndex,
     T_init: np.ndarray,
     max_distance: float,
     min_distance: float,
     iterations: int = 30,
-    target_tree: cKDTree | None = None,
+    shrink_iterations: int = 6,
     target_normals: np.ndarray | None = None,
-    max_source_points: int = 4000,
-    tolerance: float = 1e-5,
+    max_source_points: int = 2000,
+    tolerance: float = 1e-4,
 ) -> IcpResult:
     """Refine ``T_init`` so that ``source`` (n, 3) aligns with ``target`` (m, 3).
 
-    The match radius and robust scale shrink geometrically from ``max_distance`` to
-    ``min_distance`` over the first half of the iterations. ``max_source_points``
-    bounds the cost: a fixed-stride subset of the source is used.
+    ``target`` is a point array or a ``TargetIndex`` (reused across calls). The match
+    radius and robust scale shrink geometrically from ``max_distance`` to
+    ``min_distance`` over ``shrink_iterations``; after that the loop stops when a step
+    moves the pose by less than ``tolerance`` (rad, plus metres over the radius), at
+    most ``iterations`` in all. ``max_source_points`` bounds the cost: a fixed-stride
+    subset of the source is used. ``target_normals`` (m, 3), if given, replaces the
+    lazily estimated ones.
     """
     src = np.asarray(source, np.float64)
     if len(src) > max_source_points:
         src = src[:: int(np.ceil(len(src) / max_source_points))]
-    tgt = np.asarray(target, np.float64)
-    tree = target_tree if target_tree is not None else cKDTree(tgt)
-    normals = target_normals if target_normals is not None else estimate_normals(tgt, tree=tree)
+    index = target if isinstance(target, TargetIndex) else TargetIndex(target)
+    tgt, tree = index.points, index.tree
     R = np.asarray(T_init, np.float64)[:3, :3].copy()
     t = np.asarray(T_init, np.float64)[:3, 3].copy()
-    half = max(1, iterations // 2)
-    ratio = (min_distance / max_distance) ** (1.0 / half) if max_distance > min_distance else 1.0
-    dist = max_distance
+    shrink = max(1, min(shrink_iterations, iterations))
+    ratio = (min_distance / max_distance) ** (1.0 / shrink) if max_distance > min_distance else 1.0
+    dist = max(max_distance, min_distance)
     converged = False
     it = 0
     for it in range(1, iterations + 1):
@@ -89,7 +133,9 @@ def point_to_plane_icp(
         ok = np.isfinite(d)
         if ok.sum() < 6:
             break
-        p, y, n = moved[ok], tgt[j[ok]], normals[j[ok]]
+        p, jj = moved[ok], j[ok]
+        y = tgt[jj]
+        n = target_normals[jj] if target_normals is not None else index.normals(jj)
         r = np.einsum("ij,ij->i", p - y, n)  # (K,) signed point-to-plane residuals
         scale = dist / 3.0
         w = (scale * scale / (scale * scale + r * r)) ** 2  # Geman-McClure

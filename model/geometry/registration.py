@@ -14,6 +14,14 @@ Solvers:
 - ``auto``: both of the above from the same network pass; keeps the pose whose fitness
   (share of source voxels within tau of the target) is higher. Costs one extra
   nearest-neighbour query of the voxelised source.
+- ``fpfh``: no network: FPFH descriptors (``fpfh.fpfh``) of all voxels, mutual nearest
+  neighbours, the same robust Kabsch. The classical baseline, computed in-process.
+- ``hybrid``: the ``correspondence`` and ``fpfh`` candidates, each refined by ICP, and
+  the one with the higher fitness after refinement wins. Decision: the default indoors.
+  Reason: on the real indoor pairs the network's features, trained on synthetic rooms
+  only, give 1-4 % inlier matches and the network alone registers 2 in 3 cases, while
+  the classical candidate recovers the rest (``docs/results.md``); outdoors the network
+  alone registers every case, so the default there stays ``correspondence``.
 Refinement: point-to-plane ICP on the voxelised clouds (``icp.point_to_plane_icp``).
 """
 
@@ -27,15 +35,21 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .correspondence import consistent_pose, mutual_matches
-from .icp import estimate_normals, point_to_plane_icp
+from .fpfh import fpfh
+from .icp import IcpResult, TargetIndex, estimate_normals, point_to_plane_icp
 from .metrics import fitness_and_rmse
 from .preprocess import N_POINTS, PreparedPair, prepare_pair
 from .profiles import Profile, get_profile
 from .transforms import make_transform, matrix_to_quaternion, quaternion_to_matrix
 
-SolverName = Literal["regression", "correspondence", "auto"]
-SOLVERS: tuple[str, ...] = ("regression", "correspondence", "auto")
+SolverName = Literal["regression", "correspondence", "auto", "fpfh", "hybrid"]
+SOLVERS: tuple[str, ...] = ("regression", "correspondence", "auto", "fpfh", "hybrid")
 DEFAULT_SOLVER: SolverName = "correspondence"
+#: the default per profile, from the evaluation on the real pairs (docs/results.md)
+DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "correspondence"}
+#: FPFH: feature radius in profile voxels, and the most voxels per cloud that are matched
+FPFH_RADIUS_VOXELS = 5.0
+FPFH_MAX_POINTS = 6000
 
 __all__ = [
     "EngineOutput",
@@ -43,9 +57,14 @@ __all__ = [
     "RegistrationResult",
     "SOLVERS",
     "DEFAULT_SOLVER",
+    "DEFAULT_SOLVERS",
+    "default_solver",
+    "fpfh_pose",
+    "refined_pose",
     "solve",
     "correspondence_pose",
     "refine",
+    "target_index",
     "register",
     "sample_spacing",
 ]
@@ -120,10 +139,52 @@ def correspondence_pose(
     return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
 
 
-def solve(pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = DEFAULT_SOLVER) -> tuple[np.ndarray, dict]:
+def default_solver(profile: str) -> str:
+    """The solver used when a request names none."""
+    return DEFAULT_SOLVERS.get(profile, DEFAULT_SOLVER)
+
+
+def _fpfh_cloud(voxels: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """(points, FPFH) of the voxelised cloud, at most ``FPFH_MAX_POINTS`` rows of it.
+
+    Descriptors are computed on every voxel (a neighbourhood needs all its points);
+    a cloud with more voxels keeps an even stride of them for matching.
+    """
+    pts = np.asarray(voxels, np.float64)
+    tree = cKDTree(pts)
+    desc = fpfh(pts, estimate_normals(pts, tree=tree), FPFH_RADIUS_VOXELS * voxel_size, tree=tree)
+    if len(pts) > FPFH_MAX_POINTS:
+        rows = np.linspace(0, len(pts) - 1, FPFH_MAX_POINTS).astype(np.int64)
+        pts, desc = pts[rows], desc[rows]
+    return pts, desc
+
+
+def fpfh_pose(pair: PreparedPair, cache: dict | None = None) -> tuple[np.ndarray, dict]:
+    """Pose from FPFH descriptors of the voxelised clouds (no network), caller's frames.
+
+    All mutual matches go to the solver: truncating them by similarity would keep the
+    least distinctive ones (every planar patch has nearly the same histogram).
+    """
+    vs = pair.profile.voxel_size
+    S, f_src = _fpfh_cloud(pair.source.voxels, vs)
+    T, f_tgt = _fpfh_cloud(pair.target.voxels, vs)
+    i, j, score = mutual_matches(f_src, f_tgt)
+    # voxel centroids of two independent grids: true partners lie up to about a voxel
+    # apart, plus the noise of the centroids
+    est = consistent_pose(S[i], T[j], inlier_threshold=2.25 * vs,
+                          weights=np.maximum(score, 1e-3), n_seeds=128, n_random=512)
+    return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
+
+
+def solve(
+    pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = DEFAULT_SOLVER, cache: dict | None = None,
+) -> tuple[np.ndarray, dict]:
     """Pose in the caller's frames from the network outputs of one pair of the batch.
 
-    Returns (T_target_source, info) with info holding correspondence statistics.
+    Returns (T_target_source, info) with info holding correspondence statistics; the
+    ``hybrid`` solver also puts its ICP-refined pose in ``info["T_refined"]`` (which
+    ``refined_pose`` then reuses). ``cache`` shares the target's KD-tree and normals with
+    the refinement.
     """
     if solver == "regression":
         q = np.asarray(out.quaternion[index], np.float64)
@@ -144,25 +205,56 @@ def solve(pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = D
                 best = (fit, T, {**info, "chosen": name, "fitness_before_refine": fit})
         assert best is not None
         return best[1], best[2]
+    if solver == "fpfh":
+        return fpfh_pose(pair, cache)
+    if solver == "hybrid":
+        cache = {} if cache is None else cache
+        tree = target_index(pair, cache).tree
+        best = None
+        for name in ("correspondence", "fpfh"):
+            T, info = solve(pair, out, index, name, cache)
+            if not np.isfinite(T).all():
+                continue
+            T_ref, _ = refine(pair, T, cache)
+            fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T_ref, pair.profile.tau, tree)
+            if best is None or fit > best[0]:
+                best = (fit, T, {**info, "chosen": name, "T_refined": T_ref, "fitness_refined": fit})
+        if best is None:
+            return np.full((4, 4), np.nan), {}
+        return best[1], best[2]
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
 
 
-def refine(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple[np.ndarray, object]:
-    """Point-to-plane ICP of the voxelised source onto the voxelised target, from T."""
-    prof = pair.profile
+def target_index(pair: PreparedPair, cache: dict | None = None) -> TargetIndex:
+    """The voxelised target's KD-tree and lazy normals, built once per pair (in ``cache``)."""
     cache = {} if cache is None else cache
-    tgt = pair.target.voxels
-    if "tree" not in cache:
-        cache["tree"] = cKDTree(tgt)
-    if "normals" not in cache:
-        cache["normals"] = estimate_normals(tgt, tree=cache["tree"])
+    if "target" not in cache:
+        cache["target"] = TargetIndex(pair.target.voxels, tree=cache.get("tree"))
+        cache["tree"] = cache["target"].tree
+    return cache["target"]
+
+
+def refine(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple[np.ndarray, IcpResult]:
+    """Point-to-plane ICP of the voxelised source onto the voxelised target, from T.
+
+    The first match radius is three sample spacings of the network points (the
+    solver's pose is good to about that), the last 1.5 voxels.
+    """
+    prof = pair.profile
+    index = target_index(pair, cache)
     spacing = max(sample_spacing(pair.source.caller_points), prof.voxel_size)
     res = point_to_plane_icp(
-        pair.source.voxels, tgt, T,
+        pair.source.voxels, index, T,
         max_distance=3.0 * spacing, min_distance=1.5 * prof.voxel_size,
-        target_tree=cache["tree"], target_normals=cache["normals"],
     )
     return res.T, res
+
+
+def refined_pose(pair: PreparedPair, T: np.ndarray, info: dict, cache: dict | None = None) -> np.ndarray:
+    """``refine``, unless the solver already refined this pose (``info["T_refined"]``)."""
+    if "T_refined" in info:
+        return np.asarray(info["T_refined"], np.float64)
+    return refine(pair, T, cache)[0]
 
 
 def register(
@@ -170,14 +262,18 @@ def register(
     target: np.ndarray,
     engine: Engine | Callable[[np.ndarray, np.ndarray], EngineOutput],
     profile: Profile | str = "indoor",
-    solver: str = DEFAULT_SOLVER,
+    solver: str | None = None,
     refine_pose: bool = True,
     source_origin: np.ndarray | None = None,
     target_origin: np.ndarray | None = None,
     n_points: int = N_POINTS,
 ) -> RegistrationResult:
-    """Register ``source`` (n, 3) to ``target`` (m, 3): the one obvious call."""
+    """Register ``source`` (n, 3) to ``target`` (m, 3): the one obvious call.
+
+    ``solver`` None: the profile's default (``DEFAULT_SOLVERS``).
+    """
     prof = get_profile(profile) if isinstance(profile, str) else profile
+    solver = solver or default_solver(prof.name)
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
     timings: dict[str, float] = {}
@@ -186,11 +282,11 @@ def register(
     t1 = time.perf_counter()
     out = engine(pair.source.points[None], pair.target.points[None])
     t2 = time.perf_counter()
-    T, info = solve(pair, out, 0, solver)
-    t3 = time.perf_counter()
     cache: dict = {}
+    T, info = solve(pair, out, 0, solver, cache)
+    t3 = time.perf_counter()
     if refine_pose:
-        T, _ = refine(pair, T, cache)
+        T = refined_pose(pair, T, info, cache)
     t4 = time.perf_counter()
     tree = cache.get("tree") or cKDTree(pair.target.voxels)
     fitness, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, prof.tau, tree)

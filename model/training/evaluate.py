@@ -25,11 +25,13 @@ from model.data.cases import Case, real_cases
 from model.geometry.metrics import evaluate_pair, fitness_and_rmse
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.registration import EngineOutput, refine, solve
+from model.geometry.registration import EngineOutput, refined_pose, solve
+from model.geometry.threads import limit_blas_threads
 
 __all__ = ["TorchEngine", "evaluate_cases", "summarise", "markdown_table", "main"]
 
-METHODS = ("regression", "regression+icp", "correspondence", "correspondence+icp", "auto", "auto+icp")
+METHODS = ("regression", "regression+icp", "correspondence", "correspondence+icp", "auto", "auto+icp",
+           "fpfh", "fpfh+icp", "hybrid", "hybrid+icp")
 DEFAULT_PAIRS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "pairs.json"
 
 
@@ -70,14 +72,14 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
         out = engines[case.profile](pair.source.points[None], pair.target.points[None])
         t2 = time.perf_counter()
         tree = cKDTree(pair.target.voxels)
-        cache = {"tree": tree}
         for method in methods:
+            cache = {"tree": tree}  # each method computes its own target normals (timed)
             solver, _, icp = method.partition("+")
             t3 = time.perf_counter()
-            T, info = solve(pair, out, 0, solver)
+            T, info = solve(pair, out, 0, solver, cache)
             t4 = time.perf_counter()
             if icp:
-                T, _ = refine(pair, T, cache)
+                T = refined_pose(pair, T, info, cache)
             t5 = time.perf_counter()
             m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
             fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, prof.tau, tree)
@@ -103,6 +105,8 @@ def summarise(rows: list[dict], group: str = "") -> list[dict]:
             "RR": float(np.mean([r["success"] for r in rs])),
             "F1": float(np.mean([r["f1"] for r in rs])),
             "time_ms": float(np.median([r["time_ms"] for r in rs])),
+            # the budget: network plus solver (preprocessing and ICP excluded)
+            "net_solve_ms": float(np.median([r["network_ms"] + r["solve_ms"] for r in rs])),
         })
     return out
 
@@ -125,11 +129,13 @@ def fitness_separation(rows: list[dict]) -> list[dict]:
 
 
 def markdown_table(summary: list[dict]) -> str:
-    lines = ["| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time (ms) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time (ms) | network + solver (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
+        ns = s.get("net_solve_ms", float("nan"))
         lines.append(f"| {s['set']} | {s['profile']} | {s['method']} | {s['cases']} | {s['RE_deg']:.2f} | "
-                     f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | {s['time_ms']:.0f} |")
+                     f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | {s['time_ms']:.0f} | "
+                     f"{'-' if ns != ns else f'{ns:.0f}'} |")
     return "\n".join(lines)
 
 
@@ -149,6 +155,7 @@ def _engine_for(args: argparse.Namespace, profile: str):
 
 
 def main(args: argparse.Namespace) -> int:
+    limit_blas_threads(1)  # as the service runs the geometric stages
     engines = {p: e for p in ("indoor", "outdoor") if (e := _engine_for(args, p)) is not None}
     if not engines:
         raise SystemExit("give --indoor-checkpoint/--outdoor-checkpoint or --indoor-onnx/--outdoor-onnx")

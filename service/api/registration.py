@@ -26,6 +26,7 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.geometry.pointio import PointCloudFormatError, detect_format, read_points
+from model.geometry.registration import default_solver
 
 from ..codecs import CodecError, decode_point_array
 from ..deps import get_registrar, get_settings, in_flight_slot, require_api_key
@@ -197,7 +198,7 @@ async def _parse_multipart(request: Request, settings: Settings, registrar: Regi
 async def _register_pair(registrar: Registrar, settings: Settings, options: RegisterOptions, pair: PairInput,
                          decode_ms: float, t_start: float, request_id: str) -> tuple[dict[str, Any], int]:
     profile = options.profile or settings.default_profile
-    solver = options.solver or settings.default_solver
+    solver = options.solver or settings.default_solver or default_solver(profile)
     refine = settings.refine_default if options.refine is None else options.refine
     res = await registrar.register(pair, profile, solver, refine)
     batch_size = res.pop("batch_size", 1)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from model.geometry.registration import SOLVERS
 from model.geometry import pointio
 from model.geometry.transforms import is_rigid, matrix_to_quaternion
 from service.codecs import encode_point_array
@@ -33,7 +34,7 @@ def check_result(res: dict, solver: str | None = None, refined: bool | None = No
     assert len(res["translation"]) == 3 and np.allclose(res["translation"], T[:3, 3])
     assert isinstance(res["fitness"], float) and 0.0 <= res["fitness"] <= 1.0
     assert res["inlier_rmse"] is None or (isinstance(res["inlier_rmse"], float) and res["inlier_rmse"] >= 0)
-    assert res["solver"] in ("regression", "correspondence") and isinstance(res["refined"], bool)
+    assert res["solver"] in SOLVERS and isinstance(res["refined"], bool)
     if solver is not None:
         assert res["solver"] == solver
     if refined is not None:
@@ -77,7 +78,7 @@ async def test_json_register_every_field_and_exact_oracle_pose() -> None:
         r2 = await client.post("/v1/register", json={k: v for k, v in body.items() if k not in ("solver", "refine")})
         assert r2.status_code == 200, r2.text
         res2 = r2.json()
-        check_result(res2, "correspondence", True)
+        check_result(res2, "hybrid", True)  # the indoor default
         assert res2["request_id"] != "abc-123" and len(res2["request_id"]) == 32  # generated
         np.testing.assert_allclose(res2["T_target_source"], T_gt, atol=0.05)
 
@@ -136,7 +137,7 @@ async def test_multipart_defaults_like_curl(tmp_path: Path) -> None:
         r = await client.post("/register", files={"source": open(tmp_path / "a.ply", "rb"),
                                                    "target": open(tmp_path / "b.ply", "rb")})
         assert r.status_code == 200, r.text
-        check_result(r.json(), "correspondence", True)
+        check_result(r.json(), "hybrid", True)  # the indoor default
 
 
 async def test_batch_results_in_order_with_per_item_errors() -> None:

@@ -16,6 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
+from model.geometry.registration import default_solver
 from model.geometry import pointio
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.profiles import PROFILES
@@ -45,7 +46,7 @@ async def test_contract_over_http(live_server, tmp_path) -> None:
         with open(tmp_path / "s.ply", "rb") as a, open(tmp_path / "t.ply", "rb") as b:
             r = await client.post("/v1/register", files={"source": a, "target": b})
         assert r.status_code == 200, r.text
-        np.testing.assert_allclose(check_result(r.json(), "correspondence", True), T, atol=0.05)
+        np.testing.assert_allclose(check_result(r.json(), "hybrid", True), T, atol=0.05)
         assert (await client.get("/healthz")).status_code == 200
         assert (await client.get("/readyz")).status_code == 200
         assert (await client.get("/v1/models")).json()["models"]["outdoor"]["name"] == "oracle"
@@ -141,7 +142,7 @@ async def test_real_pairs_within_profile_thresholds(live_server, real_pairs) -> 
             r = await client.post("/register", json=body)
         assert r.status_code == 200, r.text
         res = r.json()
-        T = check_result(res, "correspondence", True)
+        T = check_result(res, default_solver(prof.name), True)
         re_deg, te_m = rotation_error_deg(T, T_gt), translation_error_m(T, T_gt)
         assert re_deg < prof.max_re_deg and te_m < prof.max_te_m, (pair["id"], re_deg, te_m)
         assert res["fitness"] > 0.3, (pair["id"], res["fitness"])

@@ -7,7 +7,6 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from model.geometry.registration import DEFAULT_SOLVER
 from service.settings import Settings, settings_table
 
 REPO = Path(__file__).resolve().parents[2]
@@ -16,7 +15,7 @@ REPO = Path(__file__).resolve().parents[2]
 def test_defaults() -> None:
     s = Settings(_env_file=None)
     assert s.providers == ["CUDAExecutionProvider", "CPUExecutionProvider"]
-    assert s.default_solver == DEFAULT_SOLVER and s.refine_default is True
+    assert s.default_solver is None and s.refine_default is True  # None: each profile's default
     assert s.indoor_model.name == "indoor.onnx" and s.indoor_model.exists()
     assert s.outdoor_model.name == "outdoor.onnx" and s.outdoor_model.exists()
     assert s.api_key is None and s.require_cuda is False

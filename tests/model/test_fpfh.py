@@ -1,0 +1,77 @@
+"""FPFH descriptors and the classical (fpfh) and hybrid solvers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.geometry.fpfh import fpfh
+from model.geometry.metrics import rotation_error_deg, translation_error_m
+from model.geometry.pointio import read_points
+from model.geometry.preprocess import prepare_pair
+from model.geometry.profiles import PROFILES
+from model.geometry.registration import EngineOutput, refined_pose, solve
+from model.geometry.transforms import compose, invert_transform, make_transform, random_rotation, transform_points
+
+REF = Path(__file__).parent / "data" / "fpfh_open3d.npz"
+
+
+def test_matches_open3d_given_the_same_normals():
+    """tests/model/data/fpfh_open3d.npz: Open3D 0.20's compute_fpfh_feature of a fixed
+    scene (written by Open3D itself, with all neighbours inside the radius)."""
+    ref = np.load(REF)
+    got = fpfh(ref["points"], ref["normals"], float(ref["radius"]), max_neighbours=1000)
+    np.testing.assert_allclose(got, ref["fpfh"], atol=1e-3)
+    assert got.shape == (600, 33) and np.isfinite(got).all()
+
+
+def test_invariant_to_rigid_motion_and_normal_sign_conventions():
+    ref = np.load(REF)
+    rng = np.random.default_rng(3)
+    T = make_transform(random_rotation(rng), rng.normal(size=3) * 10)
+    P, N = ref["points"], ref["normals"]
+    a = fpfh(P, N, 0.3)
+    b = fpfh(transform_points(T, P), N @ T[:3, :3].T, 0.3)
+    # values move only where an angle sits on a bin edge (float rounding)
+    assert np.mean(np.abs(a - b)) < 1e-3 * np.mean(np.abs(a))
+
+
+def test_isolated_points_get_zeros():
+    P = np.array([[0.0, 0, 0], [10.0, 0, 0], [0, 10.0, 0]])
+    f = fpfh(P, np.tile([0.0, 0, 1], (3, 1)), radius=1.0)
+    assert f.shape == (3, 33) and not f.any()
+    assert fpfh(np.zeros((0, 3)), np.zeros((0, 3)), 1.0).shape == (0, 33)
+
+
+class NoNetwork:
+    """Features that match nothing (constant): the correspondence candidate is arbitrary."""
+
+    def __call__(self, src, tgt):
+        B, N = src.shape[:2]
+        rng = np.random.default_rng(0)
+        f = lambda: rng.normal(size=(B, N, 16)).astype(np.float32)  # noqa: E731
+        return EngineOutput(np.tile([1.0, 0, 0, 0], (B, 1)), np.zeros((B, 3)), f(), f())
+
+
+@pytest.mark.parametrize("pair_id", ["indoor-4-1", "lidar-small-gicp"])
+def test_fpfh_and_hybrid_solvers_register_real_pairs_without_a_useful_network(real_pairs, pair_id):
+    """indoor-4-1 is the lowest-overlap indoor pair. With random network features the
+    hybrid solver must still pick the FPFH candidate, by fitness after ICP."""
+    pair = next(p for p in real_pairs if p["id"] == pair_id)
+    prof = PROFILES[pair["profile"]]
+    rng = np.random.default_rng(5)
+    M = make_transform(random_rotation(rng), rng.normal(size=3))
+    src = transform_points(M, read_points(pair["source_path"]))
+    T_gt = compose(pair["T"], invert_transform(M))
+    prepared = prepare_pair(src, read_points(pair["target_path"]), prof)
+    out = NoNetwork()(prepared.source.points[None], prepared.target.points[None])
+    for solver in ("fpfh", "hybrid"):
+        cache: dict = {}
+        T, info = solve(prepared, out, 0, solver, cache)
+        T = refined_pose(prepared, T, info, cache)
+        assert rotation_error_deg(T, T_gt) < prof.max_re_deg, solver
+        assert translation_error_m(T, T_gt) < prof.max_te_m, solver
+        if solver == "hybrid":
+            assert info["chosen"] == "fpfh" and "T_refined" in info
