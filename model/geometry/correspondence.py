@@ -112,9 +112,23 @@ class PoseEstimate:
 
 def _count_inliers(T: np.ndarray, src: np.ndarray, tgt: np.ndarray, thr: float) -> np.ndarray:
     """T (M, 4, 4), src/tgt (K, 3) -> inlier mask (M, K)."""
-    moved = np.matmul(src[None].astype(np.float32), np.swapaxes(T[:, :3, :3], 1, 2).astype(np.float32))
-    moved += (T[:, None, :3, 3] - tgt[None]).astype(np.float32)  # (M, K, 3)
-    return np.einsum("mkd,mkd->mk", moved, moved) < thr * thr
+    M = len(T)
+    # one (K, 3) x (3, 3M) product moves src by every hypothesis at once
+    Rt = np.swapaxes(T[:, :3, :3], 1, 2).transpose(1, 0, 2).reshape(3, 3 * M).astype(np.float32)
+    moved = (src.astype(np.float32) @ Rt).reshape(len(src), M, 3)  # (K, M, 3)
+    moved += T[None, :, :3, 3].astype(np.float32)
+    moved -= tgt[:, None, :].astype(np.float32)
+    return (np.einsum("kmd,kmd->mk", moved, moved) < thr * thr)
+
+
+def _random_triplets(rng: np.random.Generator, K: int, n: int) -> np.ndarray:
+    """n rows of three distinct indices in [0, K), uniformly (rejection of repeats)."""
+    tri = rng.integers(0, K, size=(n, 3))
+    while True:
+        bad = (tri[:, 0] == tri[:, 1]) | (tri[:, 0] == tri[:, 2]) | (tri[:, 1] == tri[:, 2])
+        if not bad.any():
+            return tri
+        tri[bad] = rng.integers(0, K, size=(int(bad.sum()), 3))
 
 
 def consistent_pose(
@@ -158,8 +172,7 @@ def consistent_pose(
 
     # random minimal triplets (RANSAC), drawn deterministically
     rng = np.random.default_rng(seed)
-    # three distinct indices per row: the 3 smallest of K uniform keys
-    tri = np.argpartition(rng.random((n_random, K)), 2, axis=1)[:, :3] if n_random else None
+    tri = _random_triplets(rng, K, n_random) if n_random else None
     if tri is not None:
         hyps.append(batched_kabsch(src[tri], tgt[tri]))
     T_all = np.concatenate(hyps)

@@ -48,7 +48,7 @@ DEFAULT_SOLVER: SolverName = "correspondence"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
 DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "correspondence"}
 #: FPFH: feature radius in profile voxels, and the most voxels per cloud that are matched
-FPFH_RADIUS_VOXELS = 5.0
+FPFH_RADIUS_VOXELS = 7.5
 FPFH_MAX_POINTS = 6000
 
 __all__ = [
@@ -144,15 +144,21 @@ def default_solver(profile: str) -> str:
     return DEFAULT_SOLVERS.get(profile, DEFAULT_SOLVER)
 
 
-def _fpfh_cloud(voxels: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+def _fpfh_cloud(voxels: np.ndarray, voxel_size: float, index: TargetIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(points, FPFH) of the voxelised cloud, at most ``FPFH_MAX_POINTS`` rows of it.
 
     Descriptors are computed on every voxel (a neighbourhood needs all its points);
-    a cloud with more voxels keeps an even stride of them for matching.
+    a cloud with more voxels keeps an even stride of them for matching. ``index``
+    (the target's): its tree and normals are used, and its normals then serve ICP.
     """
-    pts = np.asarray(voxels, np.float64)
-    tree = cKDTree(pts)
-    desc = fpfh(pts, estimate_normals(pts, tree=tree), FPFH_RADIUS_VOXELS * voxel_size, tree=tree)
+    if index is not None:
+        pts, tree = index.points, index.tree
+        normals = index.normals(np.arange(len(pts)))
+    else:
+        pts = np.asarray(voxels, np.float64)
+        tree = cKDTree(pts)
+        normals = estimate_normals(pts, tree=tree)
+    desc = fpfh(pts, normals, FPFH_RADIUS_VOXELS * voxel_size, tree=tree)
     if len(pts) > FPFH_MAX_POINTS:
         rows = np.linspace(0, len(pts) - 1, FPFH_MAX_POINTS).astype(np.int64)
         pts, desc = pts[rows], desc[rows]
@@ -167,7 +173,7 @@ def fpfh_pose(pair: PreparedPair, cache: dict | None = None) -> tuple[np.ndarray
     """
     vs = pair.profile.voxel_size
     S, f_src = _fpfh_cloud(pair.source.voxels, vs)
-    T, f_tgt = _fpfh_cloud(pair.target.voxels, vs)
+    T, f_tgt = _fpfh_cloud(pair.target.voxels, vs, target_index(pair, cache))
     i, j, score = mutual_matches(f_src, f_tgt)
     # voxel centroids of two independent grids: true partners lie up to about a voxel
     # apart, plus the noise of the centroids
