@@ -142,13 +142,13 @@ def decode_point_array(
     if len(raw) != expected:
         raise CodecError(f"count is {count} but data holds {len(raw) // row} {dtype} xyz rows", "count_mismatch")
     points = np.frombuffer(raw, dtype=dt).reshape(count, 3).astype(np.float32)  # always a fresh copy
-    finite = np.isfinite(points)
-    if not finite.all():
-        bad = int(np.flatnonzero(~finite.all(axis=1))[0])
+    # one pass: the largest |coordinate| is NaN or Inf exactly when some value is
+    big = float(np.abs(points).max()) if count else 0.0
+    if not np.isfinite(big):
+        bad = int(np.flatnonzero(~np.isfinite(points).all(axis=1))[0])
         raise CodecError(f"data holds NaN or Inf (first at row {bad}); drop invalid points before sending",
                          "non_finite", "data", 422)
     if max_abs is not None and count:
-        big = np.abs(points).max()
         if big > max_abs:
             raise CodecError(f"a coordinate of {float(big):.4g} m is over the limit of {max_abs:g} m; "
                              "re-centre the cloud (e.g. subtract a map origin) before sending",
