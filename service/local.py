@@ -25,7 +25,7 @@ import numpy as np
 from model.geometry.pointio import PointCloudFormatError
 from model.geometry.preprocess import TooFewPointsError
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import SOLVERS, default_solver, register
+from model.geometry.registration import MIN_FITNESS, SOLVERS, default_solver, register
 from model.geometry.threads import limit_blas_threads
 
 from .client import PointsLike, RegistrationResponse, load_points
@@ -44,6 +44,8 @@ class LocalRegistrar:
     ``providers`` / ``threads`` go to ``OnnxEngine`` (default: CUDA when it works, else
     CPU; onnxruntime's own thread count). ``blas_threads`` limits numpy's BLAS threads in
     this process (as the service does, see ``model.geometry.threads``; ``None``: leave it).
+    ``min_fitness``: below it no pose is returned (``RequestError`` registration_failed),
+    as the service's ``EQUIGSPR_MIN_FITNESS``.
     """
 
     def __init__(
@@ -53,10 +55,12 @@ class LocalRegistrar:
         providers: list[str] | None = None,
         threads: int | None = None,
         blas_threads: int | None = 1,
+        min_fitness: float = MIN_FITNESS,
     ) -> None:
         self.models_dir = Path(models_dir)
         self.providers = providers
         self.threads = threads
+        self.min_fitness = min_fitness
         limit_blas_threads(blas_threads)
         self._engines: dict[str, Any] = {}
         self._lock = threading.Lock()  # one engine per profile even when called from threads
@@ -119,6 +123,11 @@ class LocalRegistrar:
             )
         except TooFewPointsError as exc:
             raise RequestError(str(exc), code="too_few_points") from None
+        if res.fitness < self.min_fitness:  # as the service: no pose rather than a wrong one
+            raise RequestError(
+                f"no reliable pose: only {100 * res.fitness:.1f} % of the source lies within tau of the target "
+                f"after the best alignment found (min_fitness {self.min_fitness:g}); the scans may not overlap",
+                code="registration_failed")
         timings = {"decode": decode_ms, **res.timings_ms}
         timings["total"] = decode_ms + res.timings_ms.get("total", 0.0)
         info = engine.info

@@ -286,7 +286,8 @@ class Registrar:
         timings["inference"] = (t2 - t1) * 1e3
 
         try:
-            result = await self._cpu(self._finish, prepared_pair, batched.output, solver, refine_pose)
+            result = await self._cpu(self._finish, prepared_pair, batched.output, solver, refine_pose,
+                                     self.settings.min_fitness)
         except RegistrationFailed as exc:
             self.metrics.pairs.labels(profile, solver, "failed").inc()
             log.warning("registration failed", extra={"profile": profile, "solver": solver, "reason": str(exc)})
@@ -300,8 +301,11 @@ class Registrar:
         return result
 
     @staticmethod
-    def _finish(pair: PreparedPair, out: EngineOutput, solver: str, refine_pose: bool) -> dict[str, Any]:
-        """solve -> refine -> score, in one worker thread (blocking)."""
+    def _finish(pair: PreparedPair, out: EngineOutput, solver: str, refine_pose: bool,
+                min_fitness: float = 0.0) -> dict[str, Any]:
+        """solve -> refine -> score, in one worker thread (blocking). A pose whose fitness is
+        below ``min_fitness`` is withheld (``RegistrationFailed``): a wrong pose must not
+        pass silently."""
         t0 = time.perf_counter()
         with np.errstate(all="ignore"):
             needed = (out.quaternion, out.translation) if solver == "regression" else (out.source_features, out.target_features)
@@ -324,6 +328,11 @@ class Registrar:
         t2 = time.perf_counter()
         tree = cache.get("tree") or cKDTree(pair.target.voxels)
         fitness, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, pair.profile.tau, tree)
+        if fitness < min_fitness:
+            raise RegistrationFailed(
+                f"no reliable pose: only {100 * fitness:.1f} % of the source lies within {pair.profile.tau:g} m of the "
+                f"target after the best alignment found (EQUIGSPR_MIN_FITNESS is {min_fitness:g}); the scans may "
+                "not overlap, or overlap too little to register")
         return {
             "T_target_source": T.tolist(),
             "rotation_wxyz": matrix_to_quaternion(T[:3, :3]).tolist(),

@@ -47,6 +47,10 @@ SOLVERS: tuple[str, ...] = ("regression", "correspondence", "auto", "fpfh", "hyb
 DEFAULT_SOLVER: SolverName = "correspondence"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
 DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "correspondence"}
+#: below this fitness the service withholds the pose (422 registration_failed): on the
+#: real pairs correct poses scored >= 0.54, wrong ones <= 0.28 (docs/results.md), and
+#: 0.2 keeps correct poses of scans that overlap by about a third
+MIN_FITNESS = 0.2
 #: FPFH: feature radius in profile voxels, and the most voxels per cloud that are matched
 FPFH_RADIUS_VOXELS = 7.5
 FPFH_MAX_POINTS = 6000
@@ -58,6 +62,7 @@ __all__ = [
     "SOLVERS",
     "DEFAULT_SOLVER",
     "DEFAULT_SOLVERS",
+    "MIN_FITNESS",
     "default_solver",
     "fpfh_pose",
     "refined_pose",

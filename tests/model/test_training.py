@@ -11,7 +11,7 @@ from model.data.cases import real_cases
 from model.geometry.transforms import make_transform, random_rotation
 from model.training.config import load_config
 from model.training.data import PairPool, augment_batch, partner_labels
-from model.training.evaluate import TorchEngine, evaluate_cases, fitness_separation, markdown_table, summarise
+from model.training.evaluate import METHODS, TorchEngine, evaluate_cases, fitness_separation, markdown_table, summarise
 from model.training.objectives import feature_matching_loss
 from model.training.train import load_checkpoint, train
 
@@ -108,23 +108,30 @@ def test_evaluate_plumbing(tiny_run):
     cases = real_cases(SHARED_DATA / "pairs.json", motions=2, profiles=["indoor"])[:2]
     assert np.allclose(cases[0].motion, np.eye(4)) and not np.allclose(cases[1].motion, np.eye(4))
     rows = evaluate_cases(cases, {"indoor": TorchEngine(net)}, progress=False)
-    assert len(rows) == 2 * 6
+    assert len(rows) == 2 * len(METHODS)
     assert {r["method"] for r in rows} == {"regression", "regression+icp", "correspondence", "correspondence+icp",
-                                           "auto", "auto+icp"}
+                                           "auto", "auto+icp", "fpfh", "fpfh+icp", "hybrid", "hybrid+icp"}
     assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 and 0 <= r["fitness"] <= 1 for r in rows)
-    table = markdown_table(summarise(rows, "real"))
-    assert table.count("\n") == 2 + 6 - 1
+    # the classical candidate registers these two cases whatever a 3-step network says
+    assert all(r["success"] for r in rows if r["method"] in ("fpfh+icp", "hybrid+icp"))
+    summary = summarise(rows, "real")
+    assert all(s["net_solve_ms"] > 0 for s in summary)
+    table = markdown_table(summary)
+    assert table.count("\n") == 2 + len(METHODS) - 1
 
 
 def test_summarise_by_hand():
     rows = [
-        {"profile": "indoor", "method": "m", "re_deg": 1.0, "te_m": 0.1, "success": True, "f1": 0.5, "time_ms": 10},
-        {"profile": "indoor", "method": "m", "re_deg": 3.0, "te_m": 0.2, "success": True, "f1": 1.0, "time_ms": 30},
-        {"profile": "indoor", "method": "m", "re_deg": 90.0, "te_m": 5.0, "success": False, "f1": 0.0, "time_ms": 20},
+        {"profile": "indoor", "method": "m", "re_deg": 1.0, "te_m": 0.1, "success": True, "f1": 0.5, "time_ms": 10,
+         "network_ms": 4, "solve_ms": 1},
+        {"profile": "indoor", "method": "m", "re_deg": 3.0, "te_m": 0.2, "success": True, "f1": 1.0, "time_ms": 30,
+         "network_ms": 5, "solve_ms": 2},
+        {"profile": "indoor", "method": "m", "re_deg": 90.0, "te_m": 5.0, "success": False, "f1": 0.0, "time_ms": 20,
+         "network_ms": 6, "solve_ms": 3},
     ]
     s = summarise(rows, "x")[0]
     assert s["RE_deg"] == 2.0 and s["TE_cm"] == pytest.approx(15.0) and s["RR"] == pytest.approx(2 / 3)
-    assert s["F1"] == 0.5 and s["time_ms"] == 20 and s["cases"] == 3
+    assert s["F1"] == 0.5 and s["time_ms"] == 20 and s["cases"] == 3 and s["net_solve_ms"] == 7
 
 
 def test_fitness_separation_by_hand():

@@ -275,7 +275,7 @@ async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.Capt
     clouds = [(box_scene(rng, 2500), box_scene(rng, 2500)) for _ in range(6)]
     engine.poison_pair(*clouds[2])
     # a long window: the six requests form one batch as soon as all six have arrived
-    settings = make_settings(batch_max_wait_ms=1000, batch_max_size=6, log_level="INFO")
+    settings = make_settings(batch_max_wait_ms=1000, batch_max_size=6, log_level="INFO", min_fitness=0.0)  # unrelated scenes
     async with running_app(settings, {"indoor": engine}) as (client, _):
         capsys.readouterr()
         rs = await asyncio.gather(*(client.post("/register", json={"source": encode_point_array(s),
@@ -290,3 +290,22 @@ async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.Capt
     logs = [json.loads(x) for x in capsys.readouterr().err.splitlines() if x.startswith("{")]
     errors = [x for x in logs if x["level"] == "ERROR" and x.get("request_id") == "req-2"]
     assert errors and "poisoned pair" in errors[0]["exc"]
+
+
+async def test_scans_that_do_not_overlap_get_no_pose() -> None:
+    """Two unrelated scenes 50 m apart: whatever the solver finds has fitness ~0, so the
+    service answers 422 registration_failed (never a silent wrong pose); with
+    EQUIGSPR_MIN_FITNESS=0 the same request gets its (meaningless) pose and fitness."""
+    rng = np.random.default_rng(11)
+    far = box_scene(rng, 3000) + np.array([50.0, 0.0, 0.0], np.float32)
+    body = {"source": encode_point_array(box_scene(rng, 3000)), "target": encode_point_array(far),
+            "solver": "correspondence"}
+    async with running_app(make_settings()) as (client, _app):
+        r = await client.post("/register", json=body)
+        err = check_error(r, 422, "registration_failed", None)
+        assert "fitness" in err["message"].lower() or "overlap" in err["message"]
+        m = await client.get("/metrics")
+        assert 'equigspr_pairs_total{outcome="failed",profile="indoor",solver="correspondence"}' in m.text
+    async with running_app(make_settings(min_fitness=0.0)) as (client, _app):
+        r = await client.post("/register", json=body)
+        assert r.status_code == 200 and r.json()["fitness"] < 0.2

@@ -92,7 +92,7 @@ def clouds(draw) -> np.ndarray:
 
 @pytest.mark.anyio
 async def test_awkward_geometry_never_5xx() -> None:
-    async with running_app(make_settings(batch_max_wait_ms=0.0)) as (client, _):
+    async with running_app(make_settings(batch_max_wait_ms=0.0, min_fitness=0.0)) as (client, _):
         loop = asyncio.get_running_loop()
         answers: list[tuple[int, object, str]] = []
 
