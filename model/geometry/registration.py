@@ -16,8 +16,9 @@ Solvers:
   nearest-neighbour query of the voxelised source.
 - ``fpfh``: no network: FPFH descriptors (``fpfh.fpfh``) of all voxels, mutual nearest
   neighbours, the same robust Kabsch. The classical baseline, computed in-process.
-- ``hybrid``: the ``correspondence`` and ``fpfh`` candidates, each refined by ICP, and
-  the one with the higher fitness after refinement wins. Decision: the default indoors.
+- ``hybrid``: the ``correspondence`` candidate refined by ICP; unless its fitness reaches
+  ``HYBRID_ACCEPT_FITNESS``, also the ``fpfh`` candidate, and the one with the higher
+  fitness after refinement wins. Decision: the default indoors.
   Reason: on the real indoor pairs the network's features, trained on synthetic rooms
   only, give 1-4 % inlier matches and the network alone registers 2 in 3 cases, while
   the classical candidate recovers the rest (``docs/results.md``); outdoors the network
@@ -51,6 +52,10 @@ DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "correspondenc
 #: real pairs correct poses scored >= 0.54, wrong ones <= 0.28 (docs/results.md), and
 #: 0.2 keeps correct poses of scans that overlap by about a third
 MIN_FITNESS = 0.2
+#: hybrid: a network pose with at least this fitness after ICP is kept without computing
+#: the FPFH candidate (half the source within tau: wrong poses scored <= 0.28 on the real
+#: pairs); below it both candidates are refined and the fitter one wins
+HYBRID_ACCEPT_FITNESS = 0.5
 #: FPFH: feature radius in profile voxels, and the most voxels per cloud that are matched
 FPFH_RADIUS_VOXELS = 7.5
 FPFH_MAX_POINTS = 6000
@@ -223,6 +228,8 @@ def solve(
         tree = target_index(pair, cache).tree
         best = None
         for name in ("correspondence", "fpfh"):
+            if best is not None and best[0] >= HYBRID_ACCEPT_FITNESS:
+                break  # the network's pose is good enough: skip the classical candidate
             T, info = solve(pair, out, index, name, cache)
             if not np.isfinite(T).all():
                 continue
