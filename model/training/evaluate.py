@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -32,6 +33,7 @@ __all__ = ["TorchEngine", "evaluate_cases", "summarise", "markdown_table", "main
 
 METHODS = ("regression", "regression+icp", "correspondence", "correspondence+icp", "auto", "auto+icp",
            "fpfh", "fpfh+icp", "hybrid", "hybrid+icp")
+NOTES_MARKER = "<!-- notes: kept when the tables above are regenerated -->"
 DEFAULT_PAIRS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "pairs.json"
 
 
@@ -171,7 +173,10 @@ def main(args: argparse.Namespace) -> int:
         import sys
 
         cmd = "equigspr evaluate " + " ".join(shlex.quote(a) for a in sys.argv[2:])
-        Path(args.markdown).write_text(
+        md = Path(args.markdown)
+        # hand-written notes below the marker survive a regeneration of the tables
+        notes = md.read_text().partition(NOTES_MARKER)[2] if md.exists() else ""
+        md.write_text(
             f"# Registration results\n\nMade by `{cmd}` on {len(cases)} cases (the real pairs of "
             f"`{args.pairs.name}`, each under {args.motions} known random rigid motions of the source, the first "
             "being the identity; `model.data.cases`). RE and TE are averaged over the successful cases, F1 over all "
@@ -184,7 +189,9 @@ def main(args: argparse.Namespace) -> int:
             "|---|---|---|---|---|---|\n"
             + "".join(f"| {f['profile']} | {f['method']} | {f['successes']} | {f['failures']} | "
                       f"{f['min_fitness_success']:.3f} | {f['max_fitness_failure']:.3f} |\n"
-                      for f in fitness_separation(rows)))
+                      for f in fitness_separation(rows))
+            + f"\nLoad average when the run ended: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs).\n"
+            + (f"\n{NOTES_MARKER}{notes}" if notes else ""))
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
