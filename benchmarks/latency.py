@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/latency.py [--profiles indoor outdoor]
         [--onnx FILE ...] [--checkpoint FILE ...] [--reexport]
         [--batches 1 4 16] [--threads 1 2] [--variants fp32 int8 fp16]
-        [--runs 30] [--no-eager] [--spinning default|on|off] [--out FILE.md]
+        [--runs 30] [--no-eager] [--spinning default|on|off] [--no-split]
+        [--repeats 1] [--wait-idle 0] [--out FILE.md]
 
 Prints markdown tables (it is a benchmark, not a test: nothing fails on a slow machine).
 
@@ -37,6 +38,18 @@ Method.
   elementwise work, TopK and gathers are not counted). Achieved GFLOP/s = FLOPs per pair
   x pairs per second (p50), shown against this machine's fp32 matrix-multiply peak,
   measured here: the best of a few 2048 x 2048 x 2048 sgemm (torch.mm) at each T.
+- ``onnxruntime split`` rows (T >= 2, unless ``--no-split``): the service's engine
+  (``service.engine.OnnxEngine``) running the model's split files (``NAME.encoder.onnx``,
+  ``NAME.head.onnx``, written by the export beside ``NAME.onnx``): the source and target
+  encoders as two concurrent onnxruntime calls with T / 2 threads each, then the head.
+  The plain ``onnxruntime`` rows run ``NAME.onnx`` in one session with T intra-op
+  threads (onnxruntime's ORT_PARALLEL mode does not run independent branches of one
+  graph concurrently on CPU; measured, see docs/latency.md).
+- Shared machine: ``--repeats R`` runs every configuration R times, round-robin over
+  the configurations (each time in a fresh subprocess), and reports the median over the
+  repeats of each statistic, with the range of the p50 over the repeats;
+  ``--wait-idle S`` waits (at most S seconds) before each run until the machine's other
+  CPU use drops below 10 % of one core, sampled over 0.5 s.
 - Variants of the ONNX model: ``fp32``; ``int8``: ``onnxruntime.quantization.
   quantize_dynamic`` (weights int8, activations quantised per call); ``fp16``: float32
   weight initializers (16 elements or more) stored as float16 and cast back to float32
@@ -135,6 +148,16 @@ def worker(spec: dict) -> dict:
         sess = ort.InferenceSession(spec["model"], so, providers=["CPUExecutionProvider"])
         feed = {"source_points": src, "target_points": tgt}
         fn = lambda: sess.run(OUTPUT_NAMES, feed)  # noqa: E731
+    elif kind == "ort-split":
+        from service.engine import OnnxEngine
+
+        spin = {"on": True, "off": False}.get(spec.get("spinning"))
+        rss_import = _rss_mb()
+        eng = OnnxEngine(spec["model"], providers=["CPUExecutionProvider"], threads=threads, split=True,
+                         allow_spinning=spin)
+        if not eng.split:
+            raise RuntimeError(f"{spec['model']}: no usable split files")
+        fn = lambda: eng(src, tgt)  # noqa: E731
     elif kind == "torch":
         import torch
 
@@ -171,6 +194,29 @@ def _build_eager(checkpoint: str | None, config: dict | None):
     return EquiGSPR(NetworkConfig(**config)).eval()
 
 
+def busy_fraction(dt: float = 0.5) -> float:
+    """Share of all CPUs busy over ``dt`` seconds (from /proc/stat; 0 where unreadable)."""
+    def read():
+        v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        return sum(v), v[3] + v[4]  # total, idle + iowait
+
+    try:
+        t0, i0 = read()
+        time.sleep(dt)
+        t1, i1 = read()
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return 1.0 - (i1 - i0) / max(t1 - t0, 1)
+
+
+def wait_idle(limit_s: float) -> float:
+    """Wait (at most limit_s) until other processes use < 10 % of one CPU; returns the last busy share."""
+    t0, busy = time.time(), busy_fraction()
+    while busy > 0.1 / (os.cpu_count() or 1) and time.time() - t0 < limit_s:
+        busy = busy_fraction()
+    return busy
+
+
 def run_worker(spec: dict, threads: int) -> dict:
     env = dict(os.environ, **MALLOC_ENV)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -185,6 +231,11 @@ def run_worker(spec: dict, threads: int) -> dict:
 
 
 # --------------------------------------------------------------------------- models
+
+
+def split_files(path: Path) -> dict[str, Path]:
+    """The split files of an exported model (export.onnx_export.split_paths)."""
+    return {role: path.with_name(f"{path.stem}.{role}.onnx") for role in ("encoder", "head")}
 
 
 def onnx_meta(path: Path) -> dict:
@@ -346,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-eager", action="store_true")
     ap.add_argument("--spinning", default="default", choices=["default", "on", "off"],
                     help="onnxruntime intra-op spin-waiting (default: onnxruntime's, on)")
+    ap.add_argument("--no-split", action="store_true", help="no 'onnxruntime split' rows (the engine's split files)")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of every configuration (round-robin); medians reported")
+    ap.add_argument("--wait-idle", type=float, default=0.0, metavar="S",
+                    help="before each run wait at most S seconds for the machine to be idle")
     ap.add_argument("--pairs", type=Path, default=DEFAULT_PAIRS)
     ap.add_argument("--out", type=Path, help="also write the report here")
     args = ap.parse_args(argv)
@@ -380,7 +435,8 @@ def main(argv: list[str] | None = None) -> int:
     emit(f"- machine: {cpu_name}, {os.cpu_count()} logical CPUs; torch {torch.__version__}, onnxruntime {ort.__version__}")
     emit(f"- subprocess per configuration, {' '.join(f'{k}={v}' for k, v in MALLOC_ENV.items())}; "
          f"onnxruntime spinning: {args.spinning}; {WARMUP} warm-up runs, {args.runs} timed runs at batch 1 "
-         f"(max(5, {args.runs} // B) at batch B)")
+         f"(max(5, {args.runs} // B) at batch B); {args.repeats} repeat(s) of every configuration, round-robin"
+         + (f", each after waiting up to {args.wait_idle:.0f} s for an idle machine" if args.wait_idle else ""))
     emit("- fp32 sgemm peak (torch.mm 2048^3, best of 5): "
          + ", ".join(f"{t} thread{'s' if t > 1 else ''} {g:.0f} GFLOP/s" for t, g in peak.items()))
 
@@ -469,28 +525,48 @@ def main(argv: list[str] | None = None) -> int:
                     for v in args.variants:
                         if v == "fp32" or args.variant_batches is None or b in args.variant_batches:
                             configs.append(("onnxruntime", v, b, t))
-            for runtime, v, b, t in configs:
-                runs = args.runs if b == 1 else max(5, args.runs // b)
-                spec = {"threads": t, "runs": runs, "inputs": str(inputs[b])}
-                if runtime == "torch eager":
-                    spec.update(kind="torch", model=str(ckpt) if ckpt else None, config=config)
-                else:
-                    spec.update(kind="ort", model=str(files[v]), spinning=args.spinning)
-                r = run_worker(spec, t)
-                wall = [w * 1e3 for w in r["wall"]]
-                p50, p95 = _pct(wall, 50), _pct(wall, 95)
-                cpu = _pct([c * 1e3 for c in r["cpu"]], 50) / b
+            split_ok = (not args.no_split and "fp32" in args.variants
+                        and all(p.exists() for p in split_files(files["fp32"]).values()))
+            if split_ok:
+                configs = [c for b in args.batches for t in args.threads
+                           for c in [x for x in configs if x[2] == b and x[3] == t]
+                           + ([("onnxruntime split", "fp32", b, t)] if t >= 2 else [])]
+            results: dict[tuple, list[dict]] = {c: [] for c in configs}
+            for rep_i in range(args.repeats):
+                for runtime, v, b, t in configs:
+                    runs = args.runs if b == 1 else max(5, args.runs // b)
+                    spec = {"threads": t, "runs": runs, "inputs": str(inputs[b])}
+                    if runtime == "torch eager":
+                        spec.update(kind="torch", model=str(ckpt) if ckpt else None, config=config)
+                    else:
+                        spec.update(kind="ort-split" if runtime == "onnxruntime split" else "ort",
+                                    model=str(files[v]), spinning=args.spinning)
+                    if args.wait_idle:
+                        wait_idle(args.wait_idle)
+                    r = run_worker(spec, t)
+                    results[(runtime, v, b, t)].append(r)
+                    wall = [w * 1e3 for w in r["wall"]]
+                    print(f"  [{prof}] repeat {rep_i + 1}/{args.repeats} {runtime} {v} B={b} T={t}: "
+                          f"p50 {_pct(wall, 50) / b:.1f} ms/pair, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+            for (runtime, v, b, t), rs in results.items():
+                p50s = [_pct([w * 1e3 for w in r["wall"]], 50) for r in rs]
+                p50 = float(np.median(p50s))
+                p95 = float(np.median([_pct([w * 1e3 for w in r["wall"]], 95) for r in rs]))
+                cpu = float(np.median([_pct([c * 1e3 for c in r["cpu"]], 50) for r in rs])) / b
+                rss = max(r["rss_mb"] for r in rs)
+                rss_add = max(r["rss_mb"] - r["rss_import_mb"] for r in rs)
                 if runtime == "torch eager":
                     eager_p50[(b, t)] = p50
                 speedup = f"{eager_p50[(b, t)] / p50:.2f}x" if runtime != "torch eager" and (b, t) in eager_p50 else "-"
                 gflops = flops * b / (p50 / 1e3) / 1e9
+                spread = f" ({min(p50s) / b:.1f}-{max(p50s) / b:.1f})" if len(rs) > 1 else ""
                 rows.append(
                     f"| {runtime} | {v}{'' if kept.get(v, True) else ' (dropped)'} | {b} | {t} | {p50:.1f} | {p95:.1f} | "
-                    f"{p50 / b:.1f} | {p95 / b:.1f} | {cpu:.1f} | {speedup} | {gflops:.1f} | "
-                    f"{100 * gflops / peak[t]:.0f} % | {r['rss_mb']:.0f} ({r['rss_mb'] - r['rss_import_mb']:+.0f}) |")
-                print(f"  [{prof}] {runtime} {v} B={b} T={t}: p50 {p50 / b:.1f} ms/pair, cpu {cpu:.1f} ms/pair", file=sys.stderr, flush=True)
+                    f"{p50 / b:.1f}{spread} | {p95 / b:.1f} | {cpu:.1f} | {speedup} | {gflops:.1f} | "
+                    f"{100 * gflops / peak[t]:.0f} % | {rss:.0f} ({rss_add:+.0f}) |")
             emit()
-            emit("| runtime | variant | batch | threads | p50 ms/batch | p95 ms/batch | p50 ms/pair | p95 ms/pair | "
+            emit("| runtime | variant | batch | threads | p50 ms/batch | p95 ms/batch | p50 ms/pair"
+                 + (" (range over repeats)" if args.repeats > 1 else "") + " | p95 ms/pair | "
                  "CPU ms/pair (median) | speed-up vs eager (p50) | GFLOP/s (p50) | of sgemm peak | peak RSS MB (model + run) |")
             emit("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
             for row in rows:

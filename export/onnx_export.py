@@ -17,6 +17,19 @@ translation within ``atol`` absolute, features within ``rtol`` relative error
 (``|onnx - torch|_F / |torch|_F`` of each (N, C) feature tensor; element-wise
 float32 differences of the order of 1e-4 of the largest feature are normal after four
 graph layers and are reported as ``max_feature_abs``). The model is written only if parity holds.
+
+Split files (speed, CPU). Beside ``NAME.onnx`` the export writes ``NAME.encoder.onnx``
+(``points`` (B, N, 3) -> ``features`` (B, N, C), ``H`` (B, N, C + 3): the encoder of one
+cloud) and ``NAME.head.onnx`` (``source_H``, ``target_H`` -> ``quaternion``,
+``translation``): the same network cut after the encoder, so that
+``service.engine.OnnxEngine`` can run the source and target encoders (97 % of the work)
+as two concurrent onnxruntime calls, one per core, which onnxruntime does not do for
+one graph on CPU (ORT_PARALLEL ran every node on one thread, measured). All three files
+carry the same ``metadata_props`` plus ``split_id`` (a fresh id per export; the engine
+uses the split files only when their id matches the main file's) and ``split_role``.
+The split files pass the same parity gate (both encoders and the head run in
+onnxruntime, against PyTorch) or nothing is written. ``NAME.onnx`` alone is the
+contract and is complete: without the split files the engine runs it as before.
 """
 
 from __future__ import annotations
@@ -25,6 +38,7 @@ import argparse
 import json
 import os
 import tempfile
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,13 +47,18 @@ import onnx
 import torch
 
 from model.geometry.profiles import get_profile
-from model.network import EquiGSPR, OnnxWrapper
+from model.network import EquiGSPR, OnnxEncoderWrapper, OnnxHeadWrapper, OnnxWrapper
 
-__all__ = ["ParityReport", "export_model", "export_network", "check_parity", "parity_inputs", "main", "MODEL_NAME"]
+__all__ = [
+    "ParityReport", "export_model", "export_network", "check_parity", "check_split_parity", "parity_inputs",
+    "split_paths", "main", "MODEL_NAME",
+]
 
 MODEL_NAME = "equigspr"
 INPUT_NAMES = ["source_points", "target_points"]
 OUTPUT_NAMES = ["quaternion", "translation", "source_features", "target_features"]
+ENCODER_INPUTS, ENCODER_OUTPUTS = ["points"], ["features", "H"]
+HEAD_INPUTS, HEAD_OUTPUTS = ["source_H", "target_H"], ["quaternion", "translation"]
 DEFAULT_PAIRS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json"
 
 
@@ -51,16 +70,20 @@ class ParityReport:
     max_feature_rel: float = 0.0  # relative Frobenius error, the gate
     max_feature_abs: float = 0.0  # largest element difference, for information
     failures: list[str] = field(default_factory=list)
+    split: "ParityReport | None" = None  # the split files (encoder + head), when written
 
     @property
     def ok(self) -> bool:
-        return not self.failures
+        return not self.failures and (self.split is None or self.split.ok)
 
-    def __str__(self) -> str:
+    def _line(self) -> str:
         return (f"parity over {self.cases} inputs: quaternion {self.max_quaternion_abs:.2e} abs, "
                 f"translation {self.max_translation_abs:.2e} abs, features {self.max_feature_rel:.2e} rel "
                 f"({self.max_feature_abs:.2e} max abs)"
-                + ("" if self.ok else f"; FAILED: {'; '.join(self.failures[:5])}"))
+                + ("" if not self.failures else f"; FAILED: {'; '.join(self.failures[:5])}"))
+
+    def __str__(self) -> str:
+        return self._line() + ("" if self.split is None else f"; split encoder + head: {self.split._line()}")
 
 
 def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path | None, seed: int = 0) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -96,18 +119,48 @@ def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path |
     return out
 
 
-def check_parity(onnx_path: str | Path, net: EquiGSPR, inputs, atol: float = 1e-4, rtol: float = 1e-4) -> ParityReport:
+def _session(path: str | Path):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.log_severity_level = 3
-    sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def split_paths(onnx_path: str | Path) -> dict[str, Path]:
+    """The split files that belong to ``NAME.onnx``: {"encoder": NAME.encoder.onnx, "head": NAME.head.onnx}."""
+    p = Path(onnx_path)
+    return {role: p.with_name(f"{p.stem}.{role}.onnx") for role in ("encoder", "head")}
+
+
+def check_parity(onnx_path: str | Path, net: EquiGSPR, inputs, atol: float = 1e-4, rtol: float = 1e-4) -> ParityReport:
+    sess = _session(onnx_path)
+    return _parity(lambda src, tgt: sess.run(OUTPUT_NAMES, {"source_points": src, "target_points": tgt}),
+                   net, inputs, atol, rtol)
+
+
+def check_split_parity(encoder_path: str | Path, head_path: str | Path, net: EquiGSPR, inputs,
+                       atol: float = 1e-4, rtol: float = 1e-4) -> ParityReport:
+    """Parity of the split files run as the engine runs them: the encoder on each cloud,
+    then the head on the two H."""
+    enc, head = _session(encoder_path), _session(head_path)
+
+    def run(src, tgt):
+        fs, hs = enc.run(ENCODER_OUTPUTS, {"points": src})
+        ft, ht = enc.run(ENCODER_OUTPUTS, {"points": tgt})
+        q, t = head.run(HEAD_OUTPUTS, {"source_H": hs, "target_H": ht})
+        return [q, t, fs, ft]
+
+    return _parity(run, net, inputs, atol, rtol)
+
+
+def _parity(run, net: EquiGSPR, inputs, atol: float, rtol: float) -> ParityReport:
     rep = ParityReport()
     wrapper = OnnxWrapper(net).eval()
     for name, src, tgt in inputs:
         with torch.no_grad():
             ref = [t.numpy() for t in wrapper(torch.from_numpy(src), torch.from_numpy(tgt))]
-        got = sess.run(OUTPUT_NAMES, {"source_points": src, "target_points": tgt})
+        got = run(src, tgt)
         dq = float(np.abs(got[0] - ref[0]).max())
         dt = float(np.abs(got[1] - ref[1]).max())
         # relative error of a feature tensor: |onnx - torch|_F / |torch|_F per cloud
@@ -129,6 +182,7 @@ def export_model(
     n_random: int = 50,
     pairs_json: Path | None = DEFAULT_PAIRS,
     version: str | None = None,
+    split: bool = True,
 ) -> ParityReport:
     """Export a training checkpoint; see :func:`export_network`."""
     from model.training.train import load_checkpoint
@@ -144,7 +198,7 @@ def export_model(
         "config_digest": str(ckpt.get("config_digest", "unknown")),
         "validation": json.dumps(ckpt.get("metrics", {}), sort_keys=True),
     }
-    return export_network(net, profile, out_path, opset, n_random, pairs_json, meta)
+    return export_network(net, profile, out_path, opset, n_random, pairs_json, meta, split=split)
 
 
 def export_network(
@@ -155,10 +209,14 @@ def export_network(
     n_random: int = 50,
     pairs_json: Path | None = DEFAULT_PAIRS,
     metadata: dict[str, str] | None = None,
+    split: bool = True,
 ) -> ParityReport:
     """Trace ``net`` to ONNX, check it, and write ``out_path`` only if parity holds.
 
-    Raises RuntimeError (and writes nothing) when parity fails.
+    ``split`` (pointnet descriptor only) also writes the encoder and head files of
+    :func:`split_paths` (module docstring), under the same gate; without it, stale split
+    files of an earlier export are removed. Raises RuntimeError (and writes nothing)
+    when parity fails.
     """
     net = net.eval()
     cfg = net.config
@@ -169,16 +227,32 @@ def export_network(
     dummy = tuple(torch.from_numpy(x) for x in parity_inputs(profile, n, 1, None, seed=123)[0][1:])
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=out_path.parent)
-    os.close(fd)
+    split = split and cfg.descriptor == "pointnet"
+    targets = {"main": out_path, **(split_paths(out_path) if split else {})}
+    tmps: dict[str, str] = {}
+    for role in targets:
+        fd, tmps[role] = tempfile.mkstemp(suffix=".onnx", dir=out_path.parent)
+        os.close(fd)
+    tmp = tmps["main"]
     try:
+        dyn = lambda names: {k: {0: "batch"} for k in names}  # noqa: E731
         torch.onnx.export(
             wrapper, dummy, tmp, input_names=INPUT_NAMES, output_names=OUTPUT_NAMES, opset_version=opset,
-            dynamic_axes={k: {0: "batch"} for k in INPUT_NAMES + OUTPUT_NAMES}, dynamo=False,
-            do_constant_folding=True,
+            dynamic_axes=dyn(INPUT_NAMES + OUTPUT_NAMES), dynamo=False, do_constant_folding=True,
         )
-        model = onnx.load(tmp)
-        onnx.checker.check_model(model)
+        if split:
+            with torch.no_grad():
+                h_dummy = net.encoder(dummy[0]).H
+            torch.onnx.export(
+                OnnxEncoderWrapper(net).eval(), (dummy[0],), tmps["encoder"], input_names=ENCODER_INPUTS,
+                output_names=ENCODER_OUTPUTS, opset_version=opset, dynamic_axes=dyn(ENCODER_INPUTS + ENCODER_OUTPUTS),
+                dynamo=False, do_constant_folding=True,
+            )
+            torch.onnx.export(
+                OnnxHeadWrapper(net).eval(), (h_dummy, h_dummy), tmps["head"], input_names=HEAD_INPUTS,
+                output_names=HEAD_OUTPUTS, opset_version=opset, dynamic_axes=dyn(HEAD_INPUTS + HEAD_OUTPUTS),
+                dynamo=False, do_constant_folding=True,
+            )
         meta = {
             "model_name": MODEL_NAME,
             "model_version": "untrained",
@@ -197,20 +271,35 @@ def export_network(
             "pose_convention": "T_target_source maps source points into the target frame; quaternion w x y z; canonical frame",
         }
         meta.update(metadata or {})
-        del model.metadata_props[:]
-        for k_, v in meta.items():
-            model.metadata_props.add(key=k_, value=str(v))
-        model.doc_string = "Equi-GSPR registration network (see README)"
-        onnx.save(model, tmp)
-        rep = check_parity(tmp, net, parity_inputs(profile, n, n_random, pairs_json))
+        if split:
+            meta["split_id"] = uuid.uuid4().hex
+        for role, path in tmps.items():
+            model = onnx.load(path)
+            onnx.checker.check_model(model)
+            del model.metadata_props[:]
+            for k_, v in {**meta, **({} if role == "main" else {"split_role": role})}.items():
+                model.metadata_props.add(key=k_, value=str(v))
+            model.doc_string = "Equi-GSPR registration network (see README)" + (
+                "" if role == "main" else f": {role} part of {out_path.name} (see export/onnx_export.py)")
+            onnx.save(model, path)
+        inputs = parity_inputs(profile, n, n_random, pairs_json)
+        rep = check_parity(tmp, net, inputs)
+        if split and not rep.failures:
+            rep.split = check_split_parity(tmps["encoder"], tmps["head"], net, inputs)
         if not rep.ok:
             raise RuntimeError(f"refusing to write {out_path}: {rep}")
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, out_path)
+        for role in ("encoder", "head", "main"):  # main last: a reader never pairs it with older split files
+            if role in tmps:
+                os.chmod(tmps[role], 0o644)  # mkstemp makes it private
+                os.replace(tmps[role], targets[role])
+        if not split:
+            for stale in split_paths(out_path).values():
+                stale.unlink(missing_ok=True)
         return rep
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for path in tmps.values():
+            if os.path.exists(path):
+                os.unlink(path)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -5,7 +5,16 @@ from .config import NetworkConfig
 from .decoder import PoseDecoder
 from .descriptor import PointDescriptor, PointNetDescriptor, SuppliedDescriptor, edge_invariants, point_invariants
 from .egnn_layer import EquivariantGraphLayer, masked_softmax
-from .equigspr import EncoderOutput, EquiGSPR, EquiGSPREncoder, NetworkOutput, OnnxWrapper, count_parameters
+from .equigspr import (
+    EncoderOutput,
+    EquiGSPR,
+    EquiGSPREncoder,
+    NetworkOutput,
+    OnnxEncoderWrapper,
+    OnnxHeadWrapper,
+    OnnxWrapper,
+    count_parameters,
+)
 from .frames import cross, edge_frames, neighbourhood_centre, smooth_normalize
 from .graph import GraphBuilder, ball_query, build_graph, gather_neighbours, knn_graph, masked_mean, mean_weights
 from .losses import registration_loss, rotation_loss, translation_loss
@@ -36,6 +45,8 @@ __all__ = [
     "EncoderOutput",
     "NetworkOutput",
     "OnnxWrapper",
+    "OnnxEncoderWrapper",
+    "OnnxHeadWrapper",
     "count_parameters",
     "PointDescriptor",
     "PointNetDescriptor",

@@ -53,7 +53,9 @@ onnxruntime). Every edge tensor is slot-major, (k, M, ...) with M = B * N
 and means over the neighbours are one MatMul. Geometry works on vectors stored as
 tuples of component planes (:mod:`.frames`, ``vec_``).
 Layer 0 may reuse the neighbour positions and centres that the descriptor computed on
-the same points (``geometry``). Inputs are in length_scale units (the network scales
+the same points (``geometry``). The exported graph computes the frames and invariants
+with two dot products fewer (``_frames_and_scalars_export``, same formulas rearranged;
+eager keeps ``edge_frames_vec`` + ``_edge_scalars``). Inputs are in length_scale units (the network scales
 them once).
 """
 
@@ -63,7 +65,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .frames import Vec, dot_cf, edge_frames_vec, vec_sub
+from .frames import Vec, dot_cf, edge_frames_vec, vec_cross, vec_scale, vec_sub
 from .graph import SlotGraph, gather_slots, gather_slots_cf, slot_centre_cf, slot_graph, slot_mean, slot_sum
 
 __all__ = ["EquivariantGraphLayer", "N_EDGE_SCALARS", "edge_scalars_cf", "masked_softmax"]
@@ -106,6 +108,27 @@ def _edge_scalars(u: Vec, v: Vec, dm: Vec, a: Vec, b: Vec, c: Vec, dim: int) -> 
     vectors as (3, ...) tensors or tuples of components."""
     ua, va, uc = dot_cf(u, a), dot_cf(v, a), dot_cf(u, c)  # each (..., k)
     return torch.stack([ua - va, ua, va, uc, dot_cf(dm, a), dot_cf(dm, b), dot_cf(dm, c)], dim=dim)
+
+
+def _frames_and_scalars_export(xv: Vec, x_nb: Vec, u: Vec, dm: Vec, eps: float) -> tuple[Vec, Vec, Vec, Tensor]:
+    """``edge_frames_vec`` + ``_edge_scalars(dim=0)`` with fewer elementwise ops, for the
+    exported graph (each op there is a kernel launch on a (k, M) tensor). Same function:
+    with d = x_i - x_k = u - v and w = d x u = u x v (v = u - d), r_a = 1 / sqrt(|d|^2 + eps),
+    r_b = 1 / sqrt(|w|^2 + eps): a = r_a d, b = r_b w, u.a - v.a = d.a = r_a |d|^2,
+    v.a = u.a - d.a, and u.c = u.(a x b) = r_a r_b det(u, d, w) = -r_a r_b |w|^2 (since
+    u x d = -w), instead of two more dot products. Float rounding differs from the eager
+    path (which the parity gate checks); the eager numerics are not touched.
+    """
+    d = vec_sub(xv, x_nb)  # x_i - x_k, 3 x (k, M)
+    w = vec_cross(d, u)  # = u x v
+    dd, ww = dot_cf(d, d), dot_cf(w, w)
+    ra, rb = torch.rsqrt(dd + eps), torch.rsqrt(ww + eps)
+    a, b = vec_scale(d, ra), vec_scale(w, rb)
+    c = vec_cross(a, b)
+    ua, dist = dot_cf(u, a), dd * ra
+    uc = -(ra * rb * ww)
+    s = torch.stack([dist, ua, ua - dist, uc, dot_cf(dm, a), dot_cf(dm, b), dot_cf(dm, c)], dim=0)
+    return a, b, c, s
 
 
 class EquivariantGraphLayer(nn.Module):
@@ -186,9 +209,13 @@ class EquivariantGraphLayer(nn.Module):
             x_nb, centre = geometry  # computed on the same x (layer 0: the descriptor's)
         centre_nb = gather_slots_cf(torch.stack(centre, dim=1), graph)  # 3 x (k, M)
         u = vec_sub(xv, centre)  # x_i - m_i, 3 x (M,), broadcast over the slots
-        v = vec_sub(x_nb, centre)  # x_k - m_i, 3 x (k, M)
-        a, b, c = edge_frames_vec(u, v, self.eps)  # 3 x (k, M) each
-        s = _edge_scalars(u, v, vec_sub(centre_nb, centre), a, b, c, dim=0).reshape(N_EDGE_SCALARS, -1)  # (7, E)
+        if torch.jit.is_tracing():
+            a, b, c, s = _frames_and_scalars_export(xv, x_nb, u, vec_sub(centre_nb, centre), self.eps)
+        else:
+            v = vec_sub(x_nb, centre)  # x_k - m_i, 3 x (k, M)
+            a, b, c = edge_frames_vec(u, v, self.eps)  # 3 x (k, M) each
+            s = _edge_scalars(u, v, vec_sub(centre_nb, centre), a, b, c, dim=0)  # (7, k, M)
+        s = s.reshape(N_EDGE_SCALARS, -1)  # (7, E)
 
         # phi_m: SiLU(W_i h_i + b + (W_k h)_k + W_s s_ik) -> Linear -> SiLU, edges slot-major
         node_terms = self.msg_node(h).reshape(-1, 2 * eh)  # (M, 2 eh)

@@ -43,7 +43,10 @@ from .graph import GraphBuilder, gather_slots_cf, slot_centre_cf, slot_graph, sl
 from .lrft import LowRankFeatureTransform
 from .similarity import SimilarityMatcher
 
-__all__ = ["NetworkOutput", "EncoderOutput", "EquiGSPREncoder", "EquiGSPR", "OnnxWrapper", "count_parameters"]
+__all__ = [
+    "NetworkOutput", "EncoderOutput", "EquiGSPREncoder", "EquiGSPR", "OnnxWrapper", "OnnxEncoderWrapper",
+    "OnnxHeadWrapper", "count_parameters",
+]
 
 
 class EncoderOutput(NamedTuple):
@@ -183,6 +186,50 @@ class OnnxWrapper(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         out = self.model(source_points, target_points, source_descriptors, target_descriptors)
         return out.quaternion, out.translation, out.source_features, out.target_features
+
+
+class OnnxEncoderWrapper(nn.Module):
+    """Export view of the encoder of one cloud: forward(points (B, N, 3)) ->
+    (features (B, N, C), H (B, N, C + 3)), the per-cloud half of :class:`OnnxWrapper`.
+
+    With :class:`OnnxHeadWrapper` it splits the exported network in two, so that the
+    source and target encoders (97 % of the work) can run as two concurrent
+    onnxruntime calls on two cores (``service.engine.OnnxEngine``). onnxruntime's own
+    ORT_PARALLEL mode does not do this on CPU: measured (onnxruntime 1.31), every node
+    of two independent branches ran on one thread, also with an explicit two-stream
+    node partition. Encoding each cloud separately is the same function as the
+    siamese batch of :class:`EquiGSPR` (every encoder op is per cloud).
+    """
+
+    output_names = ("features", "H")
+
+    def __init__(self, model: EquiGSPR) -> None:
+        super().__init__()
+        if model.config.descriptor != "pointnet":
+            raise ValueError("the split export supports the pointnet descriptor only")
+        self.model = model
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        enc = self.model.encoder(points)
+        return enc.features, enc.H
+
+
+class OnnxHeadWrapper(nn.Module):
+    """Export view of the rest of the network: forward(source_H (B, N, C + 3),
+    target_H (B, N, C + 3)) -> (quaternion (B, 4), translation (B, 3)): LRFT of each
+    cloud, similarity, determinant check and pose decoder (see :class:`OnnxEncoderWrapper`)."""
+
+    output_names = ("quaternion", "translation")
+
+    def __init__(self, model: EquiGSPR) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, source_H: Tensor, target_H: Tensor) -> tuple[Tensor, Tensor]:
+        m = self.model
+        hs, ht = m.lrft(source_H), m.lrft(target_H)  # (B, N', C + 3) each
+        sim = m.matcher(hs, ht)
+        return m.decoder(sim.s_checked, hs, ht)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:

@@ -132,7 +132,7 @@ def test_shipped_models_are_in_the_installed_package(image) -> None:
     out = _py(image, "import importlib.resources as r; m = r.files('service') / 'models'; "
                      "print(sorted(p.name for p in m.iterdir() if p.name.endswith('.onnx')))")
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "['indoor.onnx', 'outdoor.onnx']"
+    assert out.stdout.strip() == str(sorted(f"{p}{part}.onnx" for p in ("indoor", "outdoor") for part in ("", ".encoder", ".head")))
 
 
 # -- the image's CMD serves --------------------------------------------------------------------

@@ -70,3 +70,81 @@ def test_refuses_to_write_when_parity_fails(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="refusing to write"):
         ex.export_network(net, "indoor", out, n_random=1, pairs_json=None)
     assert not out.exists() and not list(tmp_path.glob("*.onnx"))
+
+
+def test_refuses_to_write_when_split_parity_fails(tmp_path, monkeypatch):
+    net = EquiGSPR(NetworkConfig.for_profile("outdoor")).eval()
+    bad = ex.ParityReport(cases=1, failures=["forced"])
+    monkeypatch.setattr(ex, "check_split_parity", lambda *a, **k: bad)
+    out = tmp_path / "m.onnx"
+    with pytest.raises(RuntimeError, match="refusing to write"):
+        ex.export_network(net, "outdoor", out, n_random=1, pairs_json=None)
+    assert not list(tmp_path.glob("*.onnx"))
+
+
+def test_split_files_metadata_and_parity(exported):
+    profile, net, path, rep = exported
+    files = ex.split_paths(path)
+    assert rep.split is not None and rep.split.ok and rep.split.cases == rep.cases, str(rep)
+    main_meta = {p.key: p.value for p in onnx.load(path).metadata_props}
+    assert main_meta["split_id"]
+    for role, p in files.items():
+        model = onnx.load(p)
+        onnx.checker.check_model(model)
+        meta = {m.key: m.value for m in model.metadata_props}
+        assert meta["split_id"] == main_meta["split_id"] and meta["split_role"] == role
+        assert {k: v for k, v in meta.items() if k != "split_role"} == main_meta  # same settings as the contract
+        assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}
+
+
+def test_engine_split_equals_full_model(exported):
+    from service.engine import OnnxEngine
+
+    profile, net, path, _ = exported
+    full = OnnxEngine(path, providers=["CPUExecutionProvider"], threads=2, split=False)
+    split = OnnxEngine(path, providers=["CPUExecutionProvider"], threads=2)
+    one = OnnxEngine(path, providers=["CPUExecutionProvider"], threads=1)
+    assert split.split and not full.split and not one.split  # default: split on CPU with >= 2 threads
+    assert split.info == full.info
+    rng = np.random.default_rng(2)
+    for b in (1, 3):
+        src = rng.normal(size=(b, 1024, 3)).astype(np.float32)
+        tgt = rng.normal(size=(b, 1024, 3)).astype(np.float32)
+        a, c = full(src, tgt), split(src, tgt)
+        for x, y in zip(a, c):  # same kernels per cloud: the same numbers
+            assert x.shape == y.shape
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
+
+
+def test_engine_ignores_split_files_of_another_export(exported, tmp_path):
+    import shutil
+
+    from service.engine import OnnxEngine
+
+    profile, net, path, _ = exported
+    dst = tmp_path / "m.onnx"
+    shutil.copy(path, dst)
+    for role, p in ex.split_paths(path).items():
+        shutil.copy(p, ex.split_paths(dst)[role])
+    assert OnnxEngine(dst, providers=["CPUExecutionProvider"], threads=2).split
+    # a stale encoder of another export: the contract model alone runs
+    other = onnx.load(ex.split_paths(path)["encoder"])
+    for m in other.metadata_props:
+        if m.key == "split_id":
+            m.value = "another-export"
+    onnx.save(other, ex.split_paths(dst)["encoder"])
+    assert not OnnxEngine(dst, providers=["CPUExecutionProvider"], threads=2).split
+    ex.split_paths(dst)["encoder"].unlink()
+    assert not OnnxEngine(dst, providers=["CPUExecutionProvider"], threads=2, split=True).split
+
+
+def test_export_without_split_removes_stale_split_files(tmp_path):
+    torch.manual_seed(0)
+    net = EquiGSPR(NetworkConfig.for_profile("outdoor")).eval()
+    out = tmp_path / "m.onnx"
+    ex.export_network(net, "outdoor", out, n_random=1, pairs_json=None)
+    assert all(p.exists() for p in ex.split_paths(out).values())
+    rep = ex.export_network(net, "outdoor", out, n_random=1, pairs_json=None, split=False)
+    assert rep.ok and rep.split is None and out.exists()
+    assert not any(p.exists() for p in ex.split_paths(out).values())
+    assert "split_id" not in {p.key for p in onnx.load(out).metadata_props}

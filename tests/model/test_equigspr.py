@@ -6,7 +6,15 @@ import pytest
 import torch
 
 from model.geometry.transforms import random_rotation, rotation_angle_deg
-from model.network import EquiGSPR, NetworkConfig, OnnxWrapper, count_parameters, registration_loss
+from model.network import (
+    EquiGSPR,
+    NetworkConfig,
+    OnnxEncoderWrapper,
+    OnnxHeadWrapper,
+    OnnxWrapper,
+    count_parameters,
+    registration_loss,
+)
 from model.network.rotations import quaternion_to_matrix
 from tests.model.equivariance import assert_invariant
 from tests.model.test_frames import degenerate_clouds
@@ -197,3 +205,44 @@ def test_onnx_wrapper_exports_and_matches(rng):
     for g, r in zip(got, ref):
         np.testing.assert_allclose(g, r.numpy(), atol=1e-4, rtol=1e-4)
     assert math.isclose(float(np.linalg.norm(got[0], axis=-1).max()), 1.0, abs_tol=1e-5)
+
+
+@pytest.mark.parametrize("graph", ["knn", "ball"])
+def test_split_export_views_compose_to_the_network(rng, graph):
+    """Encoder per cloud + head (the engine's split execution) is the network's function."""
+    torch.manual_seed(0)
+    model = EquiGSPR(small_config(graph=graph, radius=0.45, length_scale=0.15)).double().eval()
+    src, tgt = pair(rng, batch=2)
+    with torch.no_grad():
+        ref = OnnxWrapper(model)(src, tgt)
+        enc = OnnxEncoderWrapper(model)
+        fs, hs = enc(src)
+        ft, ht = enc(tgt)
+        q, t = OnnxHeadWrapper(model)(hs, ht)
+    for g, r in zip((q, t, fs, ft), ref):
+        torch.testing.assert_close(g, r, atol=1e-10, rtol=1e-10)
+
+
+def test_split_export_needs_pointnet_descriptor():
+    model = EquiGSPR(small_config(descriptor="supplied", supplied_dim=5))
+    with pytest.raises(ValueError, match="pointnet"):
+        OnnxEncoderWrapper(model)
+
+
+def test_export_frames_and_scalars_match_eager_formulas():
+    """The exported layer's fewer-op frames and invariants (egnn_layer._frames_and_scalars_export)."""
+    from model.network.egnn_layer import _edge_scalars, _frames_and_scalars_export
+    from model.network.frames import edge_frames_vec, vec_sub
+
+    g = torch.Generator().manual_seed(0)
+    k, m = 8, 300
+    xv, cen = (tuple(torch.randn(m, generator=g, dtype=torch.float64) for _ in range(3)) for _ in range(2))
+    x_nb, c_nb = (tuple(torch.randn(k, m, generator=g, dtype=torch.float64) for _ in range(3)) for _ in range(2))
+    x_nb = tuple(torch.where(torch.arange(m) < 10, xv[j], x_nb[j]) for j in range(3))  # coincident edges too
+    u, dm = vec_sub(xv, cen), vec_sub(c_nb, cen)
+    a, b, c = edge_frames_vec(u, vec_sub(x_nb, cen), 1e-6)
+    s = _edge_scalars(u, vec_sub(x_nb, cen), dm, a, b, c, dim=0)
+    a2, b2, c2, s2 = _frames_and_scalars_export(xv, x_nb, u, dm, 1e-6)
+    for p, q in zip(a + b + c, a2 + b2 + c2):
+        torch.testing.assert_close(p, q, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(s, s2, atol=1e-12, rtol=1e-12)
