@@ -105,23 +105,28 @@ def _decode_array(arr: PointArray, name: str, settings: Settings) -> tuple[np.nd
     return pts, origin
 
 
-def _decode_request(req: RegisterRequest, settings: Settings) -> PairInput:
-    src, so = _decode_array(req.source, "source", settings)
-    tgt, to = _decode_array(req.target, "target", settings)
-    return PairInput(src, tgt, so, to, "source.data", "target.data")
-
-
 def _options(req: RegisterRequest) -> RegisterOptions:
     # only the options travel on: the base64 strings are freed as soon as they are decoded
     return RegisterOptions(profile=req.profile, refine=req.refine, solver=req.solver)
 
 
-def _parse_json_request(body: bytes, settings: Settings) -> tuple[RegisterOptions, PairInput]:
+def _parse_json_request(body: bytes) -> RegisterRequest:
     try:
-        req = RegisterRequest.model_validate_json(body)
+        return RegisterRequest.model_validate_json(body)
     except ValidationError as exc:
         raise from_validation_error(exc) from None
-    return _options(req), _decode_request(req, settings)
+
+
+async def _decode_pair(registrar: Registrar, req: RegisterRequest, settings: Settings) -> PairInput:
+    """Both clouds of a request, decoded at the same time in two worker threads (zstd,
+    lz4 and numpy release the GIL); a bad source is reported before a bad target."""
+    src, tgt = await asyncio.gather(registrar.run_cpu(_decode_array, req.source, "source", settings),
+                                    registrar.run_cpu(_decode_array, req.target, "target", settings),
+                                    return_exceptions=True)
+    for r in (src, tgt):
+        if isinstance(r, BaseException):
+            raise r
+    return PairInput(src[0], tgt[0], src[1], tgt[1], "source.data", "target.data")
 
 
 def _read_upload(name: str, filename: str | None, data: bytes, settings: Settings) -> np.ndarray:
@@ -225,8 +230,11 @@ async def register(
     if _is_json(media):
         body = await _read_body(request)
         t_start = time.perf_counter()
-        options, pair = await registrar.run_cpu(_parse_json_request, body, settings)
-        del body  # decoded: free it while the pair is registered
+        req = await registrar.run_cpu(_parse_json_request, body)
+        del body  # parsed: free it while the pair is decoded and registered
+        options = _options(req)
+        pair = await _decode_pair(registrar, req, settings)
+        del req  # the base64 strings go as soon as both clouds are decoded
     elif media == "multipart/form-data":
         t_start = time.perf_counter()  # multipart parsing streams the body: it counts as decode
         options, pair = await _parse_multipart(request, settings, registrar)
@@ -287,7 +295,7 @@ async def register_batch(
                 finally:
                     del item
                 try:
-                    pair = await registrar.run_cpu(_decode_request, req, settings)
+                    pair = await _decode_pair(registrar, req, settings)
                     options = _options(req)
                     del req
                     decode_ms = (time.perf_counter() - t_item) * 1e3
