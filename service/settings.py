@@ -75,7 +75,7 @@ class Settings(BaseSettings):
     blas_threads: int = Field(
         1, ge=0, description="Threads numpy's BLAS may use inside one CPU stage (0: the library's default, one per "
         "core). 1: requests already run in parallel worker threads next to onnxruntime, and small matrix "
-        "products with more BLAS threads only contend (measured: `benchmarks/geometry_speed.py`).")
+        "products with more BLAS threads only contend under load (`model/geometry/threads.py`).")
     cpu_threads: int = Field(
         default_factory=_default_cpu_threads, ge=1,
         description="Worker threads for the CPU stages (decode, preprocess, solve, refine) that run off the event "

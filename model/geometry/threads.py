@@ -3,10 +3,11 @@
 Why: numpy's OpenBLAS starts a thread per core for every matrix product, and the
 products here are small (1024 x 32 feature similarities, 3 x 3 Kabsch problems). In the
 service they run next to onnxruntime's threads and other requests, and there the extra
-BLAS threads only contend: on the busy 2-core development machine one 1024 x 32 x 1024
-product took 16 ms with OpenBLAS's default threads and 1.1 ms with one thread
-(``benchmarks/geometry_speed.py`` measures it). Concurrency comes from running
-requests in parallel worker threads instead.
+BLAS threads only contend. On the 2-core development machine, with another job on one
+core, one 1024 x 32 x 1024 product took 16 ms with OpenBLAS's default threads and 1.1 ms
+with one thread. On the idle machine the two settings are within noise of each other
+(``benchmarks/geometry_speed.py --blas-threads 0`` against ``1``, ``docs/benchmarks.md``).
+Concurrency comes from running requests in parallel worker threads instead.
 """
 
 from __future__ import annotations
