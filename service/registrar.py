@@ -326,8 +326,11 @@ class Registrar:
             else:
                 log.warning("refinement diverged; returning the solver's pose (refined=false)")
         t2 = time.perf_counter()
-        tree = cache.get("tree") or cKDTree(pair.target.voxels)
-        fitness, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, pair.profile.tau, tree)
+        if refined and "fitness_refined" in info:  # the hybrid solver scored this very pose
+            fitness, rmse = float(info["fitness_refined"]), float(info["rmse_refined"])
+        else:
+            tree = cache.get("tree") or cKDTree(pair.target.voxels)
+            fitness, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, pair.profile.tau, tree)
         if fitness < min_fitness:
             raise RegistrationFailed(
                 f"no reliable pose: only {100 * fitness:.1f} % of the source lies within {pair.profile.tau:g} m of the "
@@ -341,8 +344,9 @@ class Registrar:
             "inlier_rmse": float(rmse) if math.isfinite(rmse) else None,
             "solver": solver,
             "refined": refined,
-            "solve_ms": (t1 - t0) * 1e3,
-            "refine_ms": (t2 - t1) * 1e3,
+            # ICP inside the solver (hybrid) is booked as refinement
+            "solve_ms": (t1 - t0) * 1e3 - float(info.get("refine_ms", 0.0)),
+            "refine_ms": (t2 - t1) * 1e3 + float(info.get("refine_ms", 0.0)),
         }
 
 

@@ -59,7 +59,7 @@ class RegisterOptions(BaseModel):
     refine: Optional[bool] = Field(
         None, description="run ICP refinement after the solver; default: the server's `refine_default`")
     solver: Optional[SolverName] = Field(
-        None, description="pose solver; default: the server's `default_solver`, else the profile's (indoor `hybrid`, outdoor `correspondence`)")
+        None, description="pose solver; default: the server's `default_solver`, else the profile's (`hybrid` for both)")
 
 
 class RegisterRequest(RegisterOptions):

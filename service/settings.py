@@ -113,8 +113,7 @@ class Settings(BaseSettings):
     default_profile: Literal["indoor", "outdoor"] = Field("indoor", description="Profile used when a request names none (e.g. `curl -F source=@a.ply -F target=@b.ply`).")
     default_solver: Literal["regression", "correspondence", "auto", "fpfh", "hybrid"] | None = Field(
         None, description="Solver used when a request names none, for every profile. Unset: each profile's "
-        "measured default (`model.geometry.registration.DEFAULT_SOLVERS`: indoor `hybrid`, outdoor "
-        "`correspondence`; `docs/results.md`).")
+        "measured default (`model.geometry.registration.DEFAULT_SOLVERS`: `hybrid` for both; `docs/results.md`).")
     min_fitness: float = Field(
         MIN_FITNESS, ge=0.0, le=1.0, description="Fitness (share of source voxels within the profile's tau of the target) "
         "below which no pose is returned: the request gets 422 `registration_failed` instead of a pose that is "

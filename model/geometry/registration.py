@@ -18,11 +18,13 @@ Solvers:
   neighbours, the same robust Kabsch. The classical baseline, computed in-process.
 - ``hybrid``: the ``correspondence`` candidate refined by ICP; unless its fitness reaches
   ``HYBRID_ACCEPT_FITNESS``, also the ``fpfh`` candidate, and the one with the higher
-  fitness after refinement wins. Decision: the default indoors.
-  Reason: on the real indoor pairs the network's features, trained on synthetic rooms
-  only, give 1-4 % inlier matches and the network alone registers 2 in 3 cases, while
-  the classical candidate recovers the rest (``docs/results.md``); outdoors the network
-  alone registers every case, so the default there stays ``correspondence``.
+  fitness after refinement wins. Decision: the default of both profiles. Reason: on
+  the real indoor pairs the network's features, trained on synthetic rooms only, give
+  0-4 % inlier matches and the network alone registers 2 in 3 cases, while the
+  classical candidate recovers the rest (``docs/results.md``). Outdoors the network
+  alone registers every case, and ``hybrid`` then costs nothing over
+  ``correspondence`` (the network's pose passes the test); the classical candidate is
+  a fallback for LiDAR the network was not trained for.
 Refinement: point-to-plane ICP on the voxelised clouds (``icp.point_to_plane_icp``).
 """
 
@@ -47,7 +49,7 @@ SolverName = Literal["regression", "correspondence", "auto", "fpfh", "hybrid"]
 SOLVERS: tuple[str, ...] = ("regression", "correspondence", "auto", "fpfh", "hybrid")
 DEFAULT_SOLVER: SolverName = "correspondence"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
-DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "correspondence"}
+DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: below this fitness the service withholds the pose (422 registration_failed): on the
 #: real pairs correct poses scored >= 0.54, wrong ones <= 0.28 (docs/results.md), and
 #: 0.2 keeps correct poses of scans that overlap by about a third
@@ -199,7 +201,8 @@ def solve(
 
     Returns (T_target_source, info) with info holding correspondence statistics; the
     ``hybrid`` solver also puts its ICP-refined pose in ``info["T_refined"]`` (which
-    ``refined_pose`` then reuses). ``cache`` shares the target's KD-tree and normals with
+    ``refined_pose`` then reuses) and the time of its ICP runs in ``info["refine_ms"]``
+    (which callers count as refinement, not as solving). ``cache`` shares the target's KD-tree and normals with
     the refinement.
     """
     if solver == "regression":
@@ -227,19 +230,24 @@ def solve(
         cache = {} if cache is None else cache
         tree = target_index(pair, cache).tree
         best = None
+        refine_ms = 0.0
         for name in ("correspondence", "fpfh"):
             if best is not None and best[0] >= HYBRID_ACCEPT_FITNESS:
                 break  # the network's pose is good enough: skip the classical candidate
             T, info = solve(pair, out, index, name, cache)
             if not np.isfinite(T).all():
                 continue
+            t0 = time.perf_counter()
             T_ref, _ = refine(pair, T, cache)
-            fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T_ref, pair.profile.tau, tree)
+            refine_ms += (time.perf_counter() - t0) * 1e3
+            fit, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T_ref, pair.profile.tau, tree)
             if best is None or fit > best[0]:
-                best = (fit, T, {**info, "chosen": name, "T_refined": T_ref, "fitness_refined": fit})
+                best = (fit, T, {**info, "chosen": name, "T_refined": T_ref, "fitness_refined": fit,
+                                 "rmse_refined": rmse})
         if best is None:
-            return np.full((4, 4), np.nan), {}
-        return best[1], best[2]
+            return np.full((4, 4), np.nan), {"refine_ms": refine_ms}
+        # the ICP runs inside this solver; callers book its time as refinement
+        return best[1], {**best[2], "refine_ms": refine_ms}
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
 
 
@@ -309,9 +317,10 @@ def register(
     tree = cache.get("tree") or cKDTree(pair.target.voxels)
     fitness, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, prof.tau, tree)
     t5 = time.perf_counter()
+    inner = float(info.get("refine_ms", 0.0))  # ICP inside the solver (hybrid)
     timings.update(
-        preprocess=(t1 - t0) * 1e3, inference=(t2 - t1) * 1e3, solve=(t3 - t2) * 1e3,
-        refine=(t4 - t3) * 1e3, score=(t5 - t4) * 1e3, total=(t5 - t0) * 1e3,
+        preprocess=(t1 - t0) * 1e3, inference=(t2 - t1) * 1e3, solve=(t3 - t2) * 1e3 - inner,
+        refine=(t4 - t3) * 1e3 + inner, score=(t5 - t4) * 1e3, total=(t5 - t0) * 1e3,
     )
     return RegistrationResult(
         T_target_source=T, fitness=fitness, inlier_rmse=rmse, solver=solver,

@@ -88,7 +88,9 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
             rows.append({
                 "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
                 "time_ms": (t1 - t0 + t2 - t1 + t4 - t3 + t5 - t4) * 1e3,
-                "network_ms": (t2 - t1) * 1e3, "solve_ms": (t4 - t3) * 1e3, "icp_ms": (t5 - t4) * 1e3,
+                # ICP inside a solver (hybrid) counts as ICP, not as solving
+                "network_ms": (t2 - t1) * 1e3, "solve_ms": (t4 - t3) * 1e3 - info.get("refine_ms", 0.0),
+                "icp_ms": (t5 - t4) * 1e3 + info.get("refine_ms", 0.0),
             })
     return rows
 
