@@ -312,7 +312,7 @@ class Registrar:
             if not all(np.isfinite(a).all() for a in needed):
                 raise RegistrationFailed("the network gave non-finite outputs for this pair")
             cache: dict = {}
-            T, info = solve(pair, out, 0, solver, cache)
+            T, info = solve(pair, out, 0, solver, cache, refine_candidates=refine_pose)
         if not np.isfinite(T).all():
             raise RegistrationFailed(f"the {solver} solver found no valid pose for this pair")
         T = _nearest_rigid(T)
