@@ -42,7 +42,7 @@ from .correspondence import consistent_pose, mutual_matches
 from .fpfh import fpfh
 from .icp import IcpResult, TargetIndex, estimate_normals, point_to_plane_icp
 from .metrics import fitness_and_rmse
-from .preprocess import N_POINTS, PreparedPair, prepare_pair
+from .preprocess import N_POINTS, PreparedPair, prepare_pair, voxel_downsample
 from .profiles import Profile, get_profile
 from .transforms import make_transform, matrix_to_quaternion, quaternion_to_matrix
 
@@ -62,6 +62,10 @@ HYBRID_ACCEPT_FITNESS = 0.5
 #: FPFH: feature radius in profile voxels, and the most voxels per cloud that are matched
 FPFH_RADIUS_VOXELS = 7.5
 FPFH_MAX_POINTS = 6000
+#: clouds with more voxels than this are described on a coarser grid (memory bound)
+FPFH_MAX_DESCRIBED = 60000
+#: at most this many mutual matches go to the robust solver (its work is K x K)
+FPFH_MAX_MATCHES = 3000
 
 __all__ = [
     "EngineOutput",
@@ -157,25 +161,34 @@ def default_solver(profile: str) -> str:
     return DEFAULT_SOLVERS.get(profile, DEFAULT_SOLVER)
 
 
-def _fpfh_cloud(voxels: np.ndarray, voxel_size: float, index: TargetIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(points, FPFH) of the voxelised cloud, at most ``FPFH_MAX_POINTS`` rows of it.
+def _fpfh_cloud(
+    voxels: np.ndarray, voxel_size: float, index: TargetIndex | None = None,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(points, FPFH, grid size) of the voxelised cloud, at most ``FPFH_MAX_POINTS`` rows.
 
-    Descriptors are computed on every voxel (a neighbourhood needs all its points);
-    a cloud with more voxels keeps an even stride of them for matching. ``index``
+    Descriptors are computed on every voxel (a neighbourhood needs all its points), or
+    on a coarser grid above ``FPFH_MAX_DESCRIBED`` voxels; a cloud with more than
+    ``FPFH_MAX_POINTS`` keeps an even stride of them for matching. ``index``
     (the target's): its tree and normals are used, and its normals then serve ICP.
     """
-    if index is not None:
+    pts = np.asarray(voxels, np.float64)
+    grid = voxel_size
+    while len(pts) > FPFH_MAX_DESCRIBED:
+        # a huge scan (a building at 5 cm): describe a coarser grid, so memory and time
+        # stay bounded; surfaces: 1.5x the voxel gives about 1 / 2.25 of the points
+        grid *= 1.5
+        pts = voxel_downsample(voxels, grid)[0].astype(np.float64)
+    if index is not None and len(pts) == len(index.points):
         pts, tree = index.points, index.tree
         normals = index.normals(np.arange(len(pts)))
     else:
-        pts = np.asarray(voxels, np.float64)
         tree = cKDTree(pts)
         normals = estimate_normals(pts, tree=tree)
-    desc = fpfh(pts, normals, FPFH_RADIUS_VOXELS * voxel_size, tree=tree)
+    desc = fpfh(pts, normals, FPFH_RADIUS_VOXELS * grid, tree=tree)
     if len(pts) > FPFH_MAX_POINTS:
         rows = np.linspace(0, len(pts) - 1, FPFH_MAX_POINTS).astype(np.int64)
         pts, desc = pts[rows], desc[rows]
-    return pts, desc
+    return pts, desc, grid
 
 
 def fpfh_pose(pair: PreparedPair, cache: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -185,12 +198,15 @@ def fpfh_pose(pair: PreparedPair, cache: dict | None = None) -> tuple[np.ndarray
     least distinctive ones (every planar patch has nearly the same histogram).
     """
     vs = pair.profile.voxel_size
-    S, f_src = _fpfh_cloud(pair.source.voxels, vs)
-    T, f_tgt = _fpfh_cloud(pair.target.voxels, vs, target_index(pair, cache))
+    S, f_src, g_src = _fpfh_cloud(pair.source.voxels, vs)
+    T, f_tgt, g_tgt = _fpfh_cloud(pair.target.voxels, vs, target_index(pair, cache))
     i, j, score = mutual_matches(f_src, f_tgt)
+    if len(i) > FPFH_MAX_MATCHES:  # bound the solver's K x K work: an even spread, not the most similar
+        keep = np.sort(np.argsort(i, kind="stable")[np.linspace(0, len(i) - 1, FPFH_MAX_MATCHES).astype(np.int64)])
+        i, j, score = i[keep], j[keep], score[keep]
     # voxel centroids of two independent grids: true partners lie up to about a voxel
     # apart, plus the noise of the centroids
-    est = consistent_pose(S[i], T[j], inlier_threshold=2.25 * vs,
+    est = consistent_pose(S[i], T[j], inlier_threshold=2.25 * max(g_src, g_tgt),
                           weights=np.maximum(score, 1e-3), n_seeds=128, n_random=512)
     return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
 

@@ -75,3 +75,39 @@ def test_fpfh_and_hybrid_solvers_register_real_pairs_without_a_useful_network(re
         assert translation_error_m(T, T_gt) < prof.max_te_m, solver
         if solver == "hybrid":
             assert info["chosen"] == "fpfh" and "T_refined" in info
+
+
+def test_a_huge_cloud_is_described_on_a_coarser_grid(real_pairs, monkeypatch):
+    """Above FPFH_MAX_DESCRIBED voxels the descriptors use a coarser grid (bounded
+    memory) and the pose is still found."""
+    import model.geometry.registration as reg
+
+    pair = next(p for p in real_pairs if p["id"] == "indoor-1-0")
+    prof = PROFILES["indoor"]
+    prepared = prepare_pair(read_points(pair["source_path"]), read_points(pair["target_path"]), prof)
+    sizes = []
+    real_fpfh = reg.fpfh
+    monkeypatch.setattr(reg, "fpfh", lambda P, *a, **k: (sizes.append(len(P)), real_fpfh(P, *a, **k))[1])
+    monkeypatch.setattr(reg, "FPFH_MAX_DESCRIBED", 3000)  # the fragments have about 5100 voxels
+    cache: dict = {}
+    T, info = solve(prepared, NoNetwork()(prepared.source.points[None], prepared.target.points[None]), 0, "fpfh", cache)
+    assert len(sizes) == 2 and max(sizes) <= 3000
+    T = refined_pose(prepared, T, info, cache)
+    assert rotation_error_deg(T, pair["T"]) < prof.max_re_deg and translation_error_m(T, pair["T"]) < prof.max_te_m
+
+
+def test_matches_beyond_the_solver_bound_are_thinned_evenly(real_pairs, monkeypatch):
+    import model.geometry.registration as reg
+
+    pair = next(p for p in real_pairs if p["id"] == "indoor-1-0")
+    prof = PROFILES["indoor"]
+    prepared = prepare_pair(read_points(pair["source_path"]), read_points(pair["target_path"]), prof)
+    seen = []
+    real = reg.consistent_pose
+    monkeypatch.setattr(reg, "consistent_pose", lambda src, *a, **k: (seen.append(len(src)), real(src, *a, **k))[1])
+    monkeypatch.setattr(reg, "FPFH_MAX_MATCHES", 400)  # the pair has about 1300 mutual matches
+    cache: dict = {}
+    T, info = solve(prepared, NoNetwork()(prepared.source.points[None], prepared.target.points[None]), 0, "fpfh", cache)
+    assert seen == [400]
+    T = refined_pose(prepared, T, info, cache)
+    assert rotation_error_deg(T, pair["T"]) < prof.max_re_deg and translation_error_m(T, pair["T"]) < prof.max_te_m
