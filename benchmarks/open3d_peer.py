@@ -3,9 +3,14 @@
 Same cases as ``equigspr evaluate`` (``model.data.cases.real_cases``: the real pairs under
 known random motions, same seed), same preprocessing (``prepare_pair``: the network's
 1024 points), same metrics (``model.geometry.metrics.evaluate_pair`` on the voxelised
-clouds). FPFH radius 5x and normal radius 2x the sample spacing; RANSAC on mutual
-feature matches off, distance threshold 1.5x the sample spacing (the same inlier
-threshold as our correspondence solver), 10k and 100k iterations, confidence 0.999.
+clouds). RANSAC on feature matches (mutual filter off), 10k and 100k iterations,
+confidence 0.999, edge-length and distance checkers.
+
+Radii and threshold are in sample spacings of the 1024 points (at least one voxel). The
+defaults (normals 3, FPFH 15, threshold 2.5) were tuned on these same cases at 10k and
+100k iterations, which favours the peer. Open3D's tutorial values (normals 2, FPFH 5,
+threshold 1.5) reach 13 % indoor and 22.5 % outdoor here; the tuned ones about 80 % and
+50 % at 100k (``docs/results.md``).
 
 Open3D is a benchmark-only dependency (never needed to serve); it needs Debian's
 libusb-1.0-0. Run in an environment that has it, with this repository on PYTHONPATH:
@@ -34,11 +39,11 @@ from model.geometry.registration import sample_spacing
 from model.training.evaluate import DEFAULT_PAIRS, markdown_table, summarise
 
 
-def fpfh(points: np.ndarray, spacing: float):
+def fpfh(points: np.ndarray, spacing: float, normal_radius: float, feature_radius: float):
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * spacing, max_nn=30))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius * spacing, max_nn=30))
     f = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * spacing, max_nn=100))
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius * spacing, max_nn=100))
     return pcd, f
 
 
@@ -58,6 +63,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--iterations", type=int, nargs="+", default=[10_000, 100_000])
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--normal-radius", type=float, default=3.0, help="in sample spacings")
+    ap.add_argument("--feature-radius", type=float, default=15.0, help="FPFH radius, in sample spacings")
+    ap.add_argument("--threshold", type=float, default=2.5, help="RANSAC inlier distance, in sample spacings")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     o3d.utility.random.seed(args.seed)
@@ -68,13 +76,13 @@ def main() -> None:
         t0 = time.perf_counter()
         pair = prepare_pair(src, tgt, prof, source_origin=origin)
         sp = max(sample_spacing(pair.source.caller_points), prof.voxel_size)
-        ps, fs = fpfh(pair.source.caller_points, sp)
-        pt, ft = fpfh(pair.target.caller_points, sp)
+        ps, fs = fpfh(pair.source.caller_points, sp, args.normal_radius, args.feature_radius)
+        pt, ft = fpfh(pair.target.caller_points, sp, args.normal_radius, args.feature_radius)
         t1 = time.perf_counter()
         tree = cKDTree(pair.target.voxels)
         for it in args.iterations:
             t2 = time.perf_counter()
-            T = ransac(ps, pt, fs, ft, 1.5 * sp, it)
+            T = ransac(ps, pt, fs, ft, args.threshold * sp, it)
             t3 = time.perf_counter()
             m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
             rows.append({"case": case.id, "profile": case.profile, "method": f"open3d-fpfh-ransac-{it // 1000}k",

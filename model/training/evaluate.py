@@ -110,7 +110,8 @@ def summarise(rows: list[dict], group: str = "") -> list[dict]:
             "F1": float(np.mean([r["f1"] for r in rs])),
             "time_ms": float(np.median([r["time_ms"] for r in rs])),
             # the budget: network plus solver (preprocessing and ICP excluded)
-            "net_solve_ms": float(np.median([r["network_ms"] + r["solve_ms"] for r in rs])),
+            "net_solve_ms": float(np.median([r["network_ms"] + r["solve_ms"] for r in rs]))
+            if all("network_ms" in r for r in rs) else float("nan"),  # (peer rows have no network)
         })
     return out
 
