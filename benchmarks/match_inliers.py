@@ -53,10 +53,11 @@ def main() -> None:
         thr = 1.5 * max(reg.sample_spacing(sp), pair.profile.voxel_size)  # as correspondence_pose
         net = inlier_share(sp[i], tp[j], case.T_target_source, thr)
         vs = pair.profile.voxel_size
-        S, fs, _ = reg._fpfh_cloud(pair.source.voxels, vs)
-        Tv, ft, _ = reg._fpfh_cloud(pair.target.voxels, vs)
+        grid = reg._fpfh_grid(vs, len(pair.source.voxels), len(pair.target.voxels))
+        S, fs = reg._fpfh_cloud(pair.source.voxels, vs, grid)
+        Tv, ft = reg._fpfh_cloud(pair.target.voxels, vs, grid)
         a, b, _ = mutual_matches(fs, ft)
-        fp = inlier_share(S[a], Tv[b], case.T_target_source, 2.25 * vs)  # as fpfh_pose
+        fp = inlier_share(S[a], Tv[b], case.T_target_source, 2.25 * grid)  # as fpfh_pose
         print(f"| {case.id} | {len(i)} | {100 * net:.1f} | {len(a)} | {100 * fp:.1f} |")
 
 

@@ -309,10 +309,19 @@ class Registrar:
         t0 = time.perf_counter()
         with np.errstate(all="ignore"):
             needed = (out.quaternion, out.translation) if solver == "regression" else (out.source_features, out.target_features)
-            if not all(np.isfinite(a).all() for a in needed):
-                raise RegistrationFailed("the network gave non-finite outputs for this pair")
+            if solver != "fpfh" and not all(np.isfinite(a).all() for a in needed):
+                if solver != "hybrid":
+                    raise RegistrationFailed("the network gave non-finite outputs for this pair")
+                log.warning("non-finite network features: the hybrid solver falls back to its FPFH candidate")
+                solver_run = "fpfh"  # the network cannot help; the classical candidate can
+            else:
+                solver_run = solver
             cache: dict = {}
-            T, info = solve(pair, out, 0, solver, cache, refine_candidates=refine_pose)
+            try:
+                T, info = solve(pair, out, 0, solver_run, cache, refine_candidates=refine_pose)
+            except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # degenerate geometry
+                log.warning("solver failed numerically", exc_info=True)
+                raise RegistrationFailed(f"the {solver} solver failed on this pair ({exc})") from None
         if not np.isfinite(T).all():
             raise RegistrationFailed(f"the {solver} solver found no valid pose for this pair")
         T = _nearest_rigid(T)
@@ -320,7 +329,11 @@ class Registrar:
         refined = False
         if refine_pose:
             with np.errstate(all="ignore"):
-                T_ref = refined_pose(pair, T, info, cache)
+                try:
+                    T_ref = refined_pose(pair, T, info, cache)
+                except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+                    log.warning("refinement failed numerically", exc_info=True)
+                    T_ref = np.full((4, 4), np.nan)
             if np.isfinite(T_ref).all():
                 T, refined = _nearest_rigid(T_ref), True
             else:

@@ -40,8 +40,8 @@ def fpfh(
     """
     P = np.asarray(points, np.float64)
     m = len(P)
-    if m == 0:
-        return np.zeros((0, 3 * BINS), np.float32)
+    if m < 2:  # no pairs at all
+        return np.zeros((m, 3 * BINS), np.float32)
     tree = tree if tree is not None else cKDTree(P)
     k = min(max_neighbours + 1, m)
     dist, nb = tree.query(P, k=k, distance_upper_bound=radius)  # (m, k), the point itself first

@@ -25,7 +25,9 @@ Solvers:
   alone registers every case, and ``hybrid`` then costs nothing over
   ``correspondence`` (the network's pose passes the test); the classical candidate is
   a fallback for LiDAR the network was not trained for. Without refinement (a request
-  with ``refine=false``) the candidates are compared unrefined.
+  with ``refine=false``) both candidates are always computed and compared unrefined:
+  unrefined fitness does not separate right from wrong poses (wrong ones scored up to
+  0.78), so the early acceptance would keep wrong network poses.
 Refinement: point-to-plane ICP on the voxelised clouds (``icp.point_to_plane_icp``).
 """
 
@@ -52,14 +54,18 @@ DEFAULT_SOLVER: SolverName = "correspondence"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
 DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: below this fitness the service withholds the pose (422 registration_failed): on the
-#: real pairs correct poses scored >= 0.54, wrong ones <= 0.28 (docs/results.md), and
-#: 0.2 keeps correct poses of scans that overlap by about a third
+#: real pairs, after ICP, correct poses scored >= 0.54 and wrong ones of the hybrid and
+#: fpfh solvers <= 0.28 (of correspondence+icp <= 0.35; docs/results.md), and 0.2
+#: keeps correct poses of scans that overlap by about a third. Unrefined poses are not
+#: separated by fitness at all (wrong ones up to 0.78): the floor catches only scans
+#: that do not overlap there
 MIN_FITNESS = 0.2
 #: hybrid: a network pose with at least this fitness after ICP is kept without computing
 #: the FPFH candidate (half the source within tau: wrong poses scored <= 0.28 on the real
 #: pairs); below it both candidates are refined and the fitter one wins
 HYBRID_ACCEPT_FITNESS = 0.5
-#: FPFH: feature radius in profile voxels, and the most voxels per cloud that are matched
+#: FPFH: feature radius in profile voxels, and the most source points that are matched
+#: (against every described target point)
 FPFH_RADIUS_VOXELS = 7.5
 FPFH_MAX_POINTS = 6000
 #: clouds with more voxels than this are described on a coarser grid (memory bound)
@@ -161,52 +167,67 @@ def default_solver(profile: str) -> str:
     return DEFAULT_SOLVERS.get(profile, DEFAULT_SOLVER)
 
 
-def _fpfh_cloud(
-    voxels: np.ndarray, voxel_size: float, index: TargetIndex | None = None,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """(points, FPFH, grid size) of the voxelised cloud, at most ``FPFH_MAX_POINTS`` rows.
-
-    Descriptors are computed on every voxel (a neighbourhood needs all its points), or
-    on a coarser grid above ``FPFH_MAX_DESCRIBED`` voxels; a cloud with more than
-    ``FPFH_MAX_POINTS`` keeps an even stride of them for matching. ``index``
-    (the target's): its tree and normals are used, and its normals then serve ICP.
-    """
-    pts = np.asarray(voxels, np.float64)
-    grid = voxel_size
-    while len(pts) > FPFH_MAX_DESCRIBED:
-        # a huge scan (a building at 5 cm): describe a coarser grid, so memory and time
-        # stay bounded; surfaces: 1.5x the voxel gives about 1 / 2.25 of the points
+def _fpfh_grid(voxel_size: float, *counts: int) -> float:
+    """One grid for both clouds (descriptors at different scales do not match): the
+    profile's voxel, coarsened by 1.5x until the larger cloud would have at most
+    ``FPFH_MAX_DESCRIBED`` voxels (a surface keeps about 1 / 2.25 per step)."""
+    grid, n = voxel_size, max(counts)
+    while n > FPFH_MAX_DESCRIBED:
         grid *= 1.5
+        n /= 2.25
+    return grid
+
+
+def _fpfh_cloud(
+    voxels: np.ndarray, voxel_size: float, grid: float, index: TargetIndex | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(points, FPFH) of the voxelised cloud described on ``grid`` (>= the voxel size).
+
+    Normals are oriented towards the cloud's centroid before describing: FPFH depends
+    on their signs, and eigenvectors come with arbitrary ones (the centroid moves with
+    the cloud, so the orientation is the same under any rigid motion). ``index`` (the
+    target's, when the grid is the profile's voxel): its tree and normals are reused,
+    and those normals then serve ICP.
+    """
+    if grid > voxel_size * (1 + 1e-9):
         pts = voxel_downsample(voxels, grid)[0].astype(np.float64)
-    if index is not None and len(pts) == len(index.points):
+        index = None
+    else:
+        pts = np.asarray(voxels, np.float64)
+    if index is not None:
         pts, tree = index.points, index.tree
         normals = index.normals(np.arange(len(pts)))
     else:
         tree = cKDTree(pts)
         normals = estimate_normals(pts, tree=tree)
-    desc = fpfh(pts, normals, FPFH_RADIUS_VOXELS * grid, tree=tree)
-    if len(pts) > FPFH_MAX_POINTS:
-        rows = np.linspace(0, len(pts) - 1, FPFH_MAX_POINTS).astype(np.int64)
-        pts, desc = pts[rows], desc[rows]
-    return pts, desc, grid
+    flip = np.einsum("ij,ij->i", normals, pts.mean(axis=0) - pts) < 0
+    normals = np.where(flip[:, None], -normals, normals)
+    return pts, fpfh(pts, normals, FPFH_RADIUS_VOXELS * grid, tree=tree)
 
 
 def fpfh_pose(pair: PreparedPair, cache: dict | None = None) -> tuple[np.ndarray, dict]:
     """Pose from FPFH descriptors of the voxelised clouds (no network), caller's frames.
 
-    All mutual matches go to the solver: truncating them by similarity would keep the
-    least distinctive ones (every planar patch has nearly the same histogram).
+    All mutual matches go to the solver (up to ``FPFH_MAX_MATCHES``, evenly spread):
+    truncating them by similarity would keep the least distinctive ones (every planar
+    patch has nearly the same histogram). Above ``FPFH_MAX_POINTS`` described points,
+    only the source is thinned (an even stride) and matched against the whole target,
+    so every kept source point keeps its true partner.
     """
     vs = pair.profile.voxel_size
-    S, f_src, g_src = _fpfh_cloud(pair.source.voxels, vs)
-    T, f_tgt, g_tgt = _fpfh_cloud(pair.target.voxels, vs, target_index(pair, cache))
+    grid = _fpfh_grid(vs, len(pair.source.voxels), len(pair.target.voxels))
+    S, f_src = _fpfh_cloud(pair.source.voxels, vs, grid)
+    T, f_tgt = _fpfh_cloud(pair.target.voxels, vs, grid, target_index(pair, cache))
+    if len(S) > FPFH_MAX_POINTS:
+        rows = np.linspace(0, len(S) - 1, FPFH_MAX_POINTS).astype(np.int64)
+        S, f_src = S[rows], f_src[rows]
     i, j, score = mutual_matches(f_src, f_tgt)
     if len(i) > FPFH_MAX_MATCHES:  # bound the solver's K x K work: an even spread, not the most similar
         keep = np.sort(np.argsort(i, kind="stable")[np.linspace(0, len(i) - 1, FPFH_MAX_MATCHES).astype(np.int64)])
         i, j, score = i[keep], j[keep], score[keep]
     # voxel centroids of two independent grids: true partners lie up to about a voxel
     # apart, plus the noise of the centroids
-    est = consistent_pose(S[i], T[j], inlier_threshold=2.25 * max(g_src, g_tgt),
+    est = consistent_pose(S[i], T[j], inlier_threshold=2.25 * grid,
                           weights=np.maximum(score, 1e-3), n_seeds=128, n_random=512)
     return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
 
@@ -251,8 +272,8 @@ def solve(
         best = None
         refine_ms = 0.0
         for name in ("correspondence", "fpfh"):
-            if best is not None and best[0] >= HYBRID_ACCEPT_FITNESS:
-                break  # the network's pose is good enough: skip the classical candidate
+            if refine_candidates and best is not None and best[0] >= HYBRID_ACCEPT_FITNESS:
+                break  # the network's refined pose is good enough: skip the classical candidate
             T, info = solve(pair, out, index, name, cache)
             if not np.isfinite(T).all():
                 continue

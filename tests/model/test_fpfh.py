@@ -85,13 +85,16 @@ def test_a_huge_cloud_is_described_on_a_coarser_grid(real_pairs, monkeypatch):
     pair = next(p for p in real_pairs if p["id"] == "indoor-1-0")
     prof = PROFILES["indoor"]
     prepared = prepare_pair(read_points(pair["source_path"]), read_points(pair["target_path"]), prof)
-    sizes = []
+    calls = []
     real_fpfh = reg.fpfh
-    monkeypatch.setattr(reg, "fpfh", lambda P, *a, **k: (sizes.append(len(P)), real_fpfh(P, *a, **k))[1])
-    monkeypatch.setattr(reg, "FPFH_MAX_DESCRIBED", 3000)  # the fragments have about 5100 voxels
+    monkeypatch.setattr(reg, "fpfh", lambda P, n, r, **k: (calls.append((len(P), r)), real_fpfh(P, n, r, **k))[1])
+    # only the target (5182 voxels) is over the bound: both clouds must use one coarser grid
+    monkeypatch.setattr(reg, "FPFH_MAX_DESCRIBED", 5150)
+    assert len(prepared.source.voxels) < 5150 < len(prepared.target.voxels)
     cache: dict = {}
     T, info = solve(prepared, NoNetwork()(prepared.source.points[None], prepared.target.points[None]), 0, "fpfh", cache)
-    assert len(sizes) == 2 and max(sizes) <= 3000
+    assert len(calls) == 2 and max(n for n, _ in calls) < 5150
+    assert calls[0][1] == calls[1][1] > reg.FPFH_RADIUS_VOXELS * prof.voxel_size  # same, coarser radius
     T = refined_pose(prepared, T, info, cache)
     assert rotation_error_deg(T, pair["T"]) < prof.max_re_deg and translation_error_m(T, pair["T"]) < prof.max_te_m
 
@@ -111,3 +114,20 @@ def test_matches_beyond_the_solver_bound_are_thinned_evenly(real_pairs, monkeypa
     assert seen == [400]
     T = refined_pose(prepared, T, info, cache)
     assert rotation_error_deg(T, pair["T"]) < prof.max_re_deg and translation_error_m(T, pair["T"]) < prof.max_te_m
+
+
+def test_descriptors_of_a_moved_cloud_match_whatever_the_normal_signs(real_pairs):
+    """_fpfh_cloud orients normals towards the centroid: the descriptors of a rigidly
+    moved cloud equal the original's (eigenvector signs would otherwise flip some)."""
+    import model.geometry.registration as reg
+
+    pair = next(p for p in real_pairs if p["id"] == "indoor-1-0")
+    vs = PROFILES["indoor"].voxel_size
+    prepared = prepare_pair(read_points(pair["source_path"]), read_points(pair["target_path"]), "indoor")
+    vox = prepared.source.voxels.astype(np.float64)
+    rng = np.random.default_rng(9)
+    M = make_transform(random_rotation(rng), rng.normal(size=3))
+    _, a = reg._fpfh_cloud(vox, vs, vs)
+    _, b = reg._fpfh_cloud(transform_points(M, vox), vs, vs)
+    na, nb = a / np.linalg.norm(a, axis=1, keepdims=True), b / np.linalg.norm(b, axis=1, keepdims=True)
+    assert np.median(np.einsum("ij,ij->i", na, nb)) > 0.999

@@ -16,13 +16,13 @@ import zstandard
 from model.geometry import pointio
 from service.codecs import encode_point_array
 
-from .fakes import GateEngine, PoisonEngine, box_scene, make_settings, running_app
+from .fakes import GateEngine, PoisonEngine, apply, box_scene, make_settings, random_motion, running_app
 
 pytestmark = pytest.mark.anyio
 
 RNG = np.random.default_rng(7)
-SRC = box_scene(RNG, 3000)
 TGT = box_scene(RNG, 3000)
+SRC = apply(np.linalg.inv(random_motion(RNG, 0.5)), TGT)  # one scene: a registrable pair
 GOOD = {"source": encode_point_array(SRC), "target": encode_point_array(TGT)}
 
 
@@ -309,3 +309,38 @@ async def test_scans_that_do_not_overlap_get_no_pose() -> None:
     async with running_app(make_settings(min_fitness=0.0)) as (client, _app):
         r = await client.post("/register", json=body)
         assert r.status_code == 200 and r.json()["fitness"] < 0.2
+
+
+class NanFeatureEngine:
+    """Per-point features that are NaN for every pair after the warm-up (which a model
+    that always gives NaN would not pass): a model that breaks on some inputs."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, src, tgt):
+        from model.geometry.registration import EngineOutput
+
+        self.calls += 1
+        B, N = src.shape[:2]
+        f = np.full((B, N, 8), np.nan if self.calls > 1 else 0.5, np.float32)
+        return EngineOutput(np.tile([1.0, 0, 0, 0], (B, 1)).astype(np.float32), np.zeros((B, 3), np.float32), f, f.copy())
+
+
+async def test_non_finite_network_features_fail_alone_or_fall_back() -> None:
+    """NaN features: `correspondence` answers 422 registration_failed; `hybrid` (the
+    default) still registers with its FPFH candidate; never a 500."""
+    from model.geometry.transforms import make_transform, quaternion_to_matrix
+
+    rng = np.random.default_rng(21)
+    tgt = box_scene(rng, 6000)
+    T = make_transform(quaternion_to_matrix(np.array([np.cos(0.2), 0, 0, np.sin(0.2)])), np.array([0.3, -0.2, 0.1]))
+    src = ((tgt - T[:3, 3]) @ T[:3, :3]).astype(np.float32)  # T maps src onto tgt
+    body = {"source": encode_point_array(src), "target": encode_point_array(tgt)}
+    async with running_app(make_settings(), {"indoor": NanFeatureEngine()}) as (client, _app):
+        r = await client.post("/register", json={**body, "solver": "correspondence"})
+        check_error(r, 422, "registration_failed", None)
+        r = await client.post("/register", json=body)  # hybrid
+        assert r.status_code == 200, r.text
+        got = np.asarray(r.json()["T_target_source"])
+        assert np.abs(got[:3, 3] - T[:3, 3]).max() < 0.1, got
