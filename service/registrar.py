@@ -318,7 +318,7 @@ class Registrar:
                 solver_run = solver
             cache: dict = {}
             try:
-                T, info = solve(pair, out, 0, solver_run, cache, refine_candidates=refine_pose)
+                T, info = solve(pair, out, 0, solver_run, cache)
             except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # degenerate geometry
                 log.warning("solver failed numerically", exc_info=True)
                 raise RegistrationFailed(f"the {solver} solver failed on this pair ({exc})") from None

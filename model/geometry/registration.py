@@ -24,10 +24,10 @@ Solvers:
   classical candidate recovers the rest (``docs/results.md``). Outdoors the network
   alone registers every case, and ``hybrid`` then costs nothing over
   ``correspondence`` (the network's pose passes the test); the classical candidate is
-  a fallback for LiDAR the network was not trained for. Without refinement (a request
-  with ``refine=false``) both candidates are always computed and compared unrefined:
-  unrefined fitness does not separate right from wrong poses (wrong ones scored up to
-  0.78), so the early acceptance would keep wrong network poses.
+  a fallback for LiDAR the network was not trained for. The candidates are verified
+  after ICP also when the caller does not refine (``refine=false``): unrefined fitness
+  does not separate right from wrong poses (wrong ones scored up to 0.78); the chosen
+  pose is then returned unrefined.
 Refinement: point-to-plane ICP on the voxelised clouds (``icp.point_to_plane_icp``).
 """
 
@@ -234,15 +234,15 @@ def fpfh_pose(pair: PreparedPair, cache: dict | None = None) -> tuple[np.ndarray
 
 def solve(
     pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = DEFAULT_SOLVER, cache: dict | None = None,
-    refine_candidates: bool = True,
 ) -> tuple[np.ndarray, dict]:
     """Pose in the caller's frames from the network outputs of one pair of the batch.
 
     Returns (T_target_source, info) with info holding correspondence statistics; the
     ``hybrid`` solver also puts its ICP-refined pose in ``info["T_refined"]`` (which
     ``refined_pose`` then reuses) and the time of its ICP runs in ``info["refine_ms"]``
-    (which callers count as refinement, not as solving). ``refine_candidates=False``
-    (a request without refinement): ``hybrid`` compares its candidates unrefined. ``cache`` shares the target's KD-tree and normals with
+    (which callers count as refinement, not as solving). ``hybrid`` verifies its
+    candidates after ICP even when the caller will not refine: unrefined fitness does
+    not separate right from wrong poses; it then returns the chosen pose unrefined. ``cache`` shares the target's KD-tree and normals with
     the refinement.
     """
     if solver == "regression":
@@ -272,20 +272,18 @@ def solve(
         best = None
         refine_ms = 0.0
         for name in ("correspondence", "fpfh"):
-            if refine_candidates and best is not None and best[0] >= HYBRID_ACCEPT_FITNESS:
+            if best is not None and best[0] >= HYBRID_ACCEPT_FITNESS:
                 break  # the network's refined pose is good enough: skip the classical candidate
             T, info = solve(pair, out, index, name, cache)
             if not np.isfinite(T).all():
                 continue
-            T_ref = T
-            if refine_candidates:
-                t0 = time.perf_counter()
-                T_ref, _ = refine(pair, T, cache)
-                refine_ms += (time.perf_counter() - t0) * 1e3
+            t0 = time.perf_counter()
+            T_ref, _ = refine(pair, T, cache)
+            refine_ms += (time.perf_counter() - t0) * 1e3
             fit, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T_ref, pair.profile.tau, tree)
             if best is None or fit > best[0]:
-                extra = {"T_refined": T_ref, "fitness_refined": fit, "rmse_refined": rmse} if refine_candidates else {}
-                best = (fit, T, {**info, "chosen": name, "fitness": fit, **extra})
+                best = (fit, T, {**info, "chosen": name, "T_refined": T_ref, "fitness_refined": fit,
+                                 "rmse_refined": rmse})
         if best is None:
             return np.full((4, 4), np.nan), {"refine_ms": refine_ms}
         # the ICP runs inside this solver; callers book its time as refinement
@@ -351,7 +349,7 @@ def register(
     out = engine(pair.source.points[None], pair.target.points[None])
     t2 = time.perf_counter()
     cache: dict = {}
-    T, info = solve(pair, out, 0, solver, cache, refine_candidates=refine_pose)
+    T, info = solve(pair, out, 0, solver, cache)
     t3 = time.perf_counter()
     if refine_pose:
         T = refined_pose(pair, T, info, cache)

@@ -78,7 +78,7 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
             cache = {"tree": tree}  # each method computes its own target normals (timed)
             solver, _, icp = method.partition("+")
             t3 = time.perf_counter()
-            T, info = solve(pair, out, 0, solver, cache, refine_candidates=bool(icp))
+            T, info = solve(pair, out, 0, solver, cache)
             t4 = time.perf_counter()
             if icp:
                 T = refined_pose(pair, T, info, cache)
