@@ -54,15 +54,15 @@ DEFAULT_SOLVER: SolverName = "correspondence"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
 DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: below this fitness the service withholds the pose (422 registration_failed): on the
-#: real pairs, after ICP, correct poses scored >= 0.54 and wrong ones of the hybrid and
-#: fpfh solvers <= 0.28 (of correspondence+icp <= 0.35; docs/results.md), and 0.2
-#: keeps correct poses of scans that overlap by about a third. Unrefined poses are not
-#: separated by fitness at all (wrong ones up to 0.78): the floor catches only scans
-#: that do not overlap there
+#: real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.35
+#: (docs/results.md), and 0.2 keeps correct poses of scans that overlap by about a
+#: third. It is a floor for scans that do not overlap, not a proof of correctness;
+#: unrefined poses are not separated by fitness at all (wrong ones up to 0.78)
 MIN_FITNESS = 0.2
 #: hybrid: a network pose with at least this fitness after ICP is kept without computing
-#: the FPFH candidate (half the source within tau: wrong poses scored <= 0.28 on the real
-#: pairs); below it both candidates are refined and the fitter one wins
+#: the FPFH candidate (half the source within tau; on the real pairs wrong network poses
+#: scored <= 0.35 after ICP, right ones >= 0.54); below it both candidates are refined
+#: and the fitter one wins
 HYBRID_ACCEPT_FITNESS = 0.5
 #: FPFH: feature radius in profile voxels, and the most source points that are matched
 #: (against every described target point)
