@@ -309,6 +309,12 @@ class SlotGraph(NamedTuple):
     count: (M,) float, valid slots per node, or None.
     weights: (k, M) float, valid / max(count, 1), the masked-mean weights, or None.
     cache: per-forward cache (weights expanded to a feature width, shared by layers).
+    rep: (M,) long, row in the (k * M) slot table of each node's representative slot
+        (its first valid one, slot 0 if none), or None. Invalid slots hold the
+        representative's neighbour in ``flat``, so their values duplicate its values
+        exactly; ``slot_mean`` uses that (see there).
+    n_dup: (M, 1) float, invalid slots per node (k - count); inv_count: (M, 1) float,
+        1 / max(count, 1); both None without a mask.
     """
 
     flat: Tensor
@@ -317,6 +323,9 @@ class SlotGraph(NamedTuple):
     count: Tensor | None
     weights: Tensor | None
     cache: dict
+    rep: Tensor | None = None
+    n_dup: Tensor | None = None
+    inv_count: Tensor | None = None
 
 
 def slot_graph(
@@ -340,7 +349,16 @@ def slot_graph(
         w = valid / count.clamp_min(1.0)
     else:
         w = weights.squeeze(-1).permute(2, 0, 1).reshape(k, -1).to(dtype)
-    return SlotGraph(flat, k, valid, count, w, {})
+    # invalid slots -> the representative (first valid) slot's neighbour: every masked
+    # reduction ignores them, so the network's function is unchanged, and their values
+    # become exact copies that slot_mean can subtract instead of multiplying by a mask
+    m = valid.shape[1]
+    rep = torch.argmax(valid, dim=0) * m + torch.arange(m, device=idx.device)  # (M,)
+    flat_km = flat.reshape(k, -1)  # (k, M)
+    flat = torch.where(valid > 0, flat_km, flat.index_select(0, rep).unsqueeze(0)).reshape(-1)
+    n_dup = (float(k) - count).unsqueeze(1)  # (M, 1)
+    inv_count = 1.0 / count.clamp_min(1.0).unsqueeze(1)  # (M, 1)
+    return SlotGraph(flat, k, valid, count, w, {}, rep, n_dup, inv_count)
 
 
 def gather_slots(table: Tensor, graph: SlotGraph) -> Tensor:
@@ -371,6 +389,13 @@ def slot_mean(values: Tensor, graph: SlotGraph, width: int | None = None) -> Ten
     flat = values.reshape(k, -1)
     if graph.weights is None:
         return torch.matmul(values.new_full((1, k), 1.0 / k), flat).reshape(-1, c)
+    if graph.rep is not None:
+        # invalid slots are copies of the representative valid slot (slot_graph), so the
+        # masked mean is (sum of all slots - n_dup * representative) / count: an (M, C)
+        # correction instead of a (k, M, C) mask product (the ball query's main extra cost)
+        total = torch.matmul(values.new_ones((1, k)), flat).reshape(-1, c)  # (M, C)
+        dup = values.reshape(-1, c).index_select(0, graph.rep)  # (M, C)
+        return (total - graph.n_dup * dup) * graph.inv_count
     key = ("expanded", c if isinstance(c, int) else _static_int(c))
     if key not in graph.cache:
         graph.cache[key] = torch.matmul(graph.weights.reshape(-1, 1), values.new_ones((1, c))).reshape(k, -1)
