@@ -50,7 +50,7 @@ from .transforms import make_transform, matrix_to_quaternion, quaternion_to_matr
 
 SolverName = Literal["regression", "correspondence", "auto", "fpfh", "hybrid"]
 SOLVERS: tuple[str, ...] = ("regression", "correspondence", "auto", "fpfh", "hybrid")
-DEFAULT_SOLVER: SolverName = "correspondence"
+DEFAULT_SOLVER: SolverName = "hybrid"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
 DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: below this fitness the service withholds the pose (422 registration_failed): on the
