@@ -36,7 +36,7 @@ def main() -> None:
     for p in pairs:
         for key in ("source", "target"):
             files.setdefault(p[key], p["profile"])
-    print(f"| scan | profile | points | voxels | clean ms | voxel ms | prepare p50 ms | prepare p95 ms |")
+    print("| scan | profile | points | voxels | clean ms | voxel ms | prepare p50 ms | prepare p95 ms |")
     print("|---|---|---|---|---|---|---|---|")
     for name, profile in files.items():
         pts = read_points(DATA / name)

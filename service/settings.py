@@ -75,7 +75,8 @@ class Settings(BaseSettings):
     blas_threads: int = Field(
         1, ge=0, description="Threads numpy's BLAS may use inside one CPU stage (0: the library's default, one per "
         "core). 1: requests already run in parallel worker threads next to onnxruntime, and small matrix "
-        "products with more BLAS threads only contend under load (`model/geometry/threads.py`).")
+        "products with more BLAS threads contend with them (measured: 14.7 vs 10.6 pairs/s at concurrency 32, "
+        "`docs/service-benchmark.md`).")
     cpu_threads: int = Field(
         default_factory=_default_cpu_threads, ge=1,
         description="Worker threads for the CPU stages (decode, preprocess, solve, refine) that run off the event "

@@ -255,10 +255,10 @@ def solve(
             out.source_features[index], out.target_features[index], pair.profile.voxel_size,
         )
     if solver == "auto":
-        tree = cKDTree(pair.target.voxels)
+        tree = target_index(pair, cache).tree
         best: tuple[float, np.ndarray, dict] | None = None
         for name in ("correspondence", "regression"):
-            T, info = solve(pair, out, index, name)
+            T, info = solve(pair, out, index, name, cache)
             fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, pair.profile.tau, tree)
             if best is None or fit > best[0]:
                 best = (fit, T, {**info, "chosen": name, "fitness_before_refine": fit})

@@ -109,11 +109,19 @@ def summarise(rows: list[dict], group: str = "") -> list[dict]:
             "RR": float(np.mean([r["success"] for r in rs])),
             "F1": float(np.mean([r["f1"] for r in rs])),
             "time_ms": float(np.median([r["time_ms"] for r in rs])),
+            "time_p90_ms": float(np.percentile([r["time_ms"] for r in rs], 90)),
             # the issue's budget: network plus solver (preprocessing and ICP excluded)
-            "net_solve_ms": float(np.median([r["network_ms"] + r["solve_ms"] for r in rs]))
-            if all("network_ms" in r for r in rs) else float("nan"),  # (peer rows have no network)
+            **_net_solve(rs),
         })
     return out
+
+
+def _net_solve(rs: list[dict]) -> dict:
+    """Median and 90th percentile of network + solver time (NaN for peer rows, which have no network)."""
+    if not all("network_ms" in r for r in rs):
+        return {"net_solve_ms": float("nan"), "net_solve_p90_ms": float("nan")}
+    v = [r["network_ms"] + r["solve_ms"] for r in rs]
+    return {"net_solve_ms": float(np.median(v)), "net_solve_p90_ms": float(np.percentile(v, 90))}
 
 
 def fitness_separation(rows: list[dict]) -> list[dict]:
@@ -134,13 +142,17 @@ def fitness_separation(rows: list[dict]) -> list[dict]:
 
 
 def markdown_table(summary: list[dict]) -> str:
-    lines = ["| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time (ms) | network + solver (ms) |",
+    def ms(v: float | None) -> str:
+        return "-" if v is None or v != v else f"{v:.0f}"
+
+    lines = ["| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time p50 / p90 (ms) "
+             "| network + solver p50 / p90 (ms) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
-        ns = s.get("net_solve_ms", float("nan"))
         lines.append(f"| {s['set']} | {s['profile']} | {s['method']} | {s['cases']} | {s['RE_deg']:.2f} | "
-                     f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | {s['time_ms']:.0f} | "
-                     f"{'-' if ns != ns else f'{ns:.0f}'} |")
+                     f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | "
+                     f"{ms(s['time_ms'])} / {ms(s.get('time_p90_ms'))} | "
+                     f"{ms(s.get('net_solve_ms'))} / {ms(s.get('net_solve_p90_ms'))} |")
     return "\n".join(lines)
 
 

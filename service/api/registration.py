@@ -267,13 +267,13 @@ async def register_batch(
     body = await _read_body(request)
     t_start = time.perf_counter()
 
-    def parse() -> _Envelope:
+    def parse(raw: bytes) -> _Envelope:
         try:
-            return _Envelope.model_validate_json(body)
+            return _Envelope.model_validate_json(raw)
         except ValidationError as exc:
             raise from_validation_error(exc) from None
 
-    env = await registrar.run_cpu(parse)
+    env = await registrar.run_cpu(parse, body)
     del body
     if len(env.pairs) > settings.max_batch_pairs:
         raise ApiError(422, "too_many_pairs", f"pairs: {len(env.pairs)} pairs is over the limit of "

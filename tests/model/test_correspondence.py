@@ -3,7 +3,7 @@ import pytest
 
 from model.geometry.correspondence import batched_kabsch, consistent_pose, mutual_matches, weighted_kabsch
 from model.geometry.metrics import rotation_error_deg, translation_error_m
-from model.geometry.transforms import random_rotation, random_transform, transform_points
+from model.geometry.transforms import random_transform, transform_points
 
 
 def test_kabsch_exact(rng):

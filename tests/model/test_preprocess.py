@@ -6,7 +6,7 @@ from model.geometry.preprocess import (
     prepare_pair, select_indices, voxel_downsample,
 )
 from model.geometry.profiles import PROFILES, get_profile
-from model.geometry.transforms import compose, invert_transform, random_transform, transform_points
+from model.geometry.transforms import random_transform, transform_points
 
 
 def ranges(c, origin=np.zeros(3)):

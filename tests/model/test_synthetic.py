@@ -9,7 +9,6 @@ import pytest
 from scipy.spatial import cKDTree
 
 from model.data.synthetic import (
-    GENERATOR_VERSION,
     HDL64E_ELEVATIONS_DEG,
     DepthCamera,
     Scene,

@@ -132,6 +132,7 @@ def test_summarise_by_hand():
     s = summarise(rows, "x")[0]
     assert s["RE_deg"] == 2.0 and s["TE_cm"] == pytest.approx(15.0) and s["RR"] == pytest.approx(2 / 3)
     assert s["F1"] == 0.5 and s["time_ms"] == 20 and s["cases"] == 3 and s["net_solve_ms"] == 7
+    assert s["time_p90_ms"] == pytest.approx(28.0) and s["net_solve_p90_ms"] == pytest.approx(8.6)
 
 
 def test_fitness_separation_by_hand():
