@@ -131,3 +131,28 @@ def test_descriptors_of_a_moved_cloud_match_whatever_the_normal_signs(real_pairs
     _, b = reg._fpfh_cloud(transform_points(M, vox), vs, vs)
     na, nb = a / np.linalg.norm(a, axis=1, keepdims=True), b / np.linalg.norm(b, axis=1, keepdims=True)
     assert np.median(np.einsum("ij,ij->i", na, nb)) > 0.999
+
+
+def test_hybrid_keeps_a_good_network_pose_without_the_fpfh_candidate(real_pairs, monkeypatch):
+    """Oracle features (a function of the ground-truth-aligned position): the network's
+    pose passes the fitness test after ICP, so FPFH is never computed."""
+    import model.geometry.registration as reg
+
+    pair = next(p for p in real_pairs if p["id"] == "indoor-1-0")
+    prof = PROFILES["indoor"]
+    prepared = prepare_pair(read_points(pair["source_path"]), read_points(pair["target_path"]), prof)
+    W = np.random.default_rng(4).normal(size=(3, 16)) / 0.15
+
+    def feats(p: np.ndarray) -> np.ndarray:
+        z = p @ W
+        return np.concatenate([np.sin(z), np.cos(z)], axis=1).astype(np.float32)[None]
+
+    aligned = transform_points(pair["T"], prepared.source.caller_points.astype(np.float64))
+    out = EngineOutput(np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)), feats(aligned),
+                       feats(prepared.target.caller_points.astype(np.float64)))
+    monkeypatch.setattr(reg, "fpfh_pose", lambda *a, **k: pytest.fail("the FPFH candidate was computed"))
+    cache: dict = {}
+    T, info = solve(prepared, out, 0, "hybrid", cache)
+    assert info["chosen"] == "correspondence" and info["fitness_refined"] >= reg.HYBRID_ACCEPT_FITNESS
+    T = refined_pose(prepared, T, info, cache)
+    assert rotation_error_deg(T, pair["T"]) < prof.max_re_deg and translation_error_m(T, pair["T"]) < prof.max_te_m
