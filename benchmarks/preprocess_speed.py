@@ -1,6 +1,9 @@
 """Preprocessing latency on the real scans of ../shared/data (a table, median of runs).
 
-Run on an idle machine: `.venv/bin/python benchmarks/preprocess_speed.py [--repeats 20]`.
+Run on an idle machine: `.venv/bin/python benchmarks/preprocess_speed.py [--repeats 20]
+[--malloc default|tuned]`. ``tuned`` applies the service's glibc settings
+(``model.geometry.allocator.keep_freed_memory``, on by default in the service); compare
+the two in separate runs (the setting is process-wide and cannot be undone).
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from model.geometry.allocator import keep_freed_memory
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import clean_points, prepare_cloud, voxel_downsample
 
@@ -30,7 +34,12 @@ def median_ms(fn, repeats: int) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--malloc", choices=("default", "tuned"), default="tuned",
+                    help="glibc malloc as the service runs it (tuned) or untouched (default)")
     args = ap.parse_args()
+    if args.malloc == "tuned" and not keep_freed_memory():
+        print("warning: mallopt not applied (not glibc?)")
+    print(f"malloc: {args.malloc}\n")
     pairs = json.loads((DATA / "pairs.json").read_text())
     files = {}
     for p in pairs:

@@ -26,12 +26,11 @@ from typing import Any, Callable, Mapping
 import anyio
 import anyio.to_thread
 import numpy as np
-from scipy.spatial import cKDTree
 
-from model.geometry.metrics import fitness_and_rmse
+from model.geometry.allocator import keep_freed_memory
 from model.geometry.preprocess import N_POINTS, PreparedPair, TooFewPointsError, prepare_cloud
 from model.geometry.profiles import PROFILES, Profile
-from model.geometry.registration import SOLVERS, EngineOutput, refined_pose, solve
+from model.geometry.registration import SOLVERS, EngineOutput, prefetch_target_index, refined_pose, score, solve
 from model.geometry.threads import limit_blas_threads
 from model.geometry.transforms import make_transform, matrix_to_quaternion
 
@@ -104,6 +103,9 @@ class Registrar:
         self.error: str | None = None
         self._ready = asyncio.Event()
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        # builds of the target's KD-tree that overlap the solver (GIL released; seconds
+        # of CPU are not added, only moved next to the single-threaded solver)
+        self._index_pool = concurrent.futures.ThreadPoolExecutor(settings.cpu_threads, thread_name_prefix="equigspr-index")
         self._limiter = anyio.CapacityLimiter(settings.cpu_threads)
         self._warm_task: asyncio.Task | None = None
 
@@ -116,6 +118,8 @@ class Registrar:
         """Load (or adopt) the engines, start the batchers, warm up in the background."""
         self._ready = asyncio.Event()
         limit_blas_threads(self.settings.blas_threads)
+        if self.settings.malloc_keep_freed:
+            keep_freed_memory()
         if self._injected is None:
             engines = await anyio.to_thread.run_sync(load_engines, self.settings)
         else:
@@ -163,6 +167,9 @@ class Registrar:
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
+        self._index_pool.shutdown(wait=False, cancel_futures=True)
+        self._index_pool = concurrent.futures.ThreadPoolExecutor(self.settings.cpu_threads,
+                                                                 thread_name_prefix="equigspr-index")
         self.state = "stopped"
         self.metrics.ready.set(0)
 
@@ -287,7 +294,7 @@ class Registrar:
 
         try:
             result = await self._cpu(self._finish, prepared_pair, batched.output, solver, refine_pose,
-                                     self.settings.min_fitness)
+                                     self.settings.min_fitness, self._index_pool.submit)
         except RegistrationFailed as exc:
             self.metrics.pairs.labels(profile, solver, "failed").inc()
             log.warning("registration failed", extra={"profile": profile, "solver": solver, "reason": str(exc)})
@@ -302,11 +309,15 @@ class Registrar:
 
     @staticmethod
     def _finish(pair: PreparedPair, out: EngineOutput, solver: str, refine_pose: bool,
-                min_fitness: float = 0.0) -> dict[str, Any]:
+                min_fitness: float = 0.0, submit: Callable | None = None) -> dict[str, Any]:
         """solve -> refine -> score, in one worker thread (blocking). A pose whose fitness is
         below ``min_fitness`` is withheld (``RegistrationFailed``): a wrong pose must not
-        pass silently."""
+        pass silently. ``submit`` (an executor's): where the target's KD-tree is built
+        while the solver runs."""
         t0 = time.perf_counter()
+        cache: dict = {}
+        if submit is not None:
+            prefetch_target_index(pair, cache, submit)
         with np.errstate(all="ignore"):
             needed = (out.quaternion, out.translation) if solver == "regression" else (out.source_features, out.target_features)
             if solver != "fpfh" and not all(np.isfinite(a).all() for a in needed):
@@ -316,7 +327,6 @@ class Registrar:
                 solver_run = "fpfh"  # the network cannot help; the classical candidate can
             else:
                 solver_run = solver
-            cache: dict = {}
             try:
                 T, info = solve(pair, out, 0, solver_run, cache)
             except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # degenerate geometry
@@ -342,8 +352,7 @@ class Registrar:
         if refined and "fitness_refined" in info:  # the hybrid solver scored this very pose
             fitness, rmse = float(info["fitness_refined"]), float(info["rmse_refined"])
         else:
-            tree = cache.get("tree") or cKDTree(pair.target.voxels)
-            fitness, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, pair.profile.tau, tree)
+            fitness, rmse = score(pair, T, cache)
         if fitness < min_fitness:
             raise RegistrationFailed(
                 f"no reliable pose: only {100 * fitness:.1f} % of the source lies within {pair.profile.tau:g} m of the "

@@ -77,6 +77,11 @@ class Settings(BaseSettings):
         "core). 1: requests already run in parallel worker threads next to onnxruntime, and small matrix "
         "products with more BLAS threads contend with them (measured: 14.7 vs 10.6 pairs/s at concurrency 32, "
         "`docs/service-benchmark.md`).")
+    malloc_keep_freed: bool = Field(
+        True, description="Keep freed memory in the process (glibc mallopt: arrays under 32 MiB from the heap, "
+        "up to 1 GiB of free heap kept) instead of returning it to the OS after every request, so the next request "
+        "does not page-fault its arrays again (preprocessing of a 120k-point scan 7 vs 15 ms, "
+        "`benchmarks/preprocess_speed.py --malloc`). RSS then stays near its peak. No effect without glibc.")
     cpu_threads: int = Field(
         default_factory=_default_cpu_threads, ge=1,
         description="Worker threads for the CPU stages (decode, preprocess, solve, refine) that run off the event "

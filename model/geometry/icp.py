@@ -21,9 +21,50 @@ from scipy.spatial import cKDTree
 
 from .transforms import make_transform
 
-__all__ = ["estimate_normals", "TargetIndex", "IcpResult", "point_to_plane_icp"]
+__all__ = ["estimate_normals", "smallest_eigenvectors", "TargetIndex", "IcpResult", "point_to_plane_icp"]
 
 NORMAL_NEIGHBOURS = 12
+
+
+def smallest_eigenvectors(C: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors (q, 3) of the smallest eigenvalue of symmetric C (q, 3, 3).
+
+    Closed form on the six entries as (q,) arrays (about 3x faster than batched
+    ``np.linalg.eigh``, which calls LAPACK once per matrix): the smallest root of the
+    characteristic polynomial by the trigonometric method, then the largest cross
+    product of two rows of C - lambda I (its null space). Where that cross product is
+    tiny (a repeated smallest root: a line or a blob, the direction is ill-defined) or
+    the input is not finite, the row falls back to ``eigh``.
+    """
+    C = np.asarray(C, np.float64)
+    scale = np.abs(C.reshape(len(C), 9)).max(axis=1)  # (q,)
+    scale[~(scale > 0)] = 1.0
+    inv = 1.0 / scale  # entries scaled into [-1, 1]: no overflow in the cubic
+    a, b, c = C[:, 0, 0] * inv, C[:, 1, 1] * inv, C[:, 2, 2] * inv
+    d, e, f = C[:, 0, 1] * inv, C[:, 1, 2] * inv, C[:, 0, 2] * inv
+    q = (a + b + c) / 3.0
+    aq, bq, cq = a - q, b - q, c - q
+    p = np.sqrt(np.maximum((aq * aq + bq * bq + cq * cq + 2.0 * (d * d + e * e + f * f)) / 6.0, 0.0))
+    ps = np.where(p > 0, p, 1.0)
+    # det((A - qI) / p) / 2 = cos(3 phi)
+    r = (aq * (bq * cq - e * e) - d * (d * cq - e * f) + f * (d * e - bq * f)) / (2.0 * ps * ps * ps)
+    lam = q + 2.0 * p * np.cos(np.arccos(np.clip(r, -1.0, 1.0)) / 3.0 + 2.0 * np.pi / 3.0)  # smallest root
+    a, b, c = a - lam, b - lam, c - lam  # rows of M = A - lam I: (a d f), (d b e), (f e c)
+    v01 = np.stack([d * e - f * b, f * d - a * e, a * b - d * d], axis=1)  # row0 x row1, (q, 3)
+    v02 = np.stack([d * c - f * e, f * f - a * c, a * e - d * f], axis=1)  # row0 x row2
+    v12 = np.stack([b * c - e * e, e * f - d * c, d * e - b * f], axis=1)  # row1 x row2
+    n01, n02, n12 = (np.einsum("ij,ij->i", v, v) for v in (v01, v02, v12))
+    v = np.where((n01 >= n02)[:, None], v01, v02)
+    n = np.maximum(n01, n02)
+    v = np.where((n12 > n)[:, None], v12, v)
+    n = np.maximum(n, n12)
+    # relative to the scaled entries (<= 1): below this the root is (nearly) repeated
+    ok = np.isfinite(n) & (n > 1e-12) & (p > 1e-9)
+    v /= np.sqrt(np.where(ok, n, 1.0))[:, None]
+    if not ok.all():
+        with np.errstate(all="ignore"):
+            v[~ok] = np.linalg.eigh(np.nan_to_num(C[~ok]))[1][:, :, 0]
+    return v
 
 
 def _normals_at(points: np.ndarray, tree: cKDTree, rows: np.ndarray, k: int) -> np.ndarray:
@@ -34,8 +75,7 @@ def _normals_at(points: np.ndarray, tree: cKDTree, rows: np.ndarray, k: int) -> 
     nb = points[idx.reshape(len(rows), k)]  # (q, k, 3)
     nb = nb - nb.mean(axis=1, keepdims=True)
     C = np.swapaxes(nb, 1, 2) @ nb  # (q, 3, 3)
-    _, vecs = np.linalg.eigh(C)
-    return vecs[:, :, 0]
+    return smallest_eigenvectors(C)
 
 
 def estimate_normals(points: np.ndarray, k: int = NORMAL_NEIGHBOURS, tree: cKDTree | None = None) -> np.ndarray:

@@ -34,6 +34,7 @@ Refinement: point-to-plane ICP on the voxelised clouds (``icp.point_to_plane_icp
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Callable, Literal, NamedTuple, Protocol
 
@@ -64,6 +65,10 @@ MIN_FITNESS = 0.2
 #: scored <= 0.35 after ICP, right ones >= 0.54); below it both candidates are refined
 #: and the fitter one wins
 HYBRID_ACCEPT_FITNESS = 0.5
+#: fitness (and the hybrid's test) is scored on at most this many source voxels, an
+#: even stride over the key-sorted voxels (spatially spread): the standard error of a
+#: share is then under 0.01, at a quarter of the cost on a 20k-voxel LiDAR scan
+FITNESS_MAX_POINTS = 5000
 #: FPFH: feature radius in profile voxels, and the most source points that are matched
 #: (against every described target point)
 FPFH_RADIUS_VOXELS = 7.5
@@ -88,6 +93,8 @@ __all__ = [
     "correspondence_pose",
     "refine",
     "target_index",
+    "prefetch_target_index",
+    "score",
     "register",
     "sample_spacing",
 ]
@@ -151,14 +158,18 @@ def sample_spacing(points: np.ndarray) -> float:
 def correspondence_pose(
     source_points: np.ndarray, target_points: np.ndarray,
     source_features: np.ndarray, target_features: np.ndarray, voxel_size: float,
+    spacing: float | None = None,
 ) -> tuple[np.ndarray, dict]:
-    """Pose from per-point features of the N network points (any common frame pair)."""
-    i, j, score = mutual_matches(source_features, target_features)
+    """Pose from per-point features of the N network points (any common frame pair).
+
+    ``spacing``: the source's sample spacing, if known (else computed here).
+    """
+    i, j, sim = mutual_matches(source_features, target_features)
     # inliers within about one sample spacing: the two clouds are sampled
     # independently, so true partners are up to a spacing apart
-    spacing = max(sample_spacing(source_points), voxel_size)
+    spacing = max(sample_spacing(source_points), voxel_size) if spacing is None else spacing
     est = consistent_pose(source_points[i], target_points[j], inlier_threshold=1.5 * spacing,
-                          weights=np.maximum(score, 1e-3))
+                          weights=np.maximum(sim, 1e-3))
     return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
 
 
@@ -253,13 +264,14 @@ def solve(
         return correspondence_pose(
             pair.source.caller_points, pair.target.caller_points,
             out.source_features[index], out.target_features[index], pair.profile.voxel_size,
+            _source_spacing(pair, cache),
         )
     if solver == "auto":
-        tree = target_index(pair, cache).tree
+        cache = {} if cache is None else cache
         best: tuple[float, np.ndarray, dict] | None = None
         for name in ("correspondence", "regression"):
             T, info = solve(pair, out, index, name, cache)
-            fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, pair.profile.tau, tree)
+            fit, _ = score(pair, T, cache)
             if best is None or fit > best[0]:
                 best = (fit, T, {**info, "chosen": name, "fitness_before_refine": fit})
         assert best is not None
@@ -268,7 +280,6 @@ def solve(
         return fpfh_pose(pair, cache)
     if solver == "hybrid":
         cache = {} if cache is None else cache
-        tree = target_index(pair, cache).tree
         best = None
         refine_ms = 0.0
         for name in ("correspondence", "fpfh"):
@@ -280,7 +291,7 @@ def solve(
             t0 = time.perf_counter()
             T_ref, _ = refine(pair, T, cache)
             refine_ms += (time.perf_counter() - t0) * 1e3
-            fit, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T_ref, pair.profile.tau, tree)
+            fit, rmse = score(pair, T_ref, cache)
             if best is None or fit > best[0]:
                 best = (fit, T, {**info, "chosen": name, "T_refined": T_ref, "fitness_refined": fit,
                                  "rmse_refined": rmse})
@@ -292,12 +303,43 @@ def solve(
 
 
 def target_index(pair: PreparedPair, cache: dict | None = None) -> TargetIndex:
-    """The voxelised target's KD-tree and lazy normals, built once per pair (in ``cache``)."""
+    """The voxelised target's KD-tree and lazy normals, built once per pair (in ``cache``;
+    taken from a ``prefetch_target_index`` build when one was started)."""
     cache = {} if cache is None else cache
     if "target" not in cache:
-        cache["target"] = TargetIndex(pair.target.voxels, tree=cache.get("tree"))
+        pending = cache.pop("target_future", None)
+        if pending is not None:
+            cache["target"] = pending.result()
+        else:
+            cache["target"] = TargetIndex(pair.target.voxels, tree=cache.get("tree"))
         cache["tree"] = cache["target"].tree
     return cache["target"]
+
+
+def prefetch_target_index(pair: PreparedPair, cache: dict, submit: Callable[..., Future]) -> None:
+    """Start building the target's index with ``submit`` (an executor's): the KD-tree
+    build releases the GIL, so it overlaps the correspondence solver, which needs none."""
+    if "target" not in cache and "target_future" not in cache:
+        cache["target_future"] = submit(TargetIndex, pair.target.voxels, tree=cache.get("tree"))
+
+
+def score(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple[float, float]:
+    """(fitness, inlier RMSE) of pose T on the voxelised pair, the source thinned to at
+    most ``FITNESS_MAX_POINTS`` voxels (``metrics.fitness_and_rmse`` for the definitions)."""
+    src = pair.source.voxels
+    if len(src) > FITNESS_MAX_POINTS:
+        src = src[:: int(np.ceil(len(src) / FITNESS_MAX_POINTS))]
+    return fitness_and_rmse(src, pair.target.voxels, T, pair.profile.tau, target_index(pair, cache).tree)
+
+
+def _source_spacing(pair: PreparedPair, cache: dict | None) -> float:
+    """The source's sample spacing (at least a voxel), computed once per pair."""
+    if cache is not None and "spacing" in cache:
+        return cache["spacing"]
+    spacing = max(sample_spacing(pair.source.caller_points), pair.profile.voxel_size)
+    if cache is not None:
+        cache["spacing"] = spacing
+    return spacing
 
 
 def refine(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple[np.ndarray, IcpResult]:
@@ -308,7 +350,7 @@ def refine(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tupl
     """
     prof = pair.profile
     index = target_index(pair, cache)
-    spacing = max(sample_spacing(pair.source.caller_points), prof.voxel_size)
+    spacing = _source_spacing(pair, cache)
     res = point_to_plane_icp(
         pair.source.voxels, index, T,
         max_distance=3.0 * spacing, min_distance=1.5 * prof.voxel_size,
@@ -354,8 +396,7 @@ def register(
     if refine_pose:
         T = refined_pose(pair, T, info, cache)
     t4 = time.perf_counter()
-    tree = cache.get("tree") or cKDTree(pair.target.voxels)
-    fitness, rmse = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, prof.tau, tree)
+    fitness, rmse = score(pair, T, cache)
     t5 = time.perf_counter()
     inner = float(info.get("refine_ms", 0.0))  # ICP inside the solver (hybrid)
     timings.update(

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from model.geometry.icp import TargetIndex, estimate_normals, point_to_plane_icp
+from model.geometry.icp import TargetIndex, estimate_normals, point_to_plane_icp, smallest_eigenvectors
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import clean_points, voxel_downsample
@@ -20,6 +20,38 @@ def test_normals_of_a_plane_are_its_normal():
     pts = uv[:, :1] * a + uv[:, 1:] * b + 0.3
     est = estimate_normals(pts)
     assert np.abs(np.abs(est @ n) - 1).max() < 1e-9
+
+
+def _covariances(rng, q: int, spread) -> np.ndarray:
+    nb = rng.standard_normal((q, 12, 3)) * np.asarray(spread)
+    rot = np.linalg.qr(rng.standard_normal((q, 3, 3)))[0]
+    nb = nb @ rot
+    nb -= nb.mean(axis=1, keepdims=True)
+    return np.swapaxes(nb, 1, 2) @ nb
+
+
+@pytest.mark.parametrize("spread", [(1.0, 0.5, 0.01), (1.0, 0.8, 0.3), (5.0, 4.9, 1e-7), (1e-6, 2e-6, 3e-9)])
+def test_closed_form_eigenvectors_equal_eigh(spread):
+    rng = np.random.default_rng(5)
+    C = _covariances(rng, 3000, spread)
+    got = smallest_eigenvectors(C)
+    ref = np.linalg.eigh(C)[1][:, :, 0]
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    # eigenvectors up to sign; tolerance: the gap to the middle eigenvalue is large here
+    assert np.abs(np.abs(np.einsum("ij,ij->i", got, ref)) - 1).max() < 1e-8
+    lam = np.linalg.eigvalsh(C)[:, 0]
+    resid = np.linalg.norm(np.einsum("qij,qj->qi", C, got) - lam[:, None] * got, axis=1)
+    assert (resid <= 1e-9 * np.abs(C).reshape(len(C), 9).max(axis=1)).all()
+
+
+def test_closed_form_eigenvectors_degenerate_inputs_give_unit_vectors():
+    C = np.stack([np.zeros((3, 3)), np.eye(3), np.diag([1.0, 0, 0]), np.diag([2.0, 1e-9, 0]),
+                  np.diag([1.0, 1.0, 0.0]), np.full((3, 3), np.nan), np.diag([1e300, 1e300, 1.0])])
+    got = smallest_eigenvectors(C)
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    # where the smallest eigenvalue is simple, it is the right axis
+    np.testing.assert_allclose(np.abs(got[4]), [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(np.abs(got[6]), [0, 0, 1], atol=1e-12)
 
 
 def test_lazy_normals_equal_the_full_computation():

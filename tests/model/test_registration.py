@@ -96,3 +96,48 @@ def test_auto_keeps_the_better_candidate(real_pairs, monkeypatch):
     assert rotation_error_deg(res.T_target_source, T_gt) < 5.0
     reg_only = register(src_moved, tgt, wrong_head, "indoor", solver="regression", refine_pose=False)
     assert reg_only.fitness < res.fitness
+
+
+def _kitti_pair(real_pairs):
+    from model.geometry.preprocess import prepare_pair
+
+    pair = next(p for p in real_pairs if p["profile"] == "outdoor" and "kitti" in p["source"])
+    prepared = prepare_pair(read_points(pair["source_path"]), read_points(pair["target_path"]), "outdoor")
+    return pair, prepared
+
+
+def test_score_thins_the_source_evenly_and_matches_the_full_fitness(real_pairs):
+    from model.geometry.metrics import fitness_and_rmse
+    from model.geometry.registration import FITNESS_MAX_POINTS, score
+
+    pair, prepared = _kitti_pair(real_pairs)
+    n = len(prepared.source.voxels)
+    assert n > 2 * FITNESS_MAX_POINTS  # the case the bound is for
+    stride = int(np.ceil(n / FITNESS_MAX_POINTS))
+    fit, rmse = score(prepared, pair["T"])
+    exact = fitness_and_rmse(prepared.source.voxels[::stride], prepared.target.voxels, pair["T"], prepared.profile.tau)
+    assert (fit, rmse) == pytest.approx(exact, rel=1e-12)
+    full, full_rmse = fitness_and_rmse(prepared.source.voxels, prepared.target.voxels, pair["T"], prepared.profile.tau)
+    # an estimate of the full share: within a few standard errors of a 5000-sample share
+    assert abs(fit - full) < 0.02 and abs(rmse - full_rmse) < 0.02 * full_rmse
+    wrong = make_transform(np.eye(3), [5.0, 0.0, 0.0]) @ pair["T"]
+    assert score(prepared, wrong)[0] < fit - 0.2
+
+
+def test_prefetched_target_index_is_the_one_the_solver_uses(real_pairs):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from model.geometry.registration import prefetch_target_index, refine, target_index
+
+    pair, prepared = _kitti_pair(real_pairs)
+    with ThreadPoolExecutor(1) as pool:
+        cache: dict = {}
+        prefetch_target_index(prepared, cache, pool.submit)
+        assert "target_future" in cache
+        prefetch_target_index(prepared, cache, pool.submit)  # a second call starts nothing
+        future = cache["target_future"]
+        index = target_index(prepared, cache)
+        assert index is future.result() and "target_future" not in cache and cache["tree"] is index.tree
+        T_pre, _ = refine(prepared, pair["T"], cache)
+    T_plain, _ = refine(prepared, pair["T"], {})
+    np.testing.assert_allclose(T_pre, T_plain, atol=1e-12)
