@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from model.geometry.metrics import fitness_and_rmse
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.registration import refined_pose, solve
+from model.geometry.registration import refined_pose, score, solve
+from model.geometry.allocator import keep_freed_memory
 from model.geometry.threads import blas_threads, limit_blas_threads
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,6 +47,7 @@ def main() -> None:
     ap.add_argument("--solvers", nargs="+", default=["correspondence", "fpfh", "hybrid"])
     args = ap.parse_args()
     limit_blas_threads(args.blas_threads)
+    keep_freed_memory()  # as the service runs (EQUIGSPR_MALLOC_KEEP_FREED)
     from service.engine import OnnxEngine
 
     engines = {}
@@ -70,9 +71,8 @@ def main() -> None:
             # ICP from a fresh cache (a tree is given, the normals are not)
             _, t_icp = timed(lambda: refined_pose(pair, T, info, {"tree": cache["tree"]} if "tree" in cache else {}),
                              args.repeats)
-            tree = cKDTree(pair.target.voxels)
-            _, t_score = timed(lambda: fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, prof.tau, tree),
-                               args.repeats)
+            scored = {"tree": cKDTree(pair.target.voxels)}  # the service's score: <= 5000 source voxels
+            _, t_score = timed(lambda: score(pair, T, scored), args.repeats)
             print(f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
                   f"{solver} | {t_solve:.1f} | {t_icp:.1f} | {t_score:.1f} |")
 

@@ -34,6 +34,7 @@ def median_ms(fn, repeats: int) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--only", default="", help="only the scans whose name contains this (e.g. kitti)")
     ap.add_argument("--malloc", choices=("default", "tuned"), default="tuned",
                     help="glibc malloc as the service runs it (tuned) or untouched (default)")
     args = ap.parse_args()
@@ -48,6 +49,8 @@ def main() -> None:
     print("| scan | profile | points | voxels | clean ms | voxel ms | prepare p50 ms | prepare p95 ms |")
     print("|---|---|---|---|---|---|---|---|")
     for name, profile in files.items():
+        if args.only not in name:
+            continue
         pts = read_points(DATA / name)
         c = prepare_cloud(pts, profile)
         clean_ms, _ = median_ms(lambda: clean_points(pts), args.repeats)

@@ -110,7 +110,8 @@ class RegisterResponse(BaseModel):
     rotation_wxyz: list[float] = Field(description="the rotation as a unit quaternion (w, x, y, z), w >= 0")
     translation: list[float] = Field(description="the translation in m")
     fitness: float = Field(description="share of the source's voxels with a target voxel within the "
-                           "profile's tau after alignment (0..1)")
+                           "profile's tau after alignment (0..1); measured on at most 5000 of them, evenly "
+                           "strided (standard error under 0.01)")
     inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
     solver: SolverName
     refined: bool

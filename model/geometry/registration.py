@@ -120,7 +120,7 @@ class RegistrationResult:
     """What ``register`` returns. ``T_target_source`` maps source points into the target frame."""
 
     T_target_source: np.ndarray
-    fitness: float  # share of source voxels with a target voxel within tau after alignment
+    fitness: float  # share of source voxels with a target voxel within tau after alignment (``score``)
     inlier_rmse: float  # m, over those voxels
     solver: str
     refined: bool

@@ -197,7 +197,7 @@ def main(args: argparse.Namespace) -> int:
             "being the identity; `model.data.cases`). RE and TE are averaged over the successful cases, F1 over all "
             "(definitions in `model/geometry/metrics.py`); time is the median per pair: preprocessing, network, "
             "solver and ICP where named, on this machine's CPU.\n\n" + table + "\n"
-            + "\n## Fitness of successes and failures\n\nThe service returns `fitness` (share of source voxels "
+            + "\n## Fitness of successes and failures\n\nThe service returns `fitness` (share of source voxels, at most 5000 of them evenly strided, "
             "with a target voxel within tau after alignment). Where the lowest fitness of a success is above the "
             "highest fitness of a failure, a threshold between them rejects every wrong pose here.\n\n"
             "| profile | method | successes | failures | min fitness of a success | max fitness of a failure |\n"
