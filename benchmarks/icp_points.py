@@ -3,9 +3,12 @@
 For every real pair of ../shared/data, the ground-truth pose is disturbed by random
 motions of the size the network's solver leaves (3 deg outdoors, 6 deg indoors, 0.7
 sample spacings), and ``point_to_plane_icp`` refines it from there with each
-``max_source_points``; RE / TE are against the ground truth.
+``max_source_points`` (and each convergence tolerance, number of shrinking iterations and
+robust scale while the radius shrinks, when several are given; the final robust scale
+stays at the default); RE / TE are against the ground truth.
 
     python benchmarks/icp_points.py [--motions 6] [--points 500 1000 2000 4000]
+        [--tolerance 1e-4 1e-3] [--shrink 6 4]
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ def main() -> None:
     ap.add_argument("--motions", type=int, default=6)
     ap.add_argument("--points", type=int, nargs="+", default=[500, 1000, 2000, 4000])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tolerance", type=float, nargs="+", default=[1e-4], help="convergence tolerances to compare")
+    ap.add_argument("--shrink", type=int, nargs="+", default=[6], help="shrink iterations to compare")
+    ap.add_argument("--robust-scale", type=float, nargs="+", default=[1 / 3], help="robust scales to compare")
     args = ap.parse_args()
     keep_freed_memory()  # as the service runs
     limit_blas_threads(1)
@@ -53,18 +59,22 @@ def main() -> None:
             dT = make_transform(Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix(),
                                 rng.normal(size=3) * 0.7 * spacing)
             for n in args.points:
-                index = TargetIndex(pair.target.voxels, tree=tree)  # fresh normals: they are part of the cost
-                t0 = time.perf_counter()
-                res = point_to_plane_icp(pair.source.voxels, index, dT @ T_gt, 3 * spacing, 1.5 * prof.voxel_size,
-                                         max_source_points=n)
-                ms = (time.perf_counter() - t0) * 1e3
-                rows.setdefault((prof.name, n), []).append(
-                    (rotation_error_deg(res.T, T_gt), translation_error_m(res.T, T_gt), ms, res.iterations))
-    print("| profile | source points | cases | RE p50 (deg) | RE max | TE p50 (cm) | TE max (cm) | ms p50 | iterations (mean) |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for (profile, n), v in sorted(rows.items()):
+                for tol in args.tolerance:
+                    for shrink, rs in ((a, b) for a in args.shrink for b in args.robust_scale):
+                        index = TargetIndex(pair.target.voxels, tree=tree)  # fresh normals: part of the cost
+                        t0 = time.perf_counter()
+                        res = point_to_plane_icp(pair.source.voxels, index, dT @ T_gt, 3 * spacing,
+                                                 1.5 * prof.voxel_size, max_source_points=n, tolerance=tol,
+                                                 shrink_iterations=shrink, robust_scale=rs)
+                        ms = (time.perf_counter() - t0) * 1e3
+                        rows.setdefault((prof.name, n, tol, shrink, rs), []).append(
+                            (rotation_error_deg(res.T, T_gt), translation_error_m(res.T, T_gt), ms, res.iterations))
+    print("| profile | source points | tolerance | shrink iterations | robust scale | cases | RE p50 (deg) | RE max | TE p50 (cm) | "
+          "TE max (cm) | ms p50 | iterations (mean) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for (profile, n, tol, shrink, rs), v in sorted(rows.items()):
         a = np.asarray(v)
-        print(f"| {profile} | {n} | {len(a)} | {np.median(a[:, 0]):.3f} | {a[:, 0].max():.3f} | "
+        print(f"| {profile} | {n} | {tol:g} | {shrink} | {rs:.2f} | {len(a)} | {np.median(a[:, 0]):.3f} | {a[:, 0].max():.3f} | "
               f"{100 * np.median(a[:, 1]):.2f} | {100 * a[:, 1].max():.2f} | {np.median(a[:, 2]):.1f} | {a[:, 3].mean():.1f} |")
 
 

@@ -143,7 +143,9 @@ def point_to_plane_icp(
     shrink_iterations: int = 6,
     target_normals: np.ndarray | None = None,
     max_source_points: int = 1000,
-    tolerance: float = 1e-4,
+    tolerance: float = 1e-3,
+    robust_scale: float = 1.0,
+    final_robust_scale: float = 1.0 / 3.0,
 ) -> IcpResult:
     """Refine ``T_init`` so that ``source`` (n, 3) aligns with ``target`` (m, 3).
 
@@ -151,11 +153,22 @@ def point_to_plane_icp(
     radius and robust scale shrink geometrically from ``max_distance`` to
     ``min_distance`` over ``shrink_iterations``; after that the loop stops when a step
     moves the pose by less than ``tolerance`` (rad, plus metres over the radius), at
-    most ``iterations`` in all. ``max_source_points`` bounds the cost: a fixed-stride
-    subset of the source is used. 1000 by default: against 2000 it costs 40 % less and
-    gives the same RE / TE from the solver's starting error (outdoor TE p50 0.9 cm,
-    max 1.5 vs 1.1 cm; ``benchmarks/icp_points.py``, ``docs/results.md``). ``target_normals`` (m, 3), if given, replaces the
-    lazily estimated ones.
+    most ``iterations`` in all. The Geman-McClure scale is ``robust_scale`` times the
+    match radius while it shrinks and ``final_robust_scale`` times it afterwards.
+    ``max_source_points`` bounds the cost: a fixed-stride subset of the source is used.
+    ``target_normals`` (m, 3), if given, replaces the lazily estimated ones.
+
+    Defaults, from ``benchmarks/icp_points.py`` on the real pairs (start: ground truth
+    disturbed by 3 deg outdoors, 6 deg indoors, 0.7 sample spacings) and the evaluation
+    (``docs/results.md``):
+    - robust scale 1 while the radius shrinks, 1/3 after: with 1/3 throughout, the first
+      iterations weighted the residuals almost to nothing, so indoor ICP crept for all
+      30 iterations and stopped up to 7.4 deg off (now RE max 1.5 deg, TE max 4 instead
+      of 15 cm, 21 instead of 28 iterations). Keeping 1/3 for the final iterations keeps
+      the fixed point: 1 throughout gave a slightly worse mean RE / TE in the evaluation;
+    - 1000 source points: against 2000, 40 % less time, the same RE / TE p50;
+    - tolerance 1e-3 (was 1e-4; 0.06 deg, 0.45 mm at the outdoor radius): the same
+      RE / TE, 11 instead of 17 outdoor iterations.
     """
     src = np.asarray(source, np.float64)
     if len(src) > max_source_points:
@@ -179,7 +192,7 @@ def point_to_plane_icp(
         y = tgt[jj]
         n = target_normals[jj] if target_normals is not None else index.normals(jj)
         r = np.einsum("ij,ij->i", p - y, n)  # (K,) signed point-to-plane residuals
-        scale = dist / 3.0
+        scale = dist * (robust_scale if dist > min_distance else final_robust_scale)
         w = (scale * scale / (scale * scale + r * r)) ** 2  # Geman-McClure
         J = np.concatenate([np.cross(p, n), n], axis=1)  # (K, 6): d r / d (omega, t)
         A = J.T @ (J * w[:, None])

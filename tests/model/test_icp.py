@@ -96,3 +96,26 @@ def test_icp_recovers_the_ground_truth_of_the_real_pairs(real_pairs, idx):
         assert translation_error_m(res.T, T_gt) < prof.max_te_m / 5
         assert 0.2 < res.fitness <= 1.0
     assert index.n_normals < len(tgt)  # only matched target points got normals
+
+
+@pytest.mark.parametrize("idx", [0, 1, 2])  # the indoor fragments
+def test_indoor_icp_converges_from_a_large_start_error(real_pairs, idx):
+    """From 6 deg and 3.5 cm off, with the registration pipeline's radii (3 and 1.5 of
+    the 5 cm spacing), ICP ends at the fixed point it reaches from the ground truth
+    within its 30 iterations. With the robust scale at a third of the radius from the
+    first iteration on, it crept and stopped up to 7 deg off. (That fixed point is
+    1.4-1.5 deg from the ground truth on pairs 4 -> 0 and 4 -> 1; Open3D's ICP lands there
+    too: benchmarks/icp_open3d_fixed_point.py.)"""
+    pair = real_pairs[idx]
+    prof = PROFILES[pair["profile"]]
+    assert prof.name == "indoor"
+    src, _ = voxel_downsample(clean_points(read_points(pair["source_path"])), prof.voxel_size)
+    tgt, _ = voxel_downsample(clean_points(read_points(pair["target_path"])), prof.voxel_size)
+    T_gt = np.asarray(pair["T_target_source"], np.float64)
+    index = TargetIndex(tgt)
+    radii = dict(max_distance=3 * prof.voxel_size, min_distance=1.5 * prof.voxel_size)
+    fixed = point_to_plane_icp(src, index, T_gt, **radii).T
+    rng = np.random.default_rng(100 + idx)
+    for _ in range(2):
+        res = point_to_plane_icp(src, index, compose(_small_motion(rng, 6.0, 0.035), T_gt), **radii)
+        assert rotation_error_deg(res.T, fixed) < 0.1 and translation_error_m(res.T, fixed) < 0.005
