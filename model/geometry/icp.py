@@ -124,6 +124,22 @@ def _skew_rotation(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
 
 
+def _normal_equations(
+    moved: np.ndarray, index: "TargetIndex", dist: float, scale: float, target_normals: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """One Gauss-Newton system of the moved source points (q, 3): (A (6, 6), b (6,),
+    matched count), matches within ``dist``, Geman-McClure weights of scale ``scale``."""
+    d, j = index.tree.query(moved, distance_upper_bound=dist)
+    ok = np.isfinite(d)
+    p, jj = moved[ok], j[ok]
+    y = index.points[jj]
+    n = target_normals[jj] if target_normals is not None else index.normals(jj)
+    r = np.einsum("ij,ij->i", p - y, n)  # (K,) signed point-to-plane residuals
+    w = (scale * scale / (scale * scale + r * r)) ** 2  # Geman-McClure
+    J = np.concatenate([np.cross(p, n), n], axis=1)  # (K, 6): d r / d (omega, t)
+    return J.T @ (J * w[:, None]), -J.T @ (w * r), int(ok.sum())
+
+
 @dataclass
 class IcpResult:
     T: np.ndarray  # (4, 4) target <- source
@@ -174,7 +190,7 @@ def point_to_plane_icp(
     if len(src) > max_source_points:
         src = src[:: int(np.ceil(len(src) / max_source_points))]
     index = target if isinstance(target, TargetIndex) else TargetIndex(target)
-    tgt, tree = index.points, index.tree
+    tree = index.tree
     R = np.asarray(T_init, np.float64)[:3, :3].copy()
     t = np.asarray(T_init, np.float64)[:3, 3].copy()
     shrink = max(1, min(shrink_iterations, iterations))
@@ -184,19 +200,10 @@ def point_to_plane_icp(
     it = 0
     for it in range(1, iterations + 1):
         moved = src @ R.T + t
-        d, j = tree.query(moved, distance_upper_bound=dist)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
-            break
-        p, jj = moved[ok], j[ok]
-        y = tgt[jj]
-        n = target_normals[jj] if target_normals is not None else index.normals(jj)
-        r = np.einsum("ij,ij->i", p - y, n)  # (K,) signed point-to-plane residuals
         scale = dist * (robust_scale if dist > min_distance else final_robust_scale)
-        w = (scale * scale / (scale * scale + r * r)) ** 2  # Geman-McClure
-        J = np.concatenate([np.cross(p, n), n], axis=1)  # (K, 6): d r / d (omega, t)
-        A = J.T @ (J * w[:, None])
-        b = -J.T @ (w * r)
+        A, b, count = _normal_equations(moved, index, dist, scale, target_normals)
+        if count < 6:
+            break
         A += np.eye(6) * (1e-6 * np.trace(A) / 6 + 1e-12)
         delta = np.linalg.solve(A, b)
         dR = _skew_rotation(delta[:3])
