@@ -179,8 +179,11 @@ def main() -> int:
     try:
         mem_start = proc_status(proc.pid)
         models = httpx.get(f"{url}/v1/models").json()["models"][args.profile]
-        # warm the path (first requests pay lazy allocations)
-        asyncio.run(run_level(url, bodies[True], 2, 4, args.profile))
+        # warm the path: the first requests pay lazy allocations (the heap grows to its
+        # working size once: the service keeps freed memory), both bodies, both solvers' paths
+        for refine in (False, True):
+            asyncio.run(run_level(url, bodies[refine], 1, 4, args.profile))
+            asyncio.run(run_level(url, bodies[refine], 2, 4, args.profile))
         levels = [int(x) for x in args.levels.split(",")]
         counts = {1: 8, 8: 32, 32: 64}
         results = {}
