@@ -167,9 +167,8 @@ class Registrar:
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
+        # a pair still in its solver then builds its KD-tree itself (prefetch_target_index)
         self._index_pool.shutdown(wait=False, cancel_futures=True)
-        self._index_pool = concurrent.futures.ThreadPoolExecutor(self.settings.cpu_threads,
-                                                                 thread_name_prefix="equigspr-index")
         self.state = "stopped"
         self.metrics.ready.set(0)
 

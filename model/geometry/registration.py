@@ -320,7 +320,10 @@ def prefetch_target_index(pair: PreparedPair, cache: dict, submit: Callable[...,
     """Start building the target's index with ``submit`` (an executor's): the KD-tree
     build releases the GIL, so it overlaps the correspondence solver, which needs none."""
     if "target" not in cache and "target_future" not in cache:
-        cache["target_future"] = submit(TargetIndex, pair.target.voxels, tree=cache.get("tree"))
+        try:
+            cache["target_future"] = submit(TargetIndex, pair.target.voxels, tree=cache.get("tree"))
+        except RuntimeError:  # the executor is shut down: ``target_index`` builds it inline
+            pass
 
 
 def score(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple[float, float]:

@@ -141,3 +141,17 @@ def test_prefetched_target_index_is_the_one_the_solver_uses(real_pairs):
         T_pre, _ = refine(prepared, pair["T"], cache)
     T_plain, _ = refine(prepared, pair["T"], {})
     np.testing.assert_allclose(T_pre, T_plain, atol=1e-12)
+
+
+def test_prefetch_with_a_shut_down_executor_builds_inline(real_pairs):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from model.geometry.registration import prefetch_target_index, target_index
+
+    _, prepared = _kitti_pair(real_pairs)
+    pool = ThreadPoolExecutor(1)
+    pool.shutdown()
+    cache: dict = {}
+    prefetch_target_index(prepared, cache, pool.submit)  # no error: nothing was started
+    assert "target_future" not in cache
+    assert len(target_index(prepared, cache).points) == len(prepared.target.voxels)
