@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.registration import refined_pose, score, solve
+from model.geometry.registration import geometry_pool, prefetch_target_index, refined_pose, score, solve
 from model.geometry.allocator import keep_freed_memory
 from model.geometry.threads import blas_threads, limit_blas_threads
 
@@ -65,7 +65,10 @@ def main() -> None:
         out, t_net = timed(lambda: engines[prof.name](pair.source.points[None], pair.target.points[None]), args.repeats)
         for solver in args.solvers:
             def run_solve():
-                cache: dict = {}
+                # as the service runs it: the target's KD-tree beside the solver, FPFH's
+                # two clouds at once (geometry_pool)
+                cache: dict = {"submit": geometry_pool().submit}
+                prefetch_target_index(pair, cache, cache["submit"])
                 return solve(pair, out, 0, solver, cache), cache
             ((T, info), cache), t_solve = timed(run_solve, args.repeats)
             # ICP from a fresh cache (a tree is given, the normals are not)

@@ -312,10 +312,11 @@ class Registrar:
         """solve -> refine -> score, in one worker thread (blocking). A pose whose fitness is
         below ``min_fitness`` is withheld (``RegistrationFailed``): a wrong pose must not
         pass silently. ``submit`` (an executor's): where the target's KD-tree is built
-        while the solver runs."""
+        while the solver runs, and the source's FPFH while the target's is computed."""
         t0 = time.perf_counter()
         cache: dict = {}
         if submit is not None:
+            cache["submit"] = submit  # the FPFH path describes both clouds at once
             prefetch_target_index(pair, cache, submit)
         with np.errstate(all="ignore"):
             needed = (out.quaternion, out.translation) if solver == "regression" else (out.source_features, out.target_features)

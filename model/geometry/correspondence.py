@@ -16,7 +16,9 @@ descriptors. This module turns them into a pose:
 
 from __future__ import annotations
 
+from concurrent.futures import Future
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.spatial.distance import cdist
@@ -78,17 +80,21 @@ def _best_partner(a: np.ndarray, b: np.ndarray, block_elems: int = 1 << 21) -> t
 
 
 def mutual_matches(
-    feat_src: np.ndarray, feat_tgt: np.ndarray, min_matches: int = 64
+    feat_src: np.ndarray, feat_tgt: np.ndarray, min_matches: int = 64, submit: Callable[..., Future] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(i, j, score) of mutual nearest neighbours under cosine similarity.
 
     When fewer than ``min_matches`` are mutual, the best one-way matches (by score)
     are added so a pose can still be estimated; mutual ones always come first.
+    ``submit`` (an executor's): the two directions run at once (matrix products and
+    argmax release the GIL); worth it for thousands of rows, not for the network's 1024.
     """
     a, b = _normalise(feat_src), _normalise(feat_tgt)
     ns = len(a)
+    # a second product beats an argmax down the columns
+    backward = submit(_best_partner, b, a) if submit is not None else None
     j_of_i, score = _best_partner(a, b)
-    i_of_j, _ = _best_partner(b, a)  # a second product beats an argmax down the columns
+    i_of_j, _ = backward.result() if backward is not None else _best_partner(b, a)
     mutual = i_of_j[j_of_i] == np.arange(ns)
     idx = np.flatnonzero(mutual)
     if len(idx) < min_matches:

@@ -33,8 +33,10 @@ Refinement: point-to-plane ICP on the voxelised clouds (``icp.point_to_plane_icp
 
 from __future__ import annotations
 
+import os
+import threading
 import time
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Literal, NamedTuple, Protocol
 
@@ -94,6 +96,7 @@ __all__ = [
     "refine",
     "target_index",
     "prefetch_target_index",
+    "geometry_pool",
     "score",
     "register",
     "sample_spacing",
@@ -226,13 +229,16 @@ def fpfh_pose(pair: PreparedPair, cache: dict | None = None) -> tuple[np.ndarray
     so every kept source point keeps its true partner.
     """
     vs = pair.profile.voxel_size
+    submit = (cache or {}).get("submit")
     grid = _fpfh_grid(vs, len(pair.source.voxels), len(pair.target.voxels))
-    S, f_src = _fpfh_cloud(pair.source.voxels, vs, grid)
+    # the two clouds are independent: describe the source in the pool meanwhile
+    source = submit(_fpfh_cloud, pair.source.voxels, vs, grid) if submit is not None else None
     T, f_tgt = _fpfh_cloud(pair.target.voxels, vs, grid, target_index(pair, cache))
+    S, f_src = source.result() if source is not None else _fpfh_cloud(pair.source.voxels, vs, grid)
     if len(S) > FPFH_MAX_POINTS:
         rows = np.linspace(0, len(S) - 1, FPFH_MAX_POINTS).astype(np.int64)
         S, f_src = S[rows], f_src[rows]
-    i, j, score = mutual_matches(f_src, f_tgt)
+    i, j, score = mutual_matches(f_src, f_tgt, submit=submit)
     if len(i) > FPFH_MAX_MATCHES:  # bound the solver's K x K work: an even spread, not the most similar
         keep = np.sort(np.argsort(i, kind="stable")[np.linspace(0, len(i) - 1, FPFH_MAX_MATCHES).astype(np.int64)])
         i, j, score = i[keep], j[keep], score[keep]
@@ -247,6 +253,9 @@ def solve(
     pair: PreparedPair, out: EngineOutput, index: int = 0, solver: str = DEFAULT_SOLVER, cache: dict | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Pose in the caller's frames from the network outputs of one pair of the batch.
+
+    ``cache`` (per pair) may hold ``"submit"``, an executor's submit: the FPFH path then
+    describes the two clouds and matches in both directions at once (``geometry_pool``).
 
     Returns (T_target_source, info) with info holding correspondence statistics; the
     ``hybrid`` solver also puts its ICP-refined pose in ``info["T_refined"]`` (which
@@ -300,6 +309,32 @@ def solve(
         # the ICP runs inside this solver; callers book its time as refinement
         return best[1], {**best[2], "refine_ms": refine_ms}
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def geometry_pool() -> ThreadPoolExecutor:
+    """A process-wide pool of 2 threads for the independent halves of one pair's solver
+    (the target's KD-tree beside the correspondence solver, the two clouds' FPFH). numpy,
+    scipy and BLAS release the GIL there, so on an idle machine they overlap; under load
+    they only change which thread does the work. Created on first use, dropped in a
+    forked child (its threads do not survive a fork)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(2, thread_name_prefix="equigspr-geometry")
+        return _POOL
+
+
+def _forget_pool() -> None:
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def target_index(pair: PreparedPair, cache: dict | None = None) -> TargetIndex:
@@ -393,7 +428,8 @@ def register(
     t1 = time.perf_counter()
     out = engine(pair.source.points[None], pair.target.points[None])
     t2 = time.perf_counter()
-    cache: dict = {}
+    cache: dict = {"submit": geometry_pool().submit}  # as the service runs it
+    prefetch_target_index(pair, cache, cache["submit"])
     T, info = solve(pair, out, 0, solver, cache)
     t3 = time.perf_counter()
     if refine_pose:

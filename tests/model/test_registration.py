@@ -155,3 +155,23 @@ def test_prefetch_with_a_shut_down_executor_builds_inline(real_pairs):
     prefetch_target_index(prepared, cache, pool.submit)  # no error: nothing was started
     assert "target_future" not in cache
     assert len(target_index(prepared, cache).points) == len(prepared.target.voxels)
+
+
+def test_fpfh_pose_with_a_pool_equals_the_serial_one(real_pairs):
+    """Describing the clouds and matching both directions at once changes nothing."""
+    from model.geometry.correspondence import mutual_matches
+    from model.geometry.preprocess import prepare_pair
+    from model.geometry.registration import fpfh_pose, geometry_pool
+
+    pair = next(p for p in real_pairs if p["profile"] == "indoor")
+    prepared = prepare_pair(read_points(pair["source_path"]), read_points(pair["target_path"]), "indoor")
+    submit = geometry_pool().submit
+    T_par, info_par = fpfh_pose(prepared, {"submit": submit})
+    T_ser, info_ser = fpfh_pose(prepared, {})
+    np.testing.assert_array_equal(T_par, T_ser)
+    assert info_par == info_ser
+    assert rotation_error_deg(T_par, pair["T"]) < PROFILES["indoor"].max_re_deg
+    rng = np.random.default_rng(3)
+    fa, fb = rng.normal(size=(700, 33)), rng.normal(size=(900, 33))
+    for got, want in zip(mutual_matches(fa, fb, submit=submit), mutual_matches(fa, fb)):
+        np.testing.assert_array_equal(got, want)
