@@ -33,36 +33,40 @@ def smallest_eigenvectors(C: np.ndarray) -> np.ndarray:
     ``np.linalg.eigh``, which calls LAPACK once per matrix): the smallest root of the
     characteristic polynomial by the trigonometric method, then the largest cross
     product of two rows of C - lambda I (its null space). Where that cross product is
-    tiny (a repeated smallest root: a line or a blob, the direction is ill-defined) or
-    the input is not finite, the row falls back to ``eigh``.
+    tiny (a (nearly) repeated smallest root: a line or a blob, the direction is
+    ill-defined) or the input is not finite, the row falls back to ``eigh`` (non-finite
+    entries read as 0 there: such a row gets some unit vector, never NaN).
     """
-    C = np.asarray(C, np.float64)
-    scale = np.abs(C.reshape(len(C), 9)).max(axis=1)  # (q,)
-    scale[~(scale > 0)] = 1.0
-    inv = 1.0 / scale  # entries scaled into [-1, 1]: no overflow in the cubic
-    a, b, c = C[:, 0, 0] * inv, C[:, 1, 1] * inv, C[:, 2, 2] * inv
-    d, e, f = C[:, 0, 1] * inv, C[:, 1, 2] * inv, C[:, 0, 2] * inv
-    q = (a + b + c) / 3.0
-    aq, bq, cq = a - q, b - q, c - q
-    p = np.sqrt(np.maximum((aq * aq + bq * bq + cq * cq + 2.0 * (d * d + e * e + f * f)) / 6.0, 0.0))
-    ps = np.where(p > 0, p, 1.0)
-    # det((A - qI) / p) / 2 = cos(3 phi)
-    r = (aq * (bq * cq - e * e) - d * (d * cq - e * f) + f * (d * e - bq * f)) / (2.0 * ps * ps * ps)
-    lam = q + 2.0 * p * np.cos(np.arccos(np.clip(r, -1.0, 1.0)) / 3.0 + 2.0 * np.pi / 3.0)  # smallest root
-    a, b, c = a - lam, b - lam, c - lam  # rows of M = A - lam I: (a d f), (d b e), (f e c)
-    v01 = np.stack([d * e - f * b, f * d - a * e, a * b - d * d], axis=1)  # row0 x row1, (q, 3)
-    v02 = np.stack([d * c - f * e, f * f - a * c, a * e - d * f], axis=1)  # row0 x row2
-    v12 = np.stack([b * c - e * e, e * f - d * c, d * e - b * f], axis=1)  # row1 x row2
-    n01, n02, n12 = (np.einsum("ij,ij->i", v, v) for v in (v01, v02, v12))
-    v = np.where((n01 >= n02)[:, None], v01, v02)
-    n = np.maximum(n01, n02)
-    v = np.where((n12 > n)[:, None], v12, v)
-    n = np.maximum(n, n12)
-    # relative to the scaled entries (<= 1): below this the root is (nearly) repeated
-    ok = np.isfinite(n) & (n > 1e-12) & (p > 1e-9)
-    v /= np.sqrt(np.where(ok, n, 1.0))[:, None]
-    if not ok.all():
-        with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"):  # non-finite or degenerate rows are handled below
+        C = np.asarray(C, np.float64)
+        scale = np.abs(C.reshape(len(C), 9)).max(axis=1)  # (q,)
+        scale[~(scale > 0)] = 1.0
+        inv = 1.0 / scale  # entries scaled into [-1, 1]: no overflow in the cubic
+        a, b, c = C[:, 0, 0] * inv, C[:, 1, 1] * inv, C[:, 2, 2] * inv
+        d, e, f = C[:, 0, 1] * inv, C[:, 1, 2] * inv, C[:, 0, 2] * inv
+        q = (a + b + c) / 3.0
+        aq, bq, cq = a - q, b - q, c - q
+        p = np.sqrt(np.maximum((aq * aq + bq * bq + cq * cq + 2.0 * (d * d + e * e + f * f)) / 6.0, 0.0))
+        ps = np.where(p > 0, p, 1.0)
+        # det((A - qI) / p) / 2 = cos(3 phi)
+        r = (aq * (bq * cq - e * e) - d * (d * cq - e * f) + f * (d * e - bq * f)) / (2.0 * ps * ps * ps)
+        lam = q + 2.0 * p * np.cos(np.arccos(np.clip(r, -1.0, 1.0)) / 3.0 + 2.0 * np.pi / 3.0)  # smallest root
+        a, b, c = a - lam, b - lam, c - lam  # rows of M = A - lam I: (a d f), (d b e), (f e c)
+        v01 = np.stack([d * e - f * b, f * d - a * e, a * b - d * d], axis=1)  # row0 x row1, (q, 3)
+        v02 = np.stack([d * c - f * e, f * f - a * c, a * e - d * f], axis=1)  # row0 x row2
+        v12 = np.stack([b * c - e * e, e * f - d * c, d * e - b * f], axis=1)  # row1 x row2
+        n01, n02, n12 = (np.einsum("ij,ij->i", v, v) for v in (v01, v02, v12))
+        v = np.where((n01 >= n02)[:, None], v01, v02)
+        n = np.maximum(n01, n02)
+        v = np.where((n12 > n)[:, None], v12, v)
+        n = np.maximum(n, n12)
+        # relative to the scaled entries (<= 1): below this the smallest root is (nearly)
+        # repeated and its eigenvector loses digits (error about 1e-16 / gap); 1e-8 keeps
+        # the closed form within about 1e-7 rad of eigh (0.005-0.06 % of real LiDAR rows
+        # fall back)
+        ok = np.isfinite(n) & (n > 1e-8) & (p > 1e-9)
+        v /= np.sqrt(np.where(ok, n, 1.0))[:, None]
+        if not ok.all():
             v[~ok] = np.linalg.eigh(np.nan_to_num(C[~ok]))[1][:, :, 0]
     return v
 
@@ -193,14 +197,16 @@ def point_to_plane_icp(
     tree = index.tree
     R = np.asarray(T_init, np.float64)[:3, :3].copy()
     t = np.asarray(T_init, np.float64)[:3, 3].copy()
-    shrink = max(1, min(shrink_iterations, iterations))
-    ratio = (min_distance / max_distance) ** (1.0 / shrink) if max_distance > min_distance else 1.0
+    shrinks = max_distance > min_distance
+    shrink = max(1, min(shrink_iterations, iterations)) if shrinks else 0
+    ratio = (min_distance / max_distance) ** (1.0 / shrink) if shrinks else 1.0
     dist = max(max_distance, min_distance)
     converged = False
     it = 0
     for it in range(1, iterations + 1):
+        final = it > shrink  # the phase by count: rounding must not add a shrinking step
         moved = src @ R.T + t
-        scale = dist * (robust_scale if dist > min_distance else final_robust_scale)
+        scale = dist * (final_robust_scale if final else robust_scale)
         A, b, count = _normal_equations(moved, index, dist, scale, target_normals)
         if count < 6:
             break
@@ -210,8 +216,8 @@ def point_to_plane_icp(
         R = dR @ R
         t = dR @ t + delta[3:]
         step = np.linalg.norm(delta[:3]) + np.linalg.norm(delta[3:]) / max(dist, 1e-9)
-        if dist > min_distance:
-            dist = max(min_distance, dist * ratio)
+        if not final:
+            dist = min_distance if it == shrink else max(min_distance, dist * ratio)
         elif step < tolerance:
             converged = True
             break

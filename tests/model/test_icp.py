@@ -31,17 +31,39 @@ def _covariances(rng, q: int, spread) -> np.ndarray:
 
 
 @pytest.mark.parametrize("spread", [(1.0, 0.5, 0.01), (1.0, 0.8, 0.3), (5.0, 4.9, 1e-7), (1e-6, 2e-6, 3e-9)])
-def test_closed_form_eigenvectors_equal_eigh(spread):
+def test_closed_form_eigenvectors_equal_eigh(spread, monkeypatch):
     rng = np.random.default_rng(5)
     C = _covariances(rng, 3000, spread)
-    got = smallest_eigenvectors(C)
     ref = np.linalg.eigh(C)[1][:, :, 0]
+
+    def no_fallback(*a, **k):
+        raise AssertionError("the closed form fell back to eigh on well-separated roots")
+
+    monkeypatch.setattr(np.linalg, "eigh", no_fallback)
+    got = smallest_eigenvectors(C)
+    monkeypatch.undo()
     np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
     # eigenvectors up to sign; tolerance: the gap to the middle eigenvalue is large here
     assert np.abs(np.abs(np.einsum("ij,ij->i", got, ref)) - 1).max() < 1e-8
     lam = np.linalg.eigvalsh(C)[:, 0]
     resid = np.linalg.norm(np.einsum("qij,qj->qi", C, got) - lam[:, None] * got, axis=1)
     assert (resid <= 1e-9 * np.abs(C).reshape(len(C), 9).max(axis=1)).all()
+
+
+def test_closed_form_eigenvectors_near_a_line_stay_accurate():
+    """Nearly repeated smallest roots (line-like neighbourhoods): either the closed form
+    is still accurate or the row falls back; never a direction that is off."""
+    rng = np.random.default_rng(8)
+    for gap in (1e-3, 1e-5, 1e-7, 1e-9):
+        rot = np.linalg.qr(rng.standard_normal((2000, 3, 3)))[0]
+        lam = np.stack([np.zeros(2000), np.full(2000, gap), np.ones(2000)], axis=1)
+        C = np.einsum("qij,qj,qkj->qik", rot, lam, rot)
+        got = smallest_eigenvectors(C)
+        ref = rot[:, :, 0]  # the eigenvector of the 0 eigenvalue
+        angle = np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", got, ref)), 0.0, 1.0))
+        eigh_angle = np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", np.linalg.eigh(C)[1][:, :, 0], ref)), 0.0, 1.0))
+        # as accurate as eigh (about 4e-8 rad here, 3e-7 at a gap of 1e-9), the arccos floor aside
+        assert angle.max() <= max(2 * eigh_angle.max(), 1e-7), gap
 
 
 def test_closed_form_eigenvectors_degenerate_inputs_give_unit_vectors():
@@ -119,3 +141,17 @@ def test_indoor_icp_converges_from_a_large_start_error(real_pairs, idx):
     for _ in range(2):
         res = point_to_plane_icp(src, index, compose(_small_motion(rng, 6.0, 0.035), T_gt), **radii)
         assert rotation_error_deg(res.T, fixed) < 0.1 and translation_error_m(res.T, fixed) < 0.005
+
+
+def test_icp_shrinks_for_exactly_its_shrink_iterations():
+    """The phase goes by count: radii where rounding leaves the last shrunk radius a hair
+    above the minimum must not add a shrinking iteration (which would skip the
+    convergence test and keep the shrinking phase's robust scale)."""
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(3000, 3)) * [4.0, 3.0, 0.5]
+    index = TargetIndex(pts)
+    for max_d, min_d in [(0.3 * 3, 0.45), (0.2617 * 3, 0.45), (0.777, 0.1234)]:
+        res = point_to_plane_icp(pts, index, np.eye(4), max_distance=max_d, min_distance=min_d,
+                                 shrink_iterations=6, iterations=7, tolerance=1.0)
+        # a perfect start: iteration 7 is the first at the final radius and converges at once
+        assert res.converged and res.iterations == 7, (max_d, min_d, res.iterations)
