@@ -103,9 +103,10 @@ class Registrar:
         self.error: str | None = None
         self._ready = asyncio.Event()
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
-        # builds of the target's KD-tree that overlap the solver (GIL released; seconds
-        # of CPU are not added, only moved next to the single-threaded solver)
-        self._index_pool = concurrent.futures.ThreadPoolExecutor(settings.cpu_threads, thread_name_prefix="equigspr-index")
+        # the independent halves of a pair's solver (the target's KD-tree beside the
+        # correspondence solver, FPFH's two clouds): GIL released there, so CPU time is
+        # not added, only moved next to the single-threaded solver; made in start()
+        self._index_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._limiter = anyio.CapacityLimiter(settings.cpu_threads)
         self._warm_task: asyncio.Task | None = None
 
@@ -143,6 +144,8 @@ class Registrar:
         # one inference thread for all profiles: on CPU a session already uses every
         # intra-op thread, two sessions at once would only fight over the cores
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="equigspr-infer")
+        self._index_pool = concurrent.futures.ThreadPoolExecutor(self.settings.cpu_threads,
+                                                                 thread_name_prefix="equigspr-solve")
         for profile, engine in self.engines.items():
             b = MicroBatcher(engine, self._executor, self.settings.batch_max_size, self.settings.batch_max_wait_ms,
                              name=profile, on_batch=self._on_batch(profile), wait_for_announced=True)
@@ -167,8 +170,11 @@ class Registrar:
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
-        # a pair still in its solver then builds its KD-tree itself (prefetch_target_index)
-        self._index_pool.shutdown(wait=False, cancel_futures=True)
+        if self._index_pool is not None:
+            # queued work still runs (a pair in its solver waits for it); new submissions
+            # fail, and such a pair then does the work inline (prefetch_target_index)
+            self._index_pool.shutdown(wait=False)
+            self._index_pool = None
         self.state = "stopped"
         self.metrics.ready.set(0)
 
@@ -293,7 +299,7 @@ class Registrar:
 
         try:
             result = await self._cpu(self._finish, prepared_pair, batched.output, solver, refine_pose,
-                                     self.settings.min_fitness, self._index_pool.submit)
+                                     self.settings.min_fitness, self._solver_submit())
         except RegistrationFailed as exc:
             self.metrics.pairs.labels(profile, solver, "failed").inc()
             log.warning("registration failed", extra={"profile": profile, "solver": solver, "reason": str(exc)})
@@ -305,6 +311,23 @@ class Registrar:
         result["batch_size"] = batched.batch_size
         self.metrics.pairs.labels(profile, solver, "ok").inc()
         return result
+
+    def _solver_submit(self) -> Callable | None:
+        pool = self._index_pool
+        if pool is None:
+            return None
+
+        def submit(fn: Callable, *args: Any, **kwargs: Any) -> concurrent.futures.Future:
+            try:
+                return pool.submit(fn, *args, **kwargs)
+            except RuntimeError:  # shut down meanwhile: run it here, in the caller's thread
+                done: concurrent.futures.Future = concurrent.futures.Future()
+                try:
+                    done.set_result(fn(*args, **kwargs))
+                except BaseException as exc:  # delivered by .result(), as from the pool
+                    done.set_exception(exc)
+                return done
+        return submit
 
     @staticmethod
     def _finish(pair: PreparedPair, out: EngineOutput, solver: str, refine_pose: bool,

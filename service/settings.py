@@ -80,8 +80,9 @@ class Settings(BaseSettings):
     malloc_keep_freed: bool = Field(
         True, description="Keep freed memory in the process (glibc mallopt: arrays under 32 MiB from the heap, "
         "up to 1 GiB of free heap kept) instead of returning it to the OS after every request, so the next request "
-        "does not page-fault its arrays again (preprocessing of a 120k-point scan 7 vs 15 ms, "
-        "`benchmarks/preprocess_speed.py --malloc`). RSS then stays near its peak. No effect without glibc.")
+        "does not page-fault its arrays again (measured at concurrency 1: p50 61-62 vs 65-74 ms; preprocessing "
+        "of a 120k-point scan 7 vs 14 ms alone, `benchmarks/preprocess_speed.py --malloc`). RSS then stays near "
+        "its peak: 813 vs 668 MiB at concurrency 32. No effect without glibc.")
     cpu_threads: int = Field(
         default_factory=_default_cpu_threads, ge=1,
         description="Worker threads for the CPU stages (decode, preprocess, solve, refine) that run off the event "

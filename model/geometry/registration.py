@@ -343,9 +343,9 @@ def target_index(pair: PreparedPair, cache: dict | None = None) -> TargetIndex:
     cache = {} if cache is None else cache
     if "target" not in cache:
         pending = cache.pop("target_future", None)
-        if pending is not None:
+        if pending is not None and not pending.cancelled():
             cache["target"] = pending.result()
-        else:
+        else:  # none started, or cancelled by a shut-down executor: build it here
             cache["target"] = TargetIndex(pair.target.voxels, tree=cache.get("tree"))
         cache["tree"] = cache["target"].tree
     return cache["target"]

@@ -23,10 +23,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from model.data.cases import Case, real_cases
-from model.geometry.metrics import evaluate_pair, fitness_and_rmse
+from model.geometry.metrics import evaluate_pair
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.registration import EngineOutput, refined_pose, solve
+from model.geometry.registration import EngineOutput, geometry_pool, refined_pose, score, solve
 from model.geometry.threads import limit_blas_threads
 
 __all__ = ["TorchEngine", "evaluate_cases", "summarise", "markdown_table", "main"]
@@ -75,7 +75,8 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
         t2 = time.perf_counter()
         tree = cKDTree(pair.target.voxels)
         for method in methods:
-            cache = {"tree": tree}  # each method computes its own target normals (timed)
+            # each method computes its own target normals (timed); the pool as in the service
+            cache = {"tree": tree, "submit": geometry_pool().submit}
             solver, _, icp = method.partition("+")
             t3 = time.perf_counter()
             T, info = solve(pair, out, 0, solver, cache)
@@ -84,7 +85,7 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
                 T = refined_pose(pair, T, info, cache)
             t5 = time.perf_counter()
             m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
-            fit, _ = fitness_and_rmse(pair.source.voxels, pair.target.voxels, T, prof.tau, tree)
+            fit, _ = score(pair, T, {"tree": tree})  # the service's fitness (<= 5000 source voxels)
             rows.append({
                 "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
                 "time_ms": (t1 - t0 + t2 - t1 + t4 - t3 + t5 - t4) * 1e3,

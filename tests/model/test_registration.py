@@ -133,14 +133,26 @@ def test_prefetched_target_index_is_the_one_the_solver_uses(real_pairs):
     with ThreadPoolExecutor(1) as pool:
         cache: dict = {}
         prefetch_target_index(prepared, cache, pool.submit)
-        assert "target_future" in cache
-        prefetch_target_index(prepared, cache, pool.submit)  # a second call starts nothing
         future = cache["target_future"]
+        prefetch_target_index(prepared, cache, pool.submit)  # a second call starts nothing
+        assert cache["target_future"] is future
         index = target_index(prepared, cache)
         assert index is future.result() and "target_future" not in cache and cache["tree"] is index.tree
         T_pre, _ = refine(prepared, pair["T"], cache)
     T_plain, _ = refine(prepared, pair["T"], {})
     np.testing.assert_allclose(T_pre, T_plain, atol=1e-12)
+
+
+def test_a_cancelled_prefetch_is_built_inline(real_pairs):
+    from concurrent.futures import Future
+
+    from model.geometry.registration import target_index
+
+    _, prepared = _kitti_pair(real_pairs)
+    cancelled: Future = Future()
+    cancelled.cancel()
+    index = target_index(prepared, {"target_future": cancelled})
+    assert len(index.points) == len(prepared.target.voxels)
 
 
 def test_prefetch_with_a_shut_down_executor_builds_inline(real_pairs):
