@@ -39,9 +39,11 @@ def main() -> None:
     ap.add_argument("--motions", type=int, default=6)
     ap.add_argument("--points", type=int, nargs="+", default=[500, 1000, 2000, 4000])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--tolerance", type=float, nargs="+", default=[1e-4], help="convergence tolerances to compare")
+    ap.add_argument("--tolerance", type=float, nargs="+", default=[1e-3],
+                    help="convergence tolerances to compare (default: point_to_plane_icp's)")
     ap.add_argument("--shrink", type=int, nargs="+", default=[6], help="shrink iterations to compare")
-    ap.add_argument("--robust-scale", type=float, nargs="+", default=[1 / 3], help="robust scales to compare")
+    ap.add_argument("--robust-scale", type=float, nargs="+", default=[1.0],
+                    help="robust scales while the radius shrinks (default: point_to_plane_icp's)")
     args = ap.parse_args()
     keep_freed_memory()  # as the service runs
     limit_blas_threads(1)

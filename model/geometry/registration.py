@@ -353,12 +353,15 @@ def target_index(pair: PreparedPair, cache: dict | None = None) -> TargetIndex:
 
 def prefetch_target_index(pair: PreparedPair, cache: dict, submit: Callable[..., Future]) -> None:
     """Start building the target's index with ``submit`` (an executor's): the KD-tree
-    build releases the GIL, so it overlaps the correspondence solver, which needs none."""
-    if "target" not in cache and "target_future" not in cache:
-        try:
+    build releases the GIL, so it overlaps the correspondence solver, which needs none.
+    The source's sample spacing (another small KD-tree) is started there too."""
+    try:
+        if "target" not in cache and "target_future" not in cache:
             cache["target_future"] = submit(TargetIndex, pair.target.voxels, tree=cache.get("tree"))
-        except RuntimeError:  # the executor is shut down: ``target_index`` builds it inline
-            pass
+        if "spacing" not in cache and "spacing_future" not in cache:
+            cache["spacing_future"] = submit(_spacing_of, pair)
+    except RuntimeError:  # the executor is shut down: they are computed inline when needed
+        pass
 
 
 def score(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple[float, float]:
@@ -370,14 +373,19 @@ def score(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple
     return fitness_and_rmse(src, pair.target.voxels, T, pair.profile.tau, target_index(pair, cache).tree)
 
 
+def _spacing_of(pair: PreparedPair) -> float:
+    return max(sample_spacing(pair.source.caller_points), pair.profile.voxel_size)
+
+
 def _source_spacing(pair: PreparedPair, cache: dict | None) -> float:
-    """The source's sample spacing (at least a voxel), computed once per pair."""
-    if cache is not None and "spacing" in cache:
-        return cache["spacing"]
-    spacing = max(sample_spacing(pair.source.caller_points), pair.profile.voxel_size)
-    if cache is not None:
-        cache["spacing"] = spacing
-    return spacing
+    """The source's sample spacing (at least a voxel), computed once per pair (or taken
+    from a ``prefetch_target_index`` computation)."""
+    if cache is None:
+        return _spacing_of(pair)
+    if "spacing" not in cache:
+        pending = cache.pop("spacing_future", None)
+        cache["spacing"] = pending.result() if pending is not None and not pending.cancelled() else _spacing_of(pair)
+    return cache["spacing"]
 
 
 def refine(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tuple[np.ndarray, IcpResult]:
