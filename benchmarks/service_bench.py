@@ -164,12 +164,14 @@ def main() -> int:
     ap.add_argument("--requests", type=float, default=1.0, help="scale of the request counts per level")
     ap.add_argument("--levels", default="1,8,32")
     ap.add_argument("--compression", default="zstd", choices=["none", "zstd", "lz4"])
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float16"],
+                    help="payload dtype (float16: half the bytes; benchmarks/payload_precision.py for its poses)")
     args = ap.parse_args()
 
     src_path, tgt_path = (DATA / p for p in PAIRS[args.profile])
     src, tgt = read_points(src_path), read_points(tgt_path)
-    base = {"source": encode_point_array(src, compression=args.compression),
-            "target": encode_point_array(tgt, compression=args.compression), "profile": args.profile}
+    base = {"source": encode_point_array(src, dtype=args.dtype, compression=args.compression),
+            "target": encode_point_array(tgt, dtype=args.dtype, compression=args.compression), "profile": args.profile}
     bodies = {refine: json.dumps({**base, "refine": refine}).encode() for refine in (False, True)}
 
     load_before = os.getloadavg()[0]
@@ -203,7 +205,7 @@ def main() -> int:
             proc.kill()
 
     print(f"## Service benchmark ({args.profile}: `{src_path.relative_to(DATA)}` -> `{tgt_path.relative_to(DATA)}`, "
-          f"{len(src)} / {len(tgt)} points, {args.compression} float32 JSON)\n")
+          f"{len(src)} / {len(tgt)} points, {args.compression} {args.dtype} JSON)\n")
     print(f"Model `{models['name']}` {models['version']} on {models['execution_provider']}; "
           f"{os.cpu_count()} CPUs, load average before / after the run {load_before:.1f} / {os.getloadavg()[0]:.1f} "
           "(client and server share the machine); server settings from the environment (defaults otherwise).\n")
