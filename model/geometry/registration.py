@@ -165,12 +165,13 @@ def correspondence_pose(
 ) -> tuple[np.ndarray, dict]:
     """Pose from per-point features of the N network points (any common frame pair).
 
-    ``spacing``: the source's sample spacing, if known (else computed here).
+    ``spacing``: the source's sample spacing, if known (else computed here); at least
+    ``voxel_size`` is used either way.
     """
     i, j, sim = mutual_matches(source_features, target_features)
     # inliers within about one sample spacing: the two clouds are sampled
     # independently, so true partners are up to a spacing apart
-    spacing = max(sample_spacing(source_points), voxel_size) if spacing is None else spacing
+    spacing = max(sample_spacing(source_points) if spacing is None else spacing, voxel_size)
     est = consistent_pose(source_points[i], target_points[j], inlier_threshold=1.5 * spacing,
                           weights=np.maximum(sim, 1e-3))
     return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
