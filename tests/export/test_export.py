@@ -62,24 +62,16 @@ def test_contract_names_metadata_and_dynamic_batch(exported):
         np.testing.assert_allclose(q, ref[0].numpy(), atol=1e-4)
 
 
-def test_refuses_to_write_when_parity_fails(tmp_path, monkeypatch):
-    net = EquiGSPR(NetworkConfig.for_profile("indoor")).eval()
+@pytest.mark.parametrize("profile, gate", [("indoor", "check_parity"), ("outdoor", "check_split_parity")])
+def test_refuses_to_write_when_parity_fails(tmp_path, monkeypatch, profile, gate):
+    """A failing parity gate, of the main file or of the split files, writes no file."""
+    net = EquiGSPR(NetworkConfig.for_profile(profile)).eval()
     bad = ex.ParityReport(cases=1, failures=["forced"])
-    monkeypatch.setattr(ex, "check_parity", lambda *a, **k: bad)
+    monkeypatch.setattr(ex, gate, lambda *a, **k: bad)
     out = tmp_path / "m.onnx"
     with pytest.raises(RuntimeError, match="refusing to write"):
-        ex.export_network(net, "indoor", out, n_random=1, pairs_json=None)
+        ex.export_network(net, profile, out, n_random=1, pairs_json=None)
     assert not out.exists() and not list(tmp_path.glob("*.onnx"))
-
-
-def test_refuses_to_write_when_split_parity_fails(tmp_path, monkeypatch):
-    net = EquiGSPR(NetworkConfig.for_profile("outdoor")).eval()
-    bad = ex.ParityReport(cases=1, failures=["forced"])
-    monkeypatch.setattr(ex, "check_split_parity", lambda *a, **k: bad)
-    out = tmp_path / "m.onnx"
-    with pytest.raises(RuntimeError, match="refusing to write"):
-        ex.export_network(net, "outdoor", out, n_random=1, pairs_json=None)
-    assert not list(tmp_path.glob("*.onnx"))
 
 
 def test_split_files_metadata_and_parity(exported):
