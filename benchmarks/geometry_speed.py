@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.registration import geometry_pool, prefetch_target_index, refined_pose, score, solve
+from model.geometry.registration import geometry_pool, refined_pose, score, solve, solver_cache
 from model.geometry.allocator import keep_freed_memory
 from model.geometry.threads import blas_threads, limit_blas_threads
 
@@ -67,8 +67,7 @@ def main() -> None:
             def run_solve():
                 # as the service runs it: the target's KD-tree beside the solver, FPFH's
                 # two clouds at once (geometry_pool)
-                cache: dict = {"submit": geometry_pool().submit}
-                prefetch_target_index(pair, cache, cache["submit"])
+                cache = solver_cache(pair, geometry_pool().submit)
                 return solve(pair, out, 0, solver, cache), cache
             ((T, info), cache), t_solve = timed(run_solve, args.repeats)
             # ICP from a fresh cache (a tree is given, the normals are not)

@@ -30,7 +30,7 @@ import numpy as np
 from model.geometry.allocator import keep_freed_memory
 from model.geometry.preprocess import N_POINTS, PreparedPair, TooFewPointsError, prepare_cloud
 from model.geometry.profiles import PROFILES, Profile
-from model.geometry.registration import SOLVERS, EngineOutput, prefetch_target_index, refined_pose, score, solve
+from model.geometry.registration import SOLVERS, EngineOutput, refined_pose, score, solve, solver_cache
 from model.geometry.threads import limit_blas_threads
 from model.geometry.transforms import make_transform, matrix_to_quaternion
 
@@ -106,7 +106,7 @@ class Registrar:
         # the independent halves of a pair's solver (the target's KD-tree beside the
         # correspondence solver, FPFH's two clouds): GIL released there, so CPU time is
         # not added, only moved next to the single-threaded solver; made in start()
-        self._index_pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._solver_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._limiter = anyio.CapacityLimiter(settings.cpu_threads)
         self._warm_task: asyncio.Task | None = None
 
@@ -144,7 +144,7 @@ class Registrar:
         # one inference thread for all profiles: on CPU a session already uses every
         # intra-op thread, two sessions at once would only fight over the cores
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="equigspr-infer")
-        self._index_pool = concurrent.futures.ThreadPoolExecutor(self.settings.cpu_threads,
+        self._solver_pool = concurrent.futures.ThreadPoolExecutor(self.settings.cpu_threads,
                                                                  thread_name_prefix="equigspr-solve")
         for profile, engine in self.engines.items():
             b = MicroBatcher(engine, self._executor, self.settings.batch_max_size, self.settings.batch_max_wait_ms,
@@ -170,11 +170,11 @@ class Registrar:
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
-        if self._index_pool is not None:
-            # queued work still runs (a pair in its solver waits for it); new submissions
-            # fail, and such a pair then does the work inline (prefetch_target_index)
-            self._index_pool.shutdown(wait=False)
-            self._index_pool = None
+        if self._solver_pool is not None:
+            # queued work still runs (a pair in its solver waits for it); a pair that
+            # submits later runs the work inline (_solver_submit)
+            self._solver_pool.shutdown(wait=False)
+            self._solver_pool = None
         self.state = "stopped"
         self.metrics.ready.set(0)
 
@@ -313,7 +313,7 @@ class Registrar:
         return result
 
     def _solver_submit(self) -> Callable | None:
-        pool = self._index_pool
+        pool = self._solver_pool
         if pool is None:
             return None
 
@@ -337,10 +337,7 @@ class Registrar:
         pass silently. ``submit`` (an executor's): where the target's KD-tree is built
         while the solver runs, and the source's FPFH while the target's is computed."""
         t0 = time.perf_counter()
-        cache: dict = {}
-        if submit is not None:
-            cache["submit"] = submit  # the FPFH path describes both clouds at once
-            prefetch_target_index(pair, cache, submit)
+        cache = solver_cache(pair, submit)
         with np.errstate(all="ignore"):
             needed = (out.quaternion, out.translation) if solver == "regression" else (out.source_features, out.target_features)
             if solver != "fpfh" and not all(np.isfinite(a).all() for a in needed):

@@ -5,7 +5,9 @@ voxel keys, sort orders). glibc serves each of these with a fresh ``mmap`` and r
 it with ``munmap`` (or trims the heap top) when freed, so the next request page-faults
 all of it again: the kernel zeroes every 4 KiB page on first touch. Keeping freed
 memory in the heap removes that: preprocessing a 124k-point KITTI scan takes 7 instead
-of 15 ms (``benchmarks/preprocess_speed.py --malloc default`` vs ``tuned``). The cost
+of 14 ms in a fresh process (``benchmarks/preprocess_speed.py --only kitti --malloc
+default`` vs ``tuned``; glibc's own dynamic threshold later catches up on a single
+thread, but not across the service's worker threads, see the A/B below). The cost
 is that the process keeps its peak heap mapped (RSS stays near its high-water mark
 instead of shrinking between requests).
 

@@ -57,14 +57,14 @@ DEFAULT_SOLVER: SolverName = "hybrid"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
 DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: below this fitness the service withholds the pose (422 registration_failed): on the
-#: real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.35
+#: real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.36
 #: (docs/results.md), and 0.2 keeps correct poses of scans that overlap by about a
 #: third. It is a floor for scans that do not overlap, not a proof of correctness;
 #: unrefined poses are not separated by fitness at all (wrong ones up to 0.78)
 MIN_FITNESS = 0.2
 #: hybrid: a network pose with at least this fitness after ICP is kept without computing
 #: the FPFH candidate (half the source within tau; on the real pairs wrong network poses
-#: scored <= 0.35 after ICP, right ones >= 0.54); below it both candidates are refined
+#: scored <= 0.36 after ICP, right ones >= 0.54); below it both candidates are refined
 #: and the fitter one wins
 HYBRID_ACCEPT_FITNESS = 0.5
 #: fitness (and the hybrid's test) is scored on at most this many source voxels, an
@@ -96,6 +96,7 @@ __all__ = [
     "refine",
     "target_index",
     "prefetch_target_index",
+    "solver_cache",
     "geometry_pool",
     "score",
     "register",
@@ -255,16 +256,16 @@ def solve(
 ) -> tuple[np.ndarray, dict]:
     """Pose in the caller's frames from the network outputs of one pair of the batch.
 
-    ``cache`` (per pair) may hold ``"submit"``, an executor's submit: the FPFH path then
-    describes the two clouds and matches in both directions at once (``geometry_pool``).
+    ``cache`` (per pair, ``solver_cache``) shares the target's KD-tree and normals with
+    the refinement and the score; with ``"submit"`` in it, the FPFH path describes the
+    two clouds and matches in both directions at once.
 
     Returns (T_target_source, info) with info holding correspondence statistics; the
     ``hybrid`` solver also puts its ICP-refined pose in ``info["T_refined"]`` (which
     ``refined_pose`` then reuses) and the time of its ICP runs in ``info["refine_ms"]``
     (which callers count as refinement, not as solving). ``hybrid`` verifies its
     candidates after ICP even when the caller will not refine: unrefined fitness does
-    not separate right from wrong poses; it then returns the chosen pose unrefined. ``cache`` shares the target's KD-tree and normals with
-    the refinement.
+    not separate right from wrong poses; it then returns the chosen pose unrefined.
     """
     if solver == "regression":
         q = np.asarray(out.quaternion[index], np.float64)
@@ -336,6 +337,17 @@ def _forget_pool() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pool)
+
+
+def solver_cache(pair: PreparedPair, submit: Callable[..., Future] | None = None) -> dict:
+    """A pair's cache for ``solve`` / ``refine`` / ``score`` as the service runs them: with
+    ``submit`` (an executor's, e.g. ``geometry_pool().submit``), the target's KD-tree and
+    the source's spacing are started there at once, and FPFH uses it for its two clouds."""
+    cache: dict = {}
+    if submit is not None:
+        cache["submit"] = submit
+        prefetch_target_index(pair, cache, submit)
+    return cache
 
 
 def target_index(pair: PreparedPair, cache: dict | None = None) -> TargetIndex:
@@ -437,8 +449,7 @@ def register(
     t1 = time.perf_counter()
     out = engine(pair.source.points[None], pair.target.points[None])
     t2 = time.perf_counter()
-    cache: dict = {"submit": geometry_pool().submit}  # as the service runs it
-    prefetch_target_index(pair, cache, cache["submit"])
+    cache = solver_cache(pair, geometry_pool().submit)  # as the service runs it
     T, info = solve(pair, out, 0, solver, cache)
     t3 = time.perf_counter()
     if refine_pose:
