@@ -79,6 +79,29 @@ def _best_partner(a: np.ndarray, b: np.ndarray, block_elems: int = 1 << 21) -> t
     return best, value
 
 
+#: up to this many similarities (4M: 16 MB) the mutual test takes one product
+_ONE_PRODUCT_ELEMS = 1 << 22
+
+
+def _mutual_in_one_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(mutual (n,) bool, best partner in b (n,), its score (n,)) from one (n, m) product,
+    or None where a column's maximum is attained more than once (or is NaN).
+
+    Where every column's maximum is attained by exactly one row, that row is the
+    column's argmax, so row i is mutual iff its own best score is its partner column's
+    maximum: the same answer as two argmaxes, for one product instead of two (a
+    column-wise argmax is 30x slower than a column-wise max). Ties (e.g. padded,
+    duplicated points) return None: the caller takes the exact two-product path.
+    """
+    S = a @ b.T  # (n, m)
+    col_max = S.max(axis=0)  # (m,)
+    if np.count_nonzero(S == col_max) != S.shape[1]:
+        return None
+    j_of_i = np.argmax(S, axis=1)
+    score = S[np.arange(len(S)), j_of_i]
+    return score == col_max[j_of_i], j_of_i, score
+
+
 def mutual_matches(
     feat_src: np.ndarray, feat_tgt: np.ndarray, min_matches: int = 64, submit: Callable[..., Future] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -91,11 +114,15 @@ def mutual_matches(
     """
     a, b = _normalise(feat_src), _normalise(feat_tgt)
     ns = len(a)
-    # a second product beats an argmax down the columns
-    backward = submit(_best_partner, b, a) if submit is not None else None
-    j_of_i, score = _best_partner(a, b)
-    i_of_j, _ = backward.result() if backward is not None else _best_partner(b, a)
-    mutual = i_of_j[j_of_i] == np.arange(ns)
+    mutual = _mutual_in_one_product(a, b) if submit is None and ns * len(b) <= _ONE_PRODUCT_ELEMS else None
+    if mutual is None:
+        # a second product beats an argmax down the columns
+        backward = submit(_best_partner, b, a) if submit is not None else None
+        j_of_i, score = _best_partner(a, b)
+        i_of_j, _ = backward.result() if backward is not None else _best_partner(b, a)
+        mutual = i_of_j[j_of_i] == np.arange(ns)
+    else:
+        mutual, j_of_i, score = mutual
     idx = np.flatnonzero(mutual)
     if len(idx) < min_matches:
         rest = np.flatnonzero(~mutual)

@@ -98,7 +98,8 @@ class TargetIndex:
 
     def __init__(self, points: np.ndarray, k: int = NORMAL_NEIGHBOURS, tree: cKDTree | None = None):
         self.points = np.asarray(points, np.float64)  # (m, 3)
-        self.tree = tree if tree is not None else cKDTree(self.points)
+        # unbalanced (sliding midpoint): 35-45 % faster to build, queries as fast
+        self.tree = tree if tree is not None else cKDTree(self.points, balanced_tree=False)
         self.k = k
         self._normals = np.zeros((len(self.points), 3))
         self._known = np.zeros(len(self.points), bool)
@@ -166,6 +167,8 @@ def point_to_plane_icp(
     tolerance: float = 1e-3,
     robust_scale: float = 1.0,
     final_robust_scale: float = 1.0 / 3.0,
+    coarse_points: int = 500,
+    coarse_radius: float = float("inf"),
 ) -> IcpResult:
     """Refine ``T_init`` so that ``source`` (n, 3) aligns with ``target`` (m, 3).
 
@@ -177,6 +180,10 @@ def point_to_plane_icp(
     match radius while it shrinks and ``final_robust_scale`` times it afterwards.
     ``max_source_points`` bounds the cost: a fixed-stride subset of the source is used.
     ``target_normals`` (m, 3), if given, replaces the lazily estimated ones.
+    While the match radius is over ``coarse_radius``, only a fixed-stride subset of
+    ``coarse_points`` of the (subsampled) source points is matched: matches that far
+    apart are coarse anyway, and the iterations at small radii (all points) set the
+    final pose. Their normals are reused later, as the subset is part of the full set.
 
     Defaults, from ``benchmarks/icp_points.py`` on the real pairs (start: ground truth
     disturbed by 3 deg outdoors, 6 deg indoors, 0.7 sample spacings) and the evaluation
@@ -193,6 +200,9 @@ def point_to_plane_icp(
     src = np.asarray(source, np.float64)
     if len(src) > max_source_points:
         src = src[:: int(np.ceil(len(src) / max_source_points))]
+    coarse = src
+    if len(src) > coarse_points > 0:
+        coarse = src[:: int(np.ceil(len(src) / coarse_points))]
     index = target if isinstance(target, TargetIndex) else TargetIndex(target)
     tree = index.tree
     R = np.asarray(T_init, np.float64)[:3, :3].copy()
@@ -205,7 +215,7 @@ def point_to_plane_icp(
     it = 0
     for it in range(1, iterations + 1):
         final = it > shrink  # the phase by count: rounding must not add a shrinking step
-        moved = src @ R.T + t
+        moved = (coarse if dist > coarse_radius and not final else src) @ R.T + t
         scale = dist * (final_robust_scale if final else robust_scale)
         A, b, count = _normal_equations(moved, index, dist, scale, target_normals)
         if count < 6:

@@ -93,13 +93,26 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
     return x
 
 
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centroids of the occupied voxels and their packed integer keys.
+def _radix_order(key: np.ndarray, bits: int) -> np.ndarray:
+    """Stable argsort of non-negative int64 keys below 2**bits (bits <= 32): one or two
+    passes of numpy's 16-bit radix sort, about 2x faster than a stable int64 argsort."""
+    lo = (key & 0xFFFF).astype(np.uint16)
+    order = np.argsort(lo, kind="stable")
+    if bits > 16:
+        hi = (key >> 16).astype(np.uint16)
+        order = order[np.argsort(hi[order], kind="stable")]
+    return order
 
-    Returns (centroids (m, 3) float32, keys (m,) int64), sorted by key, so the result
-    does not depend on the order of the input rows. Keys pack 21 bits per axis
-    (2 million voxels per axis, absolute coordinates wrapped); wider extents fall
-    back to a row-wise unique with a spatial hash as the key.
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids of the occupied voxels and their integer keys.
+
+    Returns (centroids (m, 3) float32, keys (m,) int64) in lexicographic order of the
+    voxels' integer coordinates, so the result does not depend on the order of the input
+    rows. Keys pack 21 bits per axis of the absolute voxel coordinates (wrapped: they
+    depend on where a voxel is, not on the cloud's extent, so the same place gets the
+    same key, hence the same sample, in any scan); extents over 2 million voxels per
+    axis get a spatial hash instead.
     """
     points = as_points(points)
     if voxel_size <= 0:
@@ -110,26 +123,31 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
     scaled *= 1.0 / voxel_size
     grid = np.floor(scaled, out=scaled).astype(np.int64)  # (n, 3); in place: 7x fewer passes
     # per column: an axis-0 reduction of an (n, 3) array is ~15x slower
-    span = np.array([grid[:, k].max() - grid[:, k].min() for k in range(3)])
-    if np.all(span < (1 << 21)):
-        # absolute coordinates wrapped to 21 bits: unique while the span fits, and the
-        # key (hence the sample) depends on where a voxel is, not on the cloud's extent
-        g = grid & _MASK21
-        packed = (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+    lo = [int(grid[:, k].min()) for k in range(3)]
+    span = [int(grid[:, k].max()) - lo[k] for k in range(3)]
+    bits = [s.bit_length() for s in span]
+    if sum(bits) <= 63:
+        # the voxel coordinates relative to the cloud's corner, packed (n,): the sort key
+        rel = (grid[:, 0] - lo[0]) << (bits[1] + bits[2])
+        rel |= (grid[:, 1] - lo[1]) << bits[2]
+        rel |= grid[:, 2] - lo[2]
+        order = _radix_order(rel, sum(bits)) if sum(bits) <= 32 else np.argsort(rel, kind="stable")
+        sk = np.take(rel, order)
     else:
         _, inv = np.unique(grid, axis=0, return_inverse=True)
-        packed = inv.reshape(-1).astype(np.int64)
+        sk = inv.reshape(-1).astype(np.int64)
+        order = np.argsort(sk, kind="stable")
+        sk = sk[order]
     # one sort, then segment sums: cheaper than np.unique(return_inverse) + bincounts
-    order = np.argsort(packed, kind="stable")
-    sk = packed[order]
     starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
     counts = np.diff(np.r_[starts, len(sk)]).astype(np.float64)
     sums = np.add.reduceat(np.take(points, order, axis=0).astype(np.float64), starts, axis=0)  # (m, 3)
     centroids = sums / counts[:, None]
-    if np.all(span < (1 << 21)):
-        keys = sk[starts]
+    ug = np.take(grid, order[starts], axis=0)  # (m, 3) one row per voxel; take: 3x faster than []
+    if max(span) < (1 << 21):
+        g = ug & _MASK21
+        keys = (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
     else:
-        ug = grid[order[starts]]
         keys = (ug[:, 0] * 73856093) ^ (ug[:, 1] * 19349663) ^ (ug[:, 2] * 83492791)
     return centroids.astype(np.float32), keys.astype(np.int64)
 

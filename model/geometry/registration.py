@@ -73,6 +73,11 @@ HYBRID_ACCEPT_FITNESS = 0.5
 FITNESS_MAX_POINTS = 5000
 #: FPFH: feature radius in profile voxels, and the most source points that are matched
 #: (against every described target point)
+#: ICP matches only 500 source points while its radius is over this many voxels
+#: (``point_to_plane_icp``'s ``coarse_radius``): outdoors the first four of the six
+#: shrinking iterations (-4 ms, same RE / TE: ``benchmarks/icp_points.py``); indoors the
+#: radius starts at 3 voxels, so none (a coarse start there made the worst case worse)
+COARSE_RADIUS_VOXELS = 3.0
 FPFH_RADIUS_VOXELS = 7.5
 FPFH_MAX_POINTS = 6000
 #: clouds with more voxels than this are described on a coarser grid (memory bound)
@@ -413,6 +418,7 @@ def refine(pair: PreparedPair, T: np.ndarray, cache: dict | None = None) -> tupl
     res = point_to_plane_icp(
         pair.source.voxels, index, T,
         max_distance=3.0 * spacing, min_distance=1.5 * prof.voxel_size,
+        coarse_radius=COARSE_RADIUS_VOXELS * prof.voxel_size,
     )
     return res.T, res
 

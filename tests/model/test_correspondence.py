@@ -45,6 +45,29 @@ def test_mutual_matches_tops_up_when_few_are_mutual():
     assert len(i) == 5 and len(np.unique(i)) == 5
 
 
+@pytest.mark.parametrize("case", ["random", "duplicated rows and columns", "few mutual"])
+def test_one_product_mutual_test_equals_two_argmaxes(rng, monkeypatch, case):
+    """The one-product path (column maxima) gives exactly the two-argmax answer, and
+    hands ties (padded clouds repeat points, hence features) to the exact path."""
+    import model.geometry.correspondence as corr
+
+    fs, ft = rng.normal(size=(1024, 32)), rng.normal(size=(1024, 32))
+    if case == "duplicated rows and columns":
+        fs[500:600], ft[700:800] = fs[400:500], ft[300:400]
+    elif case == "few mutual":
+        ft = ft * 0.05 + fs[:1]  # most rows prefer the same few columns
+    calls = []
+    real = corr._mutual_in_one_product
+    monkeypatch.setattr(corr, "_mutual_in_one_product", lambda a, b: calls.append(r := real(a, b)) or r)
+    fast = mutual_matches(fs, ft)
+    assert len(calls) == 1 and (calls[0] is None) == (case == "duplicated rows and columns")
+    monkeypatch.setattr(corr, "_ONE_PRODUCT_ELEMS", 0)
+    exact = mutual_matches(fs, ft)
+    assert len(calls) == 1  # not asked again
+    for got, want in zip(fast, exact):
+        np.testing.assert_array_equal(got, want)
+
+
 @pytest.mark.parametrize("inlier_share", [0.5, 0.2, 0.1])
 def test_consistent_pose_with_outliers(rng, inlier_share):
     T = random_transform(rng, 5.0)

@@ -155,3 +155,35 @@ def test_icp_shrinks_for_exactly_its_shrink_iterations():
                                  shrink_iterations=6, iterations=7, tolerance=1.0)
         # a perfect start: iteration 7 is the first at the final radius and converges at once
         assert res.converged and res.iterations == 7, (max_d, min_d, res.iterations)
+
+
+def test_coarse_radius_matches_the_coarse_subset_only_while_the_radius_is_large(monkeypatch):
+    """Above ``coarse_radius`` a stride subset of ``coarse_points`` source points is
+    matched, at and below it (and in the final phase) all of them; the pose is the same
+    as without the coarse start on a well-posed cloud."""
+    import model.geometry.icp as icp
+
+    rng = np.random.default_rng(8)
+    pts = rng.normal(size=(4000, 3)) * [4.0, 3.0, 1.0]
+    T0 = make_transform(quaternion_to_matrix(np.array([0.999, 0.02, -0.03, 0.01]) / np.linalg.norm([0.999, 0.02, -0.03, 0.01])),
+                        np.array([0.05, -0.04, 0.02]))
+    seen: list[tuple[int, float]] = []
+    real = icp._normal_equations
+
+    def spy(moved, index, dist, scale, normals):
+        seen.append((len(moved), dist))
+        return real(moved, index, dist, scale, normals)
+
+    monkeypatch.setattr(icp, "_normal_equations", spy)
+    index = TargetIndex(pts)
+    kw = dict(max_distance=1.6, min_distance=0.2, max_source_points=1000, coarse_points=250)
+    res = point_to_plane_icp(pts, index, T0, coarse_radius=0.5, **kw)
+    assert seen[0] == (250, 1.6)  # stride 4 of the 1000
+    # the radius shrinks by 2**-0.5 per iteration: 1.6, 1.13, 0.8, 0.57 | 0.4, 0.28, then 0.2
+    assert [n for n, _ in seen] == [250] * 4 + [1000] * (len(seen) - 4), seen
+    assert len(seen) > 6 and all(d <= 0.5 for _, d in seen[4:])
+    seen.clear()
+    full = point_to_plane_icp(pts, TargetIndex(pts), T0, **kw)
+    assert all(n == 1000 for n, _ in seen)
+    assert rotation_error_deg(res.T, full.T) < 1e-3 and translation_error_m(res.T, full.T) < 1e-4
+    assert rotation_error_deg(res.T, np.eye(4)) < 1e-3

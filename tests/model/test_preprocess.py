@@ -34,6 +34,43 @@ def test_voxel_downsample_by_hand():
     assert any(np.allclose(row, [-0.01, 0, 0]) for row in c)  # negative side is its own voxel
 
 
+def _voxels_by_reference(p: np.ndarray, v: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids in lexicographic order of the integer voxel coordinates, and those coordinates."""
+    grid = np.floor(p.astype(np.float64) / v).astype(np.int64)
+    ug, inv = np.unique(grid, axis=0, return_inverse=True)  # lexicographic rows
+    inv = inv.reshape(-1)
+    sums = np.zeros((len(ug), 3))
+    np.add.at(sums, inv, p.astype(np.float64))
+    return sums / np.bincount(inv)[:, None], ug
+
+
+@pytest.mark.parametrize("extent,voxel", [
+    (3.0, 0.05),     # 6 bits per axis: two 16-bit radix passes
+    (0.5, 0.05),     # 4 bits per axis: one pass
+    (2e4, 0.05),     # 19 bits per axis: the int64 sort
+    (2e6, 0.05),     # 26 bits per axis: np.unique rows, hashed keys
+])
+def test_voxel_downsample_equals_a_reference(rng, extent, voxel):
+    p = rng.uniform(-extent / 2, extent / 2, size=(20000, 3)).astype(np.float32)
+    p = np.concatenate([p, p[:5000] + 1e-4])  # shared voxels
+    c, keys = voxel_downsample(p, voxel)
+    ref, ug = _voxels_by_reference(p, voxel)
+    np.testing.assert_allclose(c, ref, rtol=1e-6, atol=1e-6 * extent)
+    if extent < 1e6:
+        g = ug & ((1 << 21) - 1)  # absolute coordinates, wrapped to 21 bits per axis
+        np.testing.assert_array_equal(keys, (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2])
+    else:
+        assert len(np.unique(keys)) == len(keys)
+
+
+def test_radix_order_is_a_stable_argsort(rng):
+    from model.geometry.preprocess import _radix_order
+
+    for bits in (5, 16, 17, 32):
+        key = rng.integers(0, 1 << bits, size=50000, dtype=np.int64) // 3  # with ties
+        np.testing.assert_array_equal(_radix_order(key, bits), np.argsort(key, kind="stable"))
+
+
 def test_voxel_and_sample_independent_of_row_order(rng):
     p = rng.uniform(-20, 20, size=(30000, 3)).astype(np.float32)
     a = prepare_cloud(p, "outdoor")
