@@ -124,7 +124,7 @@ class Settings(BaseSettings):
     min_fitness: float = Field(
         MIN_FITNESS, ge=0.0, le=1.0, description="Fitness (share of source voxels within the profile's tau of the target) "
         "below which no pose is returned: the request gets 422 `registration_failed` instead of a pose that is "
-        "probably wrong. On the real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.36 "
+        "probably wrong. On the real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.37 "
         "(`docs/results.md`); 0.2 keeps correct poses of scans that overlap by about a third. 0 disables the check.")
     refine_default: bool = Field(True, description="Whether ICP refinement runs when a request does not say (`refine` omitted).")
     warmup: bool = Field(True, description="Run one dummy batch per model after loading; /readyz answers 503 until it is done.")

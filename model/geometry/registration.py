@@ -57,14 +57,14 @@ DEFAULT_SOLVER: SolverName = "hybrid"
 #: the default per profile, from the evaluation on the real pairs (docs/results.md)
 DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: below this fitness the service withholds the pose (422 registration_failed): on the
-#: real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.36
+#: real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.37
 #: (docs/results.md), and 0.2 keeps correct poses of scans that overlap by about a
 #: third. It is a floor for scans that do not overlap, not a proof of correctness;
 #: unrefined poses are not separated by fitness at all (wrong ones up to 0.78)
 MIN_FITNESS = 0.2
 #: hybrid: a network pose with at least this fitness after ICP is kept without computing
 #: the FPFH candidate (half the source within tau; on the real pairs wrong network poses
-#: scored <= 0.36 after ICP, right ones >= 0.54); below it both candidates are refined
+#: scored <= 0.37 after ICP, right ones >= 0.54); below it both candidates are refined
 #: and the fitter one wins
 HYBRID_ACCEPT_FITNESS = 0.5
 #: fitness (and the hybrid's test) is scored on at most this many source voxels, an
