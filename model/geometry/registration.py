@@ -346,8 +346,8 @@ if hasattr(os, "register_at_fork"):
 
 def solver_cache(pair: PreparedPair, submit: Callable[..., Future] | None = None) -> dict:
     """A pair's cache for ``solve`` / ``refine`` / ``score`` as the service runs them: with
-    ``submit`` (an executor's, e.g. ``geometry_pool().submit``), the target's KD-tree and
-    the source's spacing are started there at once, and FPFH uses it for its two clouds."""
+    ``submit`` (an executor's, e.g. ``geometry_pool().submit``), the target's KD-tree is
+    started there at once, and FPFH uses it for its two clouds."""
     cache: dict = {}
     if submit is not None:
         cache["submit"] = submit
@@ -372,13 +372,12 @@ def target_index(pair: PreparedPair, cache: dict | None = None) -> TargetIndex:
 def prefetch_target_index(pair: PreparedPair, cache: dict, submit: Callable[..., Future]) -> None:
     """Start building the target's index with ``submit`` (an executor's): the KD-tree
     build releases the GIL, so it overlaps the correspondence solver, which needs none.
-    The source's sample spacing (another small KD-tree) is started there too."""
+    (The source's sample spacing, 0.6 ms, is not worth a thread: waiting for it there
+    cost the solver 1.5 ms, in GIL hand-overs.)"""
     try:
         if "target" not in cache and "target_future" not in cache:
             cache["target_future"] = submit(TargetIndex, pair.target.voxels, tree=cache.get("tree"))
-        if "spacing" not in cache and "spacing_future" not in cache:
-            cache["spacing_future"] = submit(_spacing_of, pair)
-    except RuntimeError:  # the executor is shut down: they are computed inline when needed
+    except RuntimeError:  # the executor is shut down: it is built inline when needed
         pass
 
 
@@ -396,13 +395,11 @@ def _spacing_of(pair: PreparedPair) -> float:
 
 
 def _source_spacing(pair: PreparedPair, cache: dict | None) -> float:
-    """The source's sample spacing (at least a voxel), computed once per pair (or taken
-    from a ``prefetch_target_index`` computation)."""
+    """The source's sample spacing (at least a voxel), computed once per pair."""
     if cache is None:
         return _spacing_of(pair)
     if "spacing" not in cache:
-        pending = cache.pop("spacing_future", None)
-        cache["spacing"] = pending.result() if pending is not None and not pending.cancelled() else _spacing_of(pair)
+        cache["spacing"] = _spacing_of(pair)
     return cache["spacing"]
 
 
