@@ -93,9 +93,12 @@ def _mutual_in_one_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np
     column-wise argmax is 30x slower than a column-wise max). Ties (e.g. padded,
     duplicated points) return None: the caller takes the exact two-product path.
     """
+    if not len(a) or not len(b):
+        return None
     S = a @ b.T  # (n, m)
     col_max = S.max(axis=0)  # (m,)
-    if np.count_nonzero(S == col_max) != S.shape[1]:
+    # a NaN column counts 0 and a tied one 2 or more: check NaN on its own
+    if np.isnan(col_max).any() or np.count_nonzero(S == col_max) != S.shape[1]:
         return None
     j_of_i = np.argmax(S, axis=1)
     score = S[np.arange(len(S)), j_of_i]

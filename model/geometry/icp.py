@@ -215,9 +215,11 @@ def point_to_plane_icp(
     it = 0
     for it in range(1, iterations + 1):
         final = it > shrink  # the phase by count: rounding must not add a shrinking step
-        moved = (coarse if dist > coarse_radius and not final else src) @ R.T + t
+        use_coarse = dist > coarse_radius and not final and coarse is not src
         scale = dist * (final_robust_scale if final else robust_scale)
-        A, b, count = _normal_equations(moved, index, dist, scale, target_normals)
+        A, b, count = _normal_equations((coarse if use_coarse else src) @ R.T + t, index, dist, scale, target_normals)
+        if count < 6 and use_coarse:  # too few matches in the subset: all points may have enough
+            A, b, count = _normal_equations(src @ R.T + t, index, dist, scale, target_normals)
         if count < 6:
             break
         A += np.eye(6) * (1e-6 * np.trace(A) / 6 + 1e-12)

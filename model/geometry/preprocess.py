@@ -161,7 +161,7 @@ def order_by_range(points: np.ndarray, origin: np.ndarray | None = None) -> np.n
 
 
 def select_indices(keys: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """Indices of the n voxels with the smallest hash of (key, seed), in key order.
+    """Indices of the n voxels with the smallest hash of (key, seed), ascending.
 
     Requires len(keys) >= n. ``seed`` lets training draw other deterministic samples of
     the same scan; serving always uses seed 0.

@@ -68,16 +68,18 @@ MIN_FITNESS = 0.2
 #: and the fitter one wins
 HYBRID_ACCEPT_FITNESS = 0.5
 #: fitness (and the hybrid's test) is scored on at most this many source voxels, an
-#: even stride over the key-sorted voxels (spatially spread): the standard error of a
+#: even stride over the voxels (in lexicographic order of their coordinates, so spread): the standard error of a
 #: share is then under 0.01, at a quarter of the cost on a 20k-voxel LiDAR scan
 FITNESS_MAX_POINTS = 5000
+#: ICP matches only 500 source points while its radius is over this many voxels
+#: (``point_to_plane_icp``'s ``coarse_radius``): matches that far apart are coarse
+#: anyway. On the KITTI pairs that is the first four of the six shrinking iterations
+#: (-3.5 ms, same RE / TE: ``benchmarks/icp_points.py``). On the 3DMatch fragments the
+#: radius starts at exactly 3 voxels (the 1024 points lie about a voxel apart), so none;
+#: a threshold of 2 voxels made the indoor worst case worse (TE max 3.5 -> 7.5 cm)
+COARSE_RADIUS_VOXELS = 3.0
 #: FPFH: feature radius in profile voxels, and the most source points that are matched
 #: (against every described target point)
-#: ICP matches only 500 source points while its radius is over this many voxels
-#: (``point_to_plane_icp``'s ``coarse_radius``): outdoors the first four of the six
-#: shrinking iterations (-4 ms, same RE / TE: ``benchmarks/icp_points.py``); indoors the
-#: radius starts at 3 voxels, so none (a coarse start there made the worst case worse)
-COARSE_RADIUS_VOXELS = 3.0
 FPFH_RADIUS_VOXELS = 7.5
 FPFH_MAX_POINTS = 6000
 #: clouds with more voxels than this are described on a coarser grid (memory bound)

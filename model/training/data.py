@@ -32,7 +32,9 @@ from model.geometry.transforms import make_transform, quaternion_to_matrix, rand
 
 __all__ = ["PairPool", "build_pool", "partner_labels", "augment_batch", "RawPair"]
 
-POOL_VERSION = 1
+#: part of the cache key of built pools: 2 since the voxel grid's row order changed
+#: (lexicographic coordinates; the synthetic generator samples voxel rows)
+POOL_VERSION = 2
 
 
 @dataclass

@@ -45,10 +45,13 @@ def test_mutual_matches_tops_up_when_few_are_mutual():
     assert len(i) == 5 and len(np.unique(i)) == 5
 
 
-@pytest.mark.parametrize("case", ["random", "duplicated rows and columns", "few mutual"])
+_EXACT_PATH = ("duplicated rows and columns", "a NaN column and a tied column")
+
+
+@pytest.mark.parametrize("case", ["random", "few mutual", "fewer target rows", "more target rows", *_EXACT_PATH])
 def test_one_product_mutual_test_equals_two_argmaxes(rng, monkeypatch, case):
     """The one-product path (column maxima) gives exactly the two-argmax answer, and
-    hands ties (padded clouds repeat points, hence features) to the exact path."""
+    hands ties (padded clouds repeat points, hence features) and NaN to the exact path."""
     import model.geometry.correspondence as corr
 
     fs, ft = rng.normal(size=(1024, 32)), rng.normal(size=(1024, 32))
@@ -56,16 +59,32 @@ def test_one_product_mutual_test_equals_two_argmaxes(rng, monkeypatch, case):
         fs[500:600], ft[700:800] = fs[400:500], ft[300:400]
     elif case == "few mutual":
         ft = ft * 0.05 + fs[:1]  # most rows prefer the same few columns
+    elif case == "fewer target rows":
+        ft = ft[:700]
+    elif case == "more target rows":
+        ft = rng.normal(size=(1900, 32))
+    elif case == "a NaN column and a tied column":
+        # the NaN column counts 0 column maxima, the tied one 2: a total of m all the same
+        ft[7] = np.nan
+        S = fs @ ft.T
+        fs = np.concatenate([fs, fs[np.nanargmax(S[:, 0])][None]])
     calls = []
     real = corr._mutual_in_one_product
     monkeypatch.setattr(corr, "_mutual_in_one_product", lambda a, b: calls.append(r := real(a, b)) or r)
-    fast = mutual_matches(fs, ft)
-    assert len(calls) == 1 and (calls[0] is None) == (case == "duplicated rows and columns")
+    with np.errstate(invalid="ignore"):
+        fast = mutual_matches(fs, ft)
+    assert len(calls) == 1 and (calls[0] is None) == (case in _EXACT_PATH)
     monkeypatch.setattr(corr, "_ONE_PRODUCT_ELEMS", 0)
-    exact = mutual_matches(fs, ft)
+    with np.errstate(invalid="ignore"):
+        exact = mutual_matches(fs, ft)
     assert len(calls) == 1  # not asked again
     for got, want in zip(fast, exact):
         np.testing.assert_array_equal(got, want)
+
+
+def test_mutual_matches_of_empty_clouds_are_empty():
+    i, j, s = mutual_matches(np.zeros((0, 8)), np.zeros((0, 8)))
+    assert len(i) == len(j) == len(s) == 0
 
 
 @pytest.mark.parametrize("inlier_share", [0.5, 0.2, 0.1])

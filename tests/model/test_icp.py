@@ -187,3 +187,21 @@ def test_coarse_radius_matches_the_coarse_subset_only_while_the_radius_is_large(
     assert all(n == 1000 for n, _ in seen)
     assert rotation_error_deg(res.T, full.T) < 1e-3 and translation_error_m(res.T, full.T) < 1e-4
     assert rotation_error_deg(res.T, np.eye(4)) < 1e-3
+
+
+def test_a_coarse_subset_with_too_few_matches_falls_back_to_all_points():
+    """Where the stride subset finds fewer than 6 matches (here: only 12 odd source rows
+    overlap the target), the iteration is redone with every point instead of stopping
+    at the start pose."""
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0, 1, (3, 300, 2))
+    z = np.zeros(300)
+    corner = np.concatenate([np.c_[u[0], z], np.c_[u[1][:, :1], z, u[1][:, 1:]], np.c_[z, u[2]]])
+    shift = np.array([0.04, -0.03, 0.05])
+    src = rng.uniform(5, 10, (1000, 3))
+    src[1:24:2] = corner[rng.choice(len(corner), 12, replace=False)] - shift
+    T_true = make_transform(np.eye(3), shift)
+    for coarse_radius in (float("inf"), 0.3):
+        res = point_to_plane_icp(src, TargetIndex(corner), np.eye(4), max_distance=0.6, min_distance=0.1,
+                                 coarse_radius=coarse_radius)
+        assert translation_error_m(res.T, T_true) < 1e-3, (coarse_radius, res)

@@ -59,15 +59,31 @@ def test_voxel_downsample_equals_a_reference(rng, extent, voxel):
     if extent < 1e6:
         g = ug & ((1 << 21) - 1)  # absolute coordinates, wrapped to 21 bits per axis
         np.testing.assert_array_equal(keys, (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2])
-    else:
-        assert len(np.unique(keys)) == len(keys)
+    else:  # a spatial hash of the voxel coordinates
+        np.testing.assert_array_equal(keys, (ug[:, 0] * 73856093) ^ (ug[:, 1] * 19349663) ^ (ug[:, 2] * 83492791))
+
+
+@pytest.mark.parametrize("points", [
+    [[0.31, -0.2, 5.0]],                                   # one point
+    [[0.01, 0.01, 0.01], [0.02, 0.03, 0.04]],              # one voxel: every span 0
+    [[0.0, 0.0, 0.0 + 1e-3], [0.0, 0.0, 3.2], [0.0, 0.0, -1.7]],  # one axis wide, two spans 0
+])
+def test_voxel_downsample_degenerate_extents(points):
+    p = np.asarray(points, np.float32)
+    c, keys = voxel_downsample(p, 0.05)
+    ref, ug = _voxels_by_reference(p, 0.05)
+    np.testing.assert_allclose(c, ref, rtol=1e-6, atol=1e-7)
+    g = ug & ((1 << 21) - 1)
+    np.testing.assert_array_equal(keys, (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2])
 
 
 def test_radix_order_is_a_stable_argsort(rng):
     from model.geometry.preprocess import _radix_order
 
     for bits in (5, 16, 17, 32):
-        key = rng.integers(0, 1 << bits, size=50000, dtype=np.int64) // 3  # with ties
+        key = rng.integers(0, 1 << bits, size=50000, dtype=np.int64)
+        key[::2] = key[1::2]  # ties: stability matters
+        assert bits <= 16 or key.max() >= 1 << 16  # the high pass has work to do
         np.testing.assert_array_equal(_radix_order(key, bits), np.argsort(key, kind="stable"))
 
 
