@@ -11,8 +11,10 @@ source down, as a scan of only part of the shared scene would be:
 
 Each cut is registered under ``--motions`` random rigid motions of the source (the
 first is the identity). A pose counts as right within the profile's RE / TE
-thresholds. ``returned wrong`` counts wrong poses whose fitness passes the service's
-``EQUIGSPR_MIN_FITNESS`` default (``MIN_FITNESS``): those would be answered with 200.
+thresholds. ``refused`` counts pairs answered with no pose: ``hybrid`` found two
+distinct poses that fit alike (``AmbiguousPoseError``), or the fitness is under the
+service's ``EQUIGSPR_MIN_FITNESS`` default (``MIN_FITNESS``). ``returned wrong`` counts
+wrong poses that pass both: those would be answered with 200.
 ``fitness at GT`` is the share of the cut source within tau at the ground-truth pose
 (how much of it overlaps the target at all).
 
@@ -31,7 +33,7 @@ from model.geometry.metrics import fitness_and_rmse, rotation_error_deg, transla
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_cloud
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import MIN_FITNESS, register
+from model.geometry.registration import MIN_FITNESS, AmbiguousPoseError, register
 from model.geometry.transforms import random_transform, transform_points
 from service.engine import OnnxEngine
 
@@ -70,18 +72,24 @@ def main() -> None:
             for m in range(args.motions):
                 M = np.eye(4) if m == 0 else random_transform(rng, 5.0 if prof.name == "outdoor" else 1.0)
                 T_true = T_gt @ np.linalg.inv(M)
-                r = register(transform_points(M, src), tgt, engines[prof.name], prof.name)
+                try:
+                    r = register(transform_points(M, src), tgt, engines[prof.name], prof.name)
+                except AmbiguousPoseError:
+                    rows.setdefault((prof.name, how), []).append((None, float("nan"), gt_fit))
+                    continue
                 right = (rotation_error_deg(r.T_target_source, T_true) < prof.max_re_deg
                          and translation_error_m(r.T_target_source, T_true) < prof.max_te_m)
                 rows.setdefault((prof.name, how), []).append((right, r.fitness, gt_fit))
     print(f"Wrong poses that pass the fitness floor ({MIN_FITNESS:g}) would be returned by the service.\n")
-    print("| profile | cut | cases | right | returned wrong | min fitness, right | max fitness, wrong | fitness at GT (range) |")
-    print("|---|---|---:|---:|---:|---:|---:|---|")
+    print("| profile | cut | cases | right | refused | returned wrong | min fitness, right | max fitness, wrong | "
+          "fitness at GT (range) |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---|")
     for (profile, how), v in rows.items():
-        right = [f for ok, f, _ in v if ok]
-        wrong = [f for ok, f, _ in v if not ok]
+        right = [f for ok, f, _ in v if ok and f >= MIN_FITNESS]
+        wrong = [f for ok, f, _ in v if ok is False and f >= MIN_FITNESS]
+        refused = sum(ok is None or f < MIN_FITNESS for ok, f, _ in v)
         gts = [g for *_, g in v]
-        print(f"| {profile} | {how} | {len(v)} | {len(right)} | {sum(f >= MIN_FITNESS for f in wrong)} | "
+        print(f"| {profile} | {how} | {len(v)} | {len(right)} | {refused} | {len(wrong)} | "
               f"{min(right) if right else float('nan'):.2f} | {max(wrong) if wrong else float('nan'):.2f} | "
               f"{min(gts):.2f}-{max(gts):.2f} |")
 

@@ -25,7 +25,7 @@ import numpy as np
 from model.geometry.pointio import PointCloudFormatError
 from model.geometry.preprocess import TooFewPointsError
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import MIN_FITNESS, SOLVERS, default_solver, register
+from model.geometry.registration import MIN_FITNESS, SOLVERS, AmbiguousPoseError, default_solver, register
 from model.geometry.threads import limit_blas_threads
 
 from .client import PointsLike, RegistrationResponse, load_points
@@ -123,6 +123,8 @@ class LocalRegistrar:
             )
         except TooFewPointsError as exc:
             raise RequestError(str(exc), code="too_few_points") from None
+        except AmbiguousPoseError as exc:  # as the service: no pose rather than a wrong one
+            raise RequestError(str(exc), code="registration_failed") from None
         if res.fitness < self.min_fitness:  # as the service: no pose rather than a wrong one
             raise RequestError(
                 f"no reliable pose: only {100 * res.fitness:.1f} % of the source lies within tau of the target "

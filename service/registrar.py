@@ -30,7 +30,7 @@ import numpy as np
 from model.geometry.allocator import keep_freed_memory
 from model.geometry.preprocess import N_POINTS, PreparedPair, TooFewPointsError, prepare_cloud
 from model.geometry.profiles import PROFILES, Profile
-from model.geometry.registration import SOLVERS, EngineOutput, refined_pose, score, solve, solver_cache
+from model.geometry.registration import SOLVERS, EngineOutput, ambiguity_message, refined_pose, score, solve, solver_cache
 from model.geometry.threads import limit_blas_threads
 from model.geometry.transforms import make_transform, matrix_to_quaternion
 
@@ -352,6 +352,8 @@ class Registrar:
             except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # degenerate geometry
                 log.warning("solver failed numerically", exc_info=True)
                 raise RegistrationFailed(f"the {solver} solver failed on this pair ({exc})") from None
+        if "ambiguous" in info:
+            raise RegistrationFailed(ambiguity_message(info["ambiguous"]))
         if not np.isfinite(T).all():
             raise RegistrationFailed(f"the {solver} solver found no valid pose for this pair")
         T = _nearest_rigid(T)

@@ -18,7 +18,8 @@ Solvers:
   neighbours, the same robust Kabsch. The classical baseline, computed in-process.
 - ``hybrid``: the ``correspondence`` candidate refined by ICP; unless its fitness reaches
   ``HYBRID_ACCEPT_FITNESS``, also the ``fpfh`` candidate, and the one with the higher
-  fitness after refinement wins. Decision: the default of both profiles. Reason: on
+  fitness after refinement wins; two candidates that lie apart but score alike
+  (``AMBIGUITY_MARGIN``) give no pose at all (``info["ambiguous"]``). Decision: the default of both profiles. Reason: on
   the real indoor pairs the network's features, trained on synthetic rooms only, give
   0-4 % inlier matches and the network alone registers 2 in 3 cases, while the
   classical candidate recovers the rest (``docs/results.md``). Outdoors the network
@@ -46,7 +47,7 @@ from scipy.spatial import cKDTree
 from .correspondence import consistent_pose, mutual_matches
 from .fpfh import fpfh
 from .icp import IcpResult, TargetIndex, estimate_normals, point_to_plane_icp
-from .metrics import fitness_and_rmse
+from .metrics import fitness_and_rmse, rotation_error_deg, translation_error_m
 from .preprocess import N_POINTS, PreparedPair, prepare_pair, voxel_downsample
 from .profiles import Profile, get_profile
 from .transforms import make_transform, matrix_to_quaternion, quaternion_to_matrix
@@ -63,10 +64,16 @@ DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: unrefined poses are not separated by fitness at all (wrong ones up to 0.78)
 MIN_FITNESS = 0.2
 #: hybrid: a network pose with at least this fitness after ICP is kept without computing
-#: the FPFH candidate (half the source within tau; on the real pairs wrong network poses
-#: scored <= 0.37 after ICP, right ones >= 0.54); below it both candidates are refined
-#: and the fitter one wins
-HYBRID_ACCEPT_FITNESS = 0.5
+#: the FPFH candidate; below it both candidates are refined, and the fitter one wins
+#: unless they are ambiguous (``AMBIGUITY_MARGIN``). On the whole real pairs wrong
+#: network poses scored <= 0.37 after ICP and right ones >= 0.54, but on partial indoor
+#: scans wrong ones reached 0.53 (``benchmarks/cropped_pairs.py``): 0.65 has such poses
+#: confirmed by the second candidate (0.5 until stop 11)
+HYBRID_ACCEPT_FITNESS = 0.65
+#: hybrid: two refined candidates further apart than the profile's RE / TE thresholds
+#: whose fitness differs by less than this are ambiguous: no pose is returned, as the
+#: fitness cannot say which (if either) is right
+AMBIGUITY_MARGIN = 0.1
 #: fitness (and the hybrid's test) is scored on at most this many source voxels, an
 #: even stride over the voxels (in lexicographic order of their coordinates, so spread): the standard error of a
 #: share is then under 0.01, at a quarter of the cost on a 20k-voxel LiDAR scan
@@ -88,6 +95,8 @@ FPFH_MAX_DESCRIBED = 60000
 FPFH_MAX_MATCHES = 3000
 
 __all__ = [
+    "AmbiguousPoseError",
+    "ambiguity_message",
     "EngineOutput",
     "Engine",
     "RegistrationResult",
@@ -298,11 +307,11 @@ def solve(
         return fpfh_pose(pair, cache)
     if solver == "hybrid":
         cache = {} if cache is None else cache
-        best = None
+        candidates: list[tuple[float, np.ndarray, dict]] = []
         refine_ms = 0.0
         for name in ("correspondence", "fpfh"):
-            if best is not None and best[0] >= HYBRID_ACCEPT_FITNESS:
-                break  # the network's refined pose is good enough: skip the classical candidate
+            if candidates and max(c[0] for c in candidates) >= HYBRID_ACCEPT_FITNESS:
+                break  # the network's refined pose is clearly good: skip the classical candidate
             T, info = solve(pair, out, index, name, cache)
             if not np.isfinite(T).all():
                 continue
@@ -310,14 +319,46 @@ def solve(
             T_ref, _ = refine(pair, T, cache)
             refine_ms += (time.perf_counter() - t0) * 1e3
             fit, rmse = score(pair, T_ref, cache)
-            if best is None or fit > best[0]:
-                best = (fit, T, {**info, "chosen": name, "T_refined": T_ref, "fitness_refined": fit,
-                                 "rmse_refined": rmse})
-        if best is None:
+            candidates.append((fit, T, {**info, "chosen": name, "T_refined": T_ref, "fitness_refined": fit,
+                                        "rmse_refined": rmse}))
+        if not candidates:
             return np.full((4, 4), np.nan), {"refine_ms": refine_ms}
+        best = max(candidates, key=lambda c: c[0])
+        other = [c for c in candidates if c is not best]
+        if other and _ambiguous(pair.profile, best, other[0]):
+            o = other[0]
+            nan = np.full((4, 4), np.nan)
+            return nan, {"refine_ms": refine_ms, "T_refined": nan, "ambiguous": {
+                "fitness": [best[0], o[0]], "solvers": [best[2]["chosen"], o[2]["chosen"]],
+                "rotation_apart_deg": rotation_error_deg(best[2]["T_refined"], o[2]["T_refined"]),
+                "translation_apart_m": translation_error_m(best[2]["T_refined"], o[2]["T_refined"])}}
         # the ICP runs inside this solver; callers book its time as refinement
         return best[1], {**best[2], "refine_ms": refine_ms}
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
+
+
+class AmbiguousPoseError(RuntimeError):
+    """``register`` found two distinct poses that fit about equally well (``hybrid``):
+    it returns neither. ``details`` is the solver's ``info["ambiguous"]``."""
+
+    def __init__(self, details: dict):
+        super().__init__(ambiguity_message(details))
+        self.details = details
+
+
+def ambiguity_message(a: dict) -> str:
+    """The explanation of a ``hybrid`` refusal (``info["ambiguous"]``), for callers."""
+    return (f"ambiguous: two poses {a['rotation_apart_deg']:.0f} deg and {a['translation_apart_m']:.2f} m apart fit "
+            f"about equally well (fitness {a['fitness'][0]:.2f} for {a['solvers'][0]}, {a['fitness'][1]:.2f} for "
+            f"{a['solvers'][1]}); the scans overlap too little or are too self-similar to tell which is right")
+
+
+def _ambiguous(prof: Profile, a: tuple[float, np.ndarray, dict], b: tuple[float, np.ndarray, dict]) -> bool:
+    """Two refined candidates (fitness, T, info) that lie apart (beyond the profile's
+    success thresholds) and score within ``AMBIGUITY_MARGIN`` of each other."""
+    Ta, Tb = a[2]["T_refined"], b[2]["T_refined"]
+    apart = rotation_error_deg(Ta, Tb) >= prof.max_re_deg or translation_error_m(Ta, Tb) >= prof.max_te_m
+    return bool(apart and abs(a[0] - b[0]) < AMBIGUITY_MARGIN)
 
 
 _POOL: ThreadPoolExecutor | None = None
@@ -442,7 +483,8 @@ def register(
 ) -> RegistrationResult:
     """Register ``source`` (n, 3) to ``target`` (m, 3): the one obvious call.
 
-    ``solver`` None: the profile's default (``DEFAULT_SOLVERS``).
+    ``solver`` None: the profile's default (``DEFAULT_SOLVERS``). Raises
+    ``AmbiguousPoseError`` where ``hybrid`` finds two distinct poses that fit alike.
     """
     prof = get_profile(profile) if isinstance(profile, str) else profile
     solver = solver or default_solver(prof.name)
@@ -456,6 +498,8 @@ def register(
     t2 = time.perf_counter()
     cache = solver_cache(pair, geometry_pool().submit)  # as the service runs it
     T, info = solve(pair, out, 0, solver, cache)
+    if "ambiguous" in info:
+        raise AmbiguousPoseError(info["ambiguous"])
     t3 = time.perf_counter()
     if refine_pose:
         T = refined_pose(pair, T, info, cache)

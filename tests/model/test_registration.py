@@ -187,3 +187,74 @@ def test_fpfh_pose_with_a_pool_equals_the_serial_one(real_pairs):
     fa, fb = rng.normal(size=(700, 33)), rng.normal(size=(900, 33))
     for got, want in zip(mutual_matches(fa, fb, submit=submit), mutual_matches(fa, fb)):
         np.testing.assert_array_equal(got, want)
+
+
+def _hybrid_with(monkeypatch, candidates: dict[str, tuple[np.ndarray, float]]):
+    """``hybrid`` on a real pair with its two candidate solvers, ICP and score replaced:
+    ``candidates[name] = (refined pose, fitness)``; returns (T, info, solvers run)."""
+    import model.geometry.registration as reg
+    from model.geometry.preprocess import prepare_pair
+
+    ran: list[str] = []
+    poses = {id(T): (name, fit) for name, (T, fit) in candidates.items()}
+
+    def fake(name):
+        def solver(*a, **k):
+            ran.append(name)
+            return candidates[name][0], {}
+        return solver
+
+    monkeypatch.setattr(reg, "correspondence_pose", fake("correspondence"))
+    monkeypatch.setattr(reg, "fpfh_pose", fake("fpfh"))
+    monkeypatch.setattr(reg, "refine", lambda pair, T, cache=None: (T, None))
+    monkeypatch.setattr(reg, "score", lambda pair, T, cache=None: (poses[id(T)][1], 0.01))
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(3000, 3)).astype(np.float32)
+    pair = prepare_pair(pts, pts, "indoor")
+    out = EngineOutput(np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)), np.ones((1, 1024, 4), np.float32),
+                       np.ones((1, 1024, 4), np.float32))
+    T, info = reg.solve(pair, out, 0, "hybrid", {})
+    return T, info, ran
+
+
+def test_hybrid_refuses_two_distant_poses_that_fit_alike(monkeypatch):
+    far = make_transform(random_rotation(np.random.default_rng(1)), np.array([2.0, 0, 0]))
+    T, info, ran = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.55), "fpfh": (far, 0.60)})
+    assert ran == ["correspondence", "fpfh"]  # 0.55 is under the acceptance threshold: confirmed
+    assert np.isnan(T).all() and np.isnan(info["T_refined"]).all()
+    a = info["ambiguous"]
+    assert a["solvers"] == ["fpfh", "correspondence"] and a["fitness"] == [0.60, 0.55]
+    assert a["translation_apart_m"] > 1.9
+
+
+def test_hybrid_keeps_the_clearly_fitter_or_the_agreeing_candidate(monkeypatch):
+    import model.geometry.registration as reg
+
+    far = make_transform(np.eye(3), np.array([2.0, 0, 0]))
+    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.40), "fpfh": (far, 0.60)})
+    assert "ambiguous" not in info and info["chosen"] == "fpfh" and T is not None and np.allclose(T, far)
+    near = make_transform(np.eye(3), np.array([0.05, 0, 0]))  # within the indoor 0.3 m threshold
+    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.58), "fpfh": (near, 0.60)})
+    assert "ambiguous" not in info and info["chosen"] == "fpfh"
+    T, info, ran = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), reg.HYBRID_ACCEPT_FITNESS),
+                                              "fpfh": (far, 0.99)})
+    assert ran == ["correspondence"] and info["chosen"] == "correspondence"
+
+
+def test_a_partial_indoor_scan_with_two_fitting_places_gets_no_pose(real_pairs):
+    """Fragment 4 cut to a quarter (x and y above their medians) against fragment 1: the
+    network's and the FPFH candidate's refined poses are both wrong and score alike
+    (``benchmarks/cropped_pairs.py``); ``register`` refuses instead of returning one."""
+    from pathlib import Path
+
+    from model.geometry.registration import AmbiguousPoseError
+    from service.engine import OnnxEngine
+
+    pair = next(p for p in real_pairs if p["id"] == "indoor-4-1")
+    src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
+    src = src[(src[:, 0] > np.median(src[:, 0])) & (src[:, 1] > np.median(src[:, 1]))]
+    engine = OnnxEngine(Path(__file__).resolve().parents[2] / "service" / "models" / "indoor.onnx",
+                        providers=["CPUExecutionProvider"])
+    with pytest.raises(AmbiguousPoseError, match="ambiguous: two poses") as exc:
+        register(src, tgt, engine, "indoor")
+    assert abs(exc.value.details["fitness"][0] - exc.value.details["fitness"][1]) < 0.1

@@ -344,3 +344,23 @@ async def test_non_finite_network_features_fail_alone_or_fall_back() -> None:
         assert r.status_code == 200, r.text
         got = np.asarray(r.json()["T_target_source"])
         assert np.abs(got[:3, 3] - T[:3, 3]).max() < 0.1, got
+
+
+async def test_an_ambiguous_pair_gets_no_pose(monkeypatch) -> None:
+    """``hybrid`` finding two distinct poses that fit alike: 422 registration_failed
+    whose message says so, counted as a failed pair; never a pose."""
+    import service.registrar as registrar_module
+
+    details = {"fitness": [0.58, 0.53], "solvers": ["fpfh", "correspondence"],
+               "rotation_apart_deg": 147.0, "translation_apart_m": 1.7}
+    monkeypatch.setattr(registrar_module, "solve",
+                        lambda *a, **k: (np.full((4, 4), np.nan), {"ambiguous": details, "T_refined": np.full((4, 4), np.nan)}))
+    rng = np.random.default_rng(5)
+    scene = box_scene(rng, 3000)
+    async with running_app(make_settings()) as (client, _app):
+        r = await client.post("/register", json={"source": encode_point_array(scene), "target": encode_point_array(scene)})
+        err = check_error(r, 422, "registration_failed", None)
+        assert err["message"].startswith("ambiguous: two poses 147 deg and 1.70 m apart")
+        assert "0.58 for fpfh" in err["message"] and "0.53 for correspondence" in err["message"]
+        m = await client.get("/metrics")
+        assert 'equigspr_pairs_total{outcome="failed",profile="indoor",solver="hybrid"}' in m.text
