@@ -70,6 +70,10 @@ def main() -> None:
                 cache = solver_cache(pair, geometry_pool().submit)
                 return solve(pair, out, 0, solver, cache), cache
             ((T, info), cache), t_solve = timed(run_solve, args.repeats)
+            if "ambiguous" in info:  # hybrid refused: no pose to refine or score
+                print(f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
+                      f"{solver} (ambiguous: no pose) | {t_solve:.1f} | - | - |")
+                continue
             # ICP from a fresh cache (a tree is given, the normals are not)
             _, t_icp = timed(lambda: refined_pose(pair, T, info, {"tree": cache["tree"]} if "tree" in cache else {}),
                              args.repeats)

@@ -18,7 +18,7 @@ import numpy as np
 
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
-from model.geometry.registration import register
+from model.geometry.registration import AmbiguousPoseError, register
 from service.engine import OnnxEngine
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,8 +35,12 @@ def main() -> None:
         T_gt = np.asarray(p["T_target_source"], np.float64)
         cells = []
         for dtype in (np.float32, np.float16):
-            r = register(src.astype(dtype).astype(np.float32), tgt.astype(dtype).astype(np.float32),
-                         engines[p["profile"]], p["profile"])
+            try:
+                r = register(src.astype(dtype).astype(np.float32), tgt.astype(dtype).astype(np.float32),
+                             engines[p["profile"]], p["profile"])
+            except AmbiguousPoseError:
+                cells.append("no pose (ambiguous)")
+                continue
             cells.append(f"{rotation_error_deg(r.T_target_source, T_gt):.3f} / "
                          f"{100 * translation_error_m(r.T_target_source, T_gt):.2f} / {r.fitness:.3f}")
         print(f"| {p['id']} | {np.abs(src).max():.1f} | {cells[0]} | {cells[1]} |")

@@ -47,7 +47,7 @@ from scipy.spatial import cKDTree
 from .correspondence import consistent_pose, mutual_matches
 from .fpfh import fpfh
 from .icp import IcpResult, TargetIndex, estimate_normals, point_to_plane_icp
-from .metrics import fitness_and_rmse, rotation_error_deg, translation_error_m
+from .metrics import fitness_and_rmse, rotation_error_deg
 from .preprocess import N_POINTS, PreparedPair, prepare_pair, voxel_downsample
 from .profiles import Profile, get_profile
 from .transforms import make_transform, matrix_to_quaternion, quaternion_to_matrix
@@ -70,9 +70,10 @@ MIN_FITNESS = 0.2
 #: scans wrong ones reached 0.53 (``benchmarks/cropped_pairs.py``): 0.65 has such poses
 #: confirmed by the second candidate (0.5 until stop 11)
 HYBRID_ACCEPT_FITNESS = 0.65
-#: hybrid: two refined candidates further apart than the profile's RE / TE thresholds
-#: whose fitness differs by less than this are ambiguous: no pose is returned, as the
-#: fitness cannot say which (if either) is right
+#: hybrid: two refined candidates at least the profile's RE / TE thresholds apart (the
+#: translation measured at the source's centroid) whose fitness differs by less than
+#: this are ambiguous: no pose is returned, as the fitness cannot say which (if either)
+#: is right
 AMBIGUITY_MARGIN = 0.1
 #: fitness (and the hybrid's test) is scored on at most this many source voxels, an
 #: even stride over the voxels (in lexicographic order of their coordinates, so spread): the standard error of a
@@ -97,6 +98,7 @@ FPFH_MAX_MATCHES = 3000
 __all__ = [
     "AmbiguousPoseError",
     "ambiguity_message",
+    "poses_apart",
     "EngineOutput",
     "Engine",
     "RegistrationResult",
@@ -279,7 +281,9 @@ def solve(
     Returns (T_target_source, info) with info holding correspondence statistics; the
     ``hybrid`` solver also puts its ICP-refined pose in ``info["T_refined"]`` (which
     ``refined_pose`` then reuses) and the time of its ICP runs in ``info["refine_ms"]``
-    (which callers count as refinement, not as solving). ``hybrid`` verifies its
+    (which callers count as refinement, not as solving). Where ``hybrid``'s two
+    candidates are ambiguous, T (and ``info["T_refined"]``) is NaN and
+    ``info["ambiguous"]`` says why (``ambiguity_message``). ``hybrid`` verifies its
     candidates after ICP even when the caller will not refine: unrefined fitness does
     not separate right from wrong poses; it then returns the chosen pose unrefined.
     """
@@ -325,13 +329,13 @@ def solve(
             return np.full((4, 4), np.nan), {"refine_ms": refine_ms}
         best = max(candidates, key=lambda c: c[0])
         other = [c for c in candidates if c is not best]
-        if other and _ambiguous(pair.profile, best, other[0]):
+        if other and _ambiguous(pair, best, other[0]):
             o = other[0]
+            re, te = poses_apart(best[2]["T_refined"], o[2]["T_refined"], pair.source.centroid)
             nan = np.full((4, 4), np.nan)
             return nan, {"refine_ms": refine_ms, "T_refined": nan, "ambiguous": {
                 "fitness": [best[0], o[0]], "solvers": [best[2]["chosen"], o[2]["chosen"]],
-                "rotation_apart_deg": rotation_error_deg(best[2]["T_refined"], o[2]["T_refined"]),
-                "translation_apart_m": translation_error_m(best[2]["T_refined"], o[2]["T_refined"])}}
+                "rotation_apart_deg": re, "translation_apart_m": te}}
         # the ICP runs inside this solver; callers book its time as refinement
         return best[1], {**best[2], "refine_ms": refine_ms}
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
@@ -353,12 +357,24 @@ def ambiguity_message(a: dict) -> str:
             f"{a['solvers'][1]}); the scans overlap too little or are too self-similar to tell which is right")
 
 
-def _ambiguous(prof: Profile, a: tuple[float, np.ndarray, dict], b: tuple[float, np.ndarray, dict]) -> bool:
-    """Two refined candidates (fitness, T, info) that lie apart (beyond the profile's
-    success thresholds) and score within ``AMBIGUITY_MARGIN`` of each other."""
-    Ta, Tb = a[2]["T_refined"], b[2]["T_refined"]
-    apart = rotation_error_deg(Ta, Tb) >= prof.max_re_deg or translation_error_m(Ta, Tb) >= prof.max_te_m
-    return bool(apart and abs(a[0] - b[0]) < AMBIGUITY_MARGIN)
+def poses_apart(Ta: np.ndarray, Tb: np.ndarray, at: np.ndarray) -> tuple[float, float]:
+    """How far two poses of one source lie apart: (rotation angle between them in deg,
+    distance in m between where they put the point ``at``, e.g. the source's centroid).
+    Unlike the difference of the translations, this does not grow with the distance of
+    the caller's frame from the scan."""
+    at = np.asarray(at, np.float64)
+    moved = Ta[:3, :3] @ at + Ta[:3, 3] - (Tb[:3, :3] @ at + Tb[:3, 3])
+    return rotation_error_deg(Ta, Tb), float(np.linalg.norm(moved))
+
+
+def _ambiguous(pair: PreparedPair, a: tuple[float, np.ndarray, dict], b: tuple[float, np.ndarray, dict]) -> bool:
+    """Two refined candidates (fitness, T, info) that lie apart (at least the profile's
+    success thresholds, at the source's centroid) and score within ``AMBIGUITY_MARGIN``
+    of each other."""
+    prof = pair.profile
+    re, te = poses_apart(a[2]["T_refined"], b[2]["T_refined"], pair.source.centroid)
+    apart = re >= prof.max_re_deg or te >= prof.max_te_m
+    return bool(apart and abs(a[0] - b[0]) < AMBIGUITY_MARGIN - 1e-9)  # 0.60 vs 0.50 is not within 0.1
 
 
 _POOL: ThreadPoolExecutor | None = None

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from model.data.cases import Case, real_cases
-from model.geometry.metrics import evaluate_pair
+from model.geometry.metrics import PairMetrics, evaluate_pair
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
 from model.geometry.registration import EngineOutput, geometry_pool, refined_pose, score, solve
@@ -84,8 +84,12 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
             if icp:
                 T = refined_pose(pair, T, info, cache)
             t5 = time.perf_counter()
-            m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
-            fit, _ = score(pair, T, {"tree": tree})  # the service's fitness (<= 5000 source voxels)
+            if np.isfinite(T).all():
+                m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
+                fit, _ = score(pair, T, {"tree": tree})  # the service's fitness (<= 5000 source voxels)
+            else:  # no pose (hybrid's ambiguity refusal): a failure, as the service answers 422
+                m = _refused(case.T_target_source, pair, prof, tree)
+                fit = float("nan")
             rows.append({
                 "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
                 "time_ms": (t1 - t0 + t2 - t1 + t4 - t3 + t5 - t4) * 1e3,
@@ -94,6 +98,15 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
                 "icp_ms": (t5 - t4) * 1e3 + info.get("refine_ms", 0.0),
             })
     return rows
+
+
+def _refused(T_gt: np.ndarray, pair, prof, tree: cKDTree) -> PairMetrics:
+    """The metrics of a case answered with no pose: a failure with no correspondences
+    (F1 0), and the case's ground-truth correspondence count."""
+    n_gt = evaluate_pair(T_gt, T_gt, pair.source.voxels, pair.target.voxels, prof, tree).n_gt_correspondences
+    nan = float("nan")
+    return PairMetrics(re_deg=nan, te_m=nan, success=False, rmse_m=nan, precision=0.0, recall=0.0, f1=0.0,
+                       n_gt_correspondences=n_gt)
 
 
 def summarise(rows: list[dict], group: str = "") -> list[dict]:
@@ -135,8 +148,10 @@ def fitness_separation(rows: list[dict]) -> list[dict]:
     out = []
     for (profile, method), rs in sorted(by.items()):
         ok = [r["fitness"] for r in rs if r["success"]]
-        bad = [r["fitness"] for r in rs if not r["success"]]
+        bad = [r["fitness"] for r in rs if not r["success"] and np.isfinite(r["fitness"])]
+        refused = sum(not np.isfinite(r["fitness"]) for r in rs)  # no pose returned: nothing to score
         out.append({"profile": profile, "method": method, "successes": len(ok), "failures": len(bad),
+                    "refused": refused,
                     "min_fitness_success": min(ok) if ok else float("nan"),
                     "max_fitness_failure": max(bad) if bad else float("nan")})
     return out
@@ -201,9 +216,11 @@ def main(args: argparse.Namespace) -> int:
             + "\n## Fitness of successes and failures\n\nThe service returns `fitness` (share of source voxels, at most 5000 of them evenly strided, "
             "with a target voxel within tau after alignment). Where the lowest fitness of a success is above the "
             "highest fitness of a failure, a threshold between them rejects every wrong pose here.\n\n"
-            "| profile | method | successes | failures | min fitness of a success | max fitness of a failure |\n"
-            "|---|---|---|---|---|---|\n"
-            + "".join(f"| {f['profile']} | {f['method']} | {f['successes']} | {f['failures']} | "
+            "Refused: cases answered with no pose (`hybrid`'s ambiguity check); they count as failures in the "
+            "table above.\n\n"
+            "| profile | method | successes | failures | refused | min fitness of a success | max fitness of a failure |\n"
+            "|---|---|---|---|---|---|---|\n"
+            + "".join(f"| {f['profile']} | {f['method']} | {f['successes']} | {f['failures']} | {f['refused']} | "
                       f"{f['min_fitness_success']:.3f} | {f['max_fitness_failure']:.3f} |\n"
                       for f in fitness_separation(rows))
             + f"\nLoad average when the run ended: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs).\n"

@@ -258,3 +258,57 @@ def test_a_partial_indoor_scan_with_two_fitting_places_gets_no_pose(real_pairs):
     with pytest.raises(AmbiguousPoseError, match="ambiguous: two poses") as exc:
         register(src, tgt, engine, "indoor")
     assert abs(exc.value.details["fitness"][0] - exc.value.details["fitness"][1]) < 0.1
+
+
+def test_poses_apart_is_measured_where_the_scan_is():
+    """Far from the caller's origin, two poses that move the scan by millimetres have
+    translations a metre apart; ``poses_apart`` measures at the scan."""
+    from model.geometry.registration import poses_apart
+    from model.geometry.transforms import quaternion_to_matrix
+
+    c = np.array([1000.0, 0.0, 0.0])  # the scan's centroid, 1 km out
+    R = quaternion_to_matrix(np.array([np.cos(np.radians(0.03)), 0, 0, np.sin(np.radians(0.03))]))  # 0.06 deg
+    Ta = np.eye(4)
+    Tb = make_transform(R, c - R @ c + np.array([0.004, 0, 0]))  # about the centroid, then 4 mm
+    re, te = poses_apart(Ta, Tb, c)
+    assert np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) > 0.9  # what a translation difference would say
+    assert re == pytest.approx(0.06, abs=1e-6) and te == pytest.approx(0.004, abs=1e-9)
+    R20 = quaternion_to_matrix(np.array([np.cos(np.radians(10)), np.sin(np.radians(10)), 0, 0]))  # 20 deg
+    re, te = poses_apart(Ta, make_transform(R20, c - R20 @ c), c)
+    assert re == pytest.approx(20.0, abs=1e-6) and te < 1e-9  # apart by rotation only
+
+
+def test_hybrid_refuses_a_rotation_only_disagreement(monkeypatch):
+    from model.geometry.preprocess import prepare_pair
+
+    rng = np.random.default_rng(0)
+    c = prepare_pair(rng.normal(size=(3000, 3)).astype(np.float32), rng.normal(size=(3000, 3)).astype(np.float32),
+                     "indoor").source.centroid  # the pair _hybrid_with builds
+    R = random_rotation(np.random.default_rng(3))
+    turned = make_transform(R, c - R @ c)  # about the source's centroid: no displacement there
+    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.55), "fpfh": (turned, 0.58)})
+    assert "ambiguous" in info and info["ambiguous"]["translation_apart_m"] < 1e-6
+    assert info["ambiguous"]["rotation_apart_deg"] > 15.0
+
+
+def test_a_pair_far_from_the_origin_is_not_called_ambiguous(real_pairs):
+    """indoor-4-1 moved about 1 km away (both clouds): its two candidates agree at the
+    scan, though their translations differ by metres out there; comparing translations
+    called this pair ambiguous. A right pose comes back."""
+    from pathlib import Path
+
+    from model.geometry.registration import poses_apart
+    from service.engine import OnnxEngine
+
+    pair = next(p for p in real_pairs if p["id"] == "indoor-4-1")
+    off = np.array([1000.0, 600.0, 0.0])
+    src = read_points(pair["source_path"]).astype(np.float64) + off
+    tgt = read_points(pair["target_path"]).astype(np.float64) + off
+    T_gt = make_transform(np.eye(3), off) @ pair["T"] @ make_transform(np.eye(3), -off)
+    engine = OnnxEngine(Path(__file__).resolve().parents[2] / "service" / "models" / "indoor.onnx",
+                        providers=["CPUExecutionProvider"])
+    r = register(src.astype(np.float32), tgt.astype(np.float32), engine, "indoor")
+    prof = PROFILES["indoor"]
+    # errors at the scan: a translation difference 1 km out would grow with the offset
+    re, te = poses_apart(r.T_target_source, T_gt, src.mean(axis=0))
+    assert re < prof.max_re_deg and te < prof.max_te_m

@@ -120,6 +120,32 @@ def test_evaluate_plumbing(tiny_run):
     assert table.count("\n") == 2 + len(METHODS) - 1
 
 
+def test_evaluate_counts_an_ambiguous_case_as_refused(tiny_run, monkeypatch):
+    """A hybrid refusal (NaN pose, info["ambiguous"]) is a failure with F1 0 and no
+    fitness, listed as refused in the fitness table; the evaluation goes on."""
+    import model.training.evaluate as ev
+
+    real_solve = ev.solve
+
+    def solve(pair, out, index, solver, cache):
+        if solver == "hybrid":
+            nan = np.full((4, 4), np.nan)
+            return nan, {"T_refined": nan, "ambiguous": {"fitness": [0.6, 0.55], "solvers": ["fpfh", "correspondence"],
+                                                         "rotation_apart_deg": 90.0, "translation_apart_m": 2.0}}
+        return real_solve(pair, out, index, solver, cache)
+
+    monkeypatch.setattr(ev, "solve", solve)
+    net, _ = load_checkpoint(tiny_run[1])
+    cases = real_cases(SHARED_DATA / "pairs.json", motions=1, profiles=["indoor"])[:1]
+    rows = evaluate_cases(cases, {"indoor": TorchEngine(net)}, progress=False, methods=("fpfh+icp", "hybrid+icp"))
+    refused = next(r for r in rows if r["method"] == "hybrid+icp")
+    assert not refused["success"] and refused["f1"] == 0.0 and np.isnan(refused["fitness"])
+    assert refused["n_gt_correspondences"] > 0
+    sep = {f["method"]: f for f in fitness_separation(rows)}
+    assert sep["hybrid+icp"]["refused"] == 1 and sep["hybrid+icp"]["failures"] == 0
+    assert sep["fpfh+icp"]["refused"] == 0 and sep["fpfh+icp"]["successes"] == 1
+
+
 def test_summarise_by_hand():
     rows = [
         {"profile": "indoor", "method": "m", "re_deg": 1.0, "te_m": 0.1, "success": True, "f1": 0.5, "time_ms": 10,
