@@ -79,63 +79,29 @@ def _best_partner(a: np.ndarray, b: np.ndarray, block_elems: int = 1 << 21) -> t
     return best, value
 
 
-def _partners_and_column_max(
-    a: np.ndarray, b: np.ndarray, block_elems: int = 1 << 21,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``_best_partner(a, b)`` plus, from the same row blocks of the product, each
-    column's maximum (m,) and how many rows attain it (m,)."""
-    m = len(b)
-    best = np.empty(len(a), np.int64)
-    value = np.empty(len(a), np.float32)
-    col_max = np.full(m, -np.inf, np.float32)
-    col_count = np.zeros(m, np.int64)
-    step = max(1, block_elems // max(m, 1))
-    for r0 in range(0, len(a), step):
-        S = a[r0:r0 + step] @ b.T  # (rows, m)
-        jb = np.argmax(S, axis=1)
-        best[r0:r0 + len(S)] = jb
-        value[r0:r0 + len(S)] = S[np.arange(len(S)), jb]
-        bm = S.max(axis=0)  # (m,); NaN where the column has one
-        count = np.add.reduce(S == bm, axis=0, dtype=np.int64)
-        col_count = np.where(bm > col_max, count, np.where(bm == col_max, col_count + count, col_count))
-        col_max = np.maximum(col_max, bm)  # NaN propagates
-    return best, value, col_max, col_count
+#: up to this many similarities (4M: 16 MB) the mutual test takes one product
+_ONE_PRODUCT_ELEMS = 1 << 22
 
 
-#: the mutual test from one product (``_mutual_in_one_pass``); False: always two
-_ONE_PASS = True
-#: from this many similarities on, the one pass splits its rows over ``submit``
-_SPLIT_ELEMS = 1 << 22
-
-
-def _mutual_in_one_pass(
-    a: np.ndarray, b: np.ndarray, submit: Callable[..., Future] | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(mutual (n,) bool, best partner in b (n,), its score (n,)) from one pass over the
-    (n, m) product, or None where a column's maximum is attained more than once (or is
-    NaN).
+def _mutual_in_one_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(mutual (n,) bool, best partner in b (n,), its score (n,)) from one (n, m) product,
+    or None where a column's maximum is attained more than once (or is NaN).
 
     Where every column's maximum is attained by exactly one row, that row is the
     column's argmax, so row i is mutual iff its own best score is its partner column's
     maximum: the same answer as two argmaxes, for one product instead of two (a
     column-wise argmax is 30x slower than a column-wise max). Ties (e.g. padded,
     duplicated points) return None: the caller takes the exact two-product path.
-    ``submit``: for large products the second half of the rows runs there.
     """
     if not len(a) or not len(b):
         return None
-    if submit is not None and len(a) > 1 and len(a) * len(b) >= _SPLIT_ELEMS:
-        half = len(a) // 2
-        other = submit(_partners_and_column_max, a[half:], b)
-        j1, v1, m1, c1 = _partners_and_column_max(a[:half], b)
-        j2, v2, m2, c2 = other.result()
-        j_of_i, score = np.concatenate([j1, j2]), np.concatenate([v1, v2])
-        col_count = np.where(m1 > m2, c1, np.where(m2 > m1, c2, c1 + c2))
-        col_max = np.maximum(m1, m2)
-    else:
-        j_of_i, score, col_max, col_count = _partners_and_column_max(a, b)
-    if np.isnan(col_max).any() or (col_count != 1).any():
+    S = a @ b.T  # (n, m)
+    col_max = S.max(axis=0)  # (m,)
+    # a NaN column counts 0 and a tied one 2 or more: check NaN on its own
+    if np.isnan(col_max).any() or np.count_nonzero(S == col_max) != S.shape[1]:
         return None
+    j_of_i = np.argmax(S, axis=1)
+    score = S[np.arange(len(S)), j_of_i]
     return score == col_max[j_of_i], j_of_i, score
 
 
@@ -146,13 +112,12 @@ def mutual_matches(
 
     When fewer than ``min_matches`` are mutual, the best one-way matches (by score)
     are added so a pose can still be estimated; mutual ones always come first.
-    ``submit`` (an executor's): large products are split over two threads (matrix
-    products and argmax release the GIL); worth it for thousands of rows, not for the
-    network's 1024.
+    ``submit`` (an executor's): the two directions run at once (matrix products and
+    argmax release the GIL); worth it for thousands of rows, not for the network's 1024.
     """
     a, b = _normalise(feat_src), _normalise(feat_tgt)
     ns = len(a)
-    mutual = _mutual_in_one_pass(a, b, submit) if _ONE_PASS else None
+    mutual = _mutual_in_one_product(a, b) if submit is None and ns * len(b) <= _ONE_PRODUCT_ELEMS else None
     if mutual is None:
         # a second product beats an argmax down the columns
         backward = submit(_best_partner, b, a) if submit is not None else None

@@ -45,29 +45,16 @@ def test_mutual_matches_tops_up_when_few_are_mutual():
     assert len(i) == 5 and len(np.unique(i)) == 5
 
 
-_EXACT_PATH = ("duplicated rows and columns", "a NaN column and a tied column", "a tie across halves")
+_EXACT_PATH = ("duplicated rows and columns", "a NaN column and a tied column")
 
 
-@pytest.mark.parametrize("case", ["random", "few mutual", "fewer target rows", "more target rows",
-                                  "FPFH-sized, in row blocks", "FPFH-sized, split over two threads", *_EXACT_PATH])
+@pytest.mark.parametrize("case", ["random", "few mutual", "fewer target rows", "more target rows", *_EXACT_PATH])
 def test_one_product_mutual_test_equals_two_argmaxes(rng, monkeypatch, case):
-    """The one-pass path (column maxima) gives exactly the two-argmax answer, also over
-    several row blocks and split over two threads, and hands ties (padded clouds repeat
-    points, hence features) and NaN to the exact path."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    """The one-product path (column maxima) gives exactly the two-argmax answer, and
+    hands ties (padded clouds repeat points, hence features) and NaN to the exact path."""
     import model.geometry.correspondence as corr
 
     fs, ft = rng.normal(size=(1024, 32)), rng.normal(size=(1024, 32))
-    submit = None
-    pool = ThreadPoolExecutor(1)
-    if case.startswith("FPFH-sized") or case == "a tie across halves":
-        fs, ft = rng.normal(size=(3100, 33)), rng.normal(size=(2500, 33))  # 838-row blocks
-        submit = pool.submit if case != "FPFH-sized, in row blocks" else None
-        if case == "a tie across halves":  # column 0's best row, copied into the other half
-            unit = lambda f: f / np.linalg.norm(f, axis=1, keepdims=True)  # noqa: E731
-            r = int(np.argmax(unit(fs) @ unit(ft)[0]))
-            fs[3000 if r < len(fs) // 2 else 10] = fs[r]
     if case == "duplicated rows and columns":
         fs[500:600], ft[700:800] = fs[400:500], ft[300:400]
     elif case == "few mutual":
@@ -82,17 +69,12 @@ def test_one_product_mutual_test_equals_two_argmaxes(rng, monkeypatch, case):
         S = fs @ ft.T
         fs = np.concatenate([fs, fs[np.nanargmax(S[:, 0])][None]])
     calls = []
-    real = corr._mutual_in_one_pass
-    monkeypatch.setattr(corr, "_mutual_in_one_pass", lambda a, b, submit=None: calls.append(r := real(a, b, submit)) or r)
-    split = []
-    real_part = corr._partners_and_column_max
-    monkeypatch.setattr(corr, "_partners_and_column_max", lambda a, b: split.append(len(a)) or real_part(a, b))
+    real = corr._mutual_in_one_product
+    monkeypatch.setattr(corr, "_mutual_in_one_product", lambda a, b: calls.append(r := real(a, b)) or r)
     with np.errstate(invalid="ignore"):
-        fast = mutual_matches(fs, ft, submit=submit)
-    pool.shutdown()
-    assert len(split) == (2 if submit is not None else 1)
+        fast = mutual_matches(fs, ft)
     assert len(calls) == 1 and (calls[0] is None) == (case in _EXACT_PATH)
-    monkeypatch.setattr(corr, "_ONE_PASS", False)
+    monkeypatch.setattr(corr, "_ONE_PRODUCT_ELEMS", 0)
     with np.errstate(invalid="ignore"):
         exact = mutual_matches(fs, ft)
     assert len(calls) == 1  # not asked again
