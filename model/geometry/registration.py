@@ -64,12 +64,13 @@ DEFAULT_SOLVERS: dict[str, str] = {"indoor": "hybrid", "outdoor": "hybrid"}
 #: unrefined poses are not separated by fitness at all (wrong ones up to 0.78)
 MIN_FITNESS = 0.2
 #: hybrid: a network pose with at least this fitness after ICP is kept without computing
-#: the FPFH candidate; below it both candidates are refined, and the fitter one wins
-#: unless they are ambiguous (``AMBIGUITY_MARGIN``). On the whole real pairs wrong
-#: network poses scored <= 0.37 after ICP and right ones >= 0.54, but on partial indoor
-#: scans wrong ones reached 0.53 (``benchmarks/cropped_pairs.py``): 0.65 has such poses
-#: confirmed by the second candidate (0.5 until stop 11)
-HYBRID_ACCEPT_FITNESS = 0.65
+#: the FPFH candidate (half the source within tau); below it both candidates are
+#: refined, and the fitter one wins unless they are ambiguous (``AMBIGUITY_MARGIN``).
+#: On the whole real pairs wrong network poses scored <= 0.37 after ICP and right ones
+#: >= 0.54. On partial indoor scans wrong ones reached 0.53: 0.65 would have them
+#: confirmed too, but caught one more wrong pose of 18 (3 -> 2) for 75 -> 221 ms per
+#: indoor pair (``benchmarks/cropped_pairs.py``, ``docs/results.md``), so it stays 0.5
+HYBRID_ACCEPT_FITNESS = 0.5
 #: hybrid: two refined candidates at least the profile's RE / TE thresholds apart (the
 #: translation measured at the source's centroid) whose fitness differs by less than
 #: this are ambiguous: no pose is returned, as the fitness cannot say which (if either)

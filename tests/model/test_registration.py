@@ -219,11 +219,11 @@ def _hybrid_with(monkeypatch, candidates: dict[str, tuple[np.ndarray, float]]):
 
 def test_hybrid_refuses_two_distant_poses_that_fit_alike(monkeypatch):
     far = make_transform(random_rotation(np.random.default_rng(1)), np.array([2.0, 0, 0]))
-    T, info, ran = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.55), "fpfh": (far, 0.60)})
-    assert ran == ["correspondence", "fpfh"]  # 0.55 is under the acceptance threshold: confirmed
+    T, info, ran = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.45), "fpfh": (far, 0.50)})
+    assert ran == ["correspondence", "fpfh"]  # 0.45 is under the acceptance threshold: confirmed
     assert np.isnan(T).all() and np.isnan(info["T_refined"]).all()
     a = info["ambiguous"]
-    assert a["solvers"] == ["fpfh", "correspondence"] and a["fitness"] == [0.60, 0.55]
+    assert a["solvers"] == ["fpfh", "correspondence"] and a["fitness"] == [0.50, 0.45]
     assert a["translation_apart_m"] > 1.9
 
 
@@ -231,10 +231,10 @@ def test_hybrid_keeps_the_clearly_fitter_or_the_agreeing_candidate(monkeypatch):
     import model.geometry.registration as reg
 
     far = make_transform(np.eye(3), np.array([2.0, 0, 0]))
-    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.40), "fpfh": (far, 0.60)})
+    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.30), "fpfh": (far, 0.40)})
     assert "ambiguous" not in info and info["chosen"] == "fpfh" and T is not None and np.allclose(T, far)
     near = make_transform(np.eye(3), np.array([0.05, 0, 0]))  # within the indoor 0.3 m threshold
-    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.58), "fpfh": (near, 0.60)})
+    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.45), "fpfh": (near, 0.48)})
     assert "ambiguous" not in info and info["chosen"] == "fpfh"
     T, info, ran = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), reg.HYBRID_ACCEPT_FITNESS),
                                               "fpfh": (far, 0.99)})
@@ -242,9 +242,10 @@ def test_hybrid_keeps_the_clearly_fitter_or_the_agreeing_candidate(monkeypatch):
 
 
 def test_a_partial_indoor_scan_with_two_fitting_places_gets_no_pose(real_pairs):
-    """Fragment 4 cut to a quarter (x and y above their medians) against fragment 1: the
+    """Fragment 4 cut to its half with x above the median, against fragment 1: the
     network's and the FPFH candidate's refined poses are both wrong and score alike
-    (``benchmarks/cropped_pairs.py``); ``register`` refuses instead of returning one."""
+    (0.37 and 0.35; ``benchmarks/cropped_pairs.py``); ``register`` refuses instead of
+    returning one."""
     from pathlib import Path
 
     from model.geometry.registration import AmbiguousPoseError
@@ -252,7 +253,7 @@ def test_a_partial_indoor_scan_with_two_fitting_places_gets_no_pose(real_pairs):
 
     pair = next(p for p in real_pairs if p["id"] == "indoor-4-1")
     src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
-    src = src[(src[:, 0] > np.median(src[:, 0])) & (src[:, 1] > np.median(src[:, 1]))]
+    src = src[src[:, 0] > np.median(src[:, 0])]
     engine = OnnxEngine(Path(__file__).resolve().parents[2] / "service" / "models" / "indoor.onnx",
                         providers=["CPUExecutionProvider"])
     with pytest.raises(AmbiguousPoseError, match="ambiguous: two poses") as exc:
@@ -286,7 +287,7 @@ def test_hybrid_refuses_a_rotation_only_disagreement(monkeypatch):
                      "indoor").source.centroid  # the pair _hybrid_with builds
     R = random_rotation(np.random.default_rng(3))
     turned = make_transform(R, c - R @ c)  # about the source's centroid: no displacement there
-    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.55), "fpfh": (turned, 0.58)})
+    T, info, _ = _hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.45), "fpfh": (turned, 0.48)})
     assert "ambiguous" in info and info["ambiguous"]["translation_apart_m"] < 1e-6
     assert info["ambiguous"]["rotation_apart_deg"] > 15.0
 
