@@ -364,3 +364,35 @@ async def test_an_ambiguous_pair_gets_no_pose(monkeypatch) -> None:
         assert "0.58 for fpfh" in err["message"] and "0.53 for correspondence" in err["message"]
         m = await client.get("/metrics")
         assert 'equigspr_pairs_total{outcome="failed",profile="indoor",solver="hybrid"}' in m.text
+
+
+async def test_an_ambiguous_pair_in_a_batch_fails_alone(monkeypatch) -> None:
+    """In /register/batch the ambiguous pair (refine on or off) gets its own 422 under
+    pairs[i]; the pairs beside it are registered."""
+    import service.registrar as registrar_module
+
+    rng = np.random.default_rng(6)
+    good, odd = box_scene(rng, 3000), box_scene(rng, 2000) * 1.5  # told apart by their voxel counts
+    real_solve = registrar_module.solve
+    n_odd = None
+
+    def solve(pair, out, index, solver, cache):
+        if len(pair.source.voxels) == n_odd:
+            nan = np.full((4, 4), np.nan)
+            return nan, {"T_refined": nan, "ambiguous": {"fitness": [0.45, 0.4], "solvers": ["fpfh", "correspondence"],
+                                                         "rotation_apart_deg": 30.0, "translation_apart_m": 1.0}}
+        return real_solve(pair, out, index, solver, cache)
+
+    from model.geometry.preprocess import prepare_cloud
+    n_odd = len(prepare_cloud(odd, "indoor").voxels)
+    assert n_odd != len(prepare_cloud(good, "indoor").voxels)
+    monkeypatch.setattr(registrar_module, "solve", solve)
+    pair = lambda src, **kw: {"source": encode_point_array(src), "target": encode_point_array(src), **kw}  # noqa: E731
+    async with running_app(make_settings()) as (client, _app):
+        r = await client.post("/register/batch", json={"pairs": [pair(good), pair(odd), pair(odd, refine=False), pair(good)]})
+        assert r.status_code == 200, r.text
+        items = r.json()["results"]
+        assert [it["status"] for it in items] == [200, 422, 422, 200]
+        for i in (1, 2):
+            assert items[i]["error"]["code"] == "registration_failed" and items[i]["error"]["field"] == f"pairs[{i}]"
+            assert "ambiguous: two poses 30 deg and 1.00 m apart" in items[i]["error"]["message"]
