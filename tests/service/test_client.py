@@ -712,6 +712,28 @@ def test_local_registrar_returns_the_client_type() -> None:
             reg.register(src, tgt, profile="underwater")
 
 
+def test_local_registrar_reports_an_ambiguous_pair_as_registration_failed(monkeypatch) -> None:
+    """As the service: hybrid's refusal is a RequestError registration_failed, not a pose."""
+    import service.local as local
+    from model.geometry.registration import AmbiguousPoseError
+
+    details = {"fitness": [0.45, 0.41], "solvers": ["fpfh", "correspondence"], "rotation_apart_deg": 40.0,
+               "translation_apart_m": 1.2}
+
+    def refuse(*a, **k):
+        raise AmbiguousPoseError(details)
+
+    monkeypatch.setattr(local, "register", refuse)
+    src, tgt = _small_pair()
+    with local.LocalRegistrar(threads=1) as reg:
+        with pytest.raises(RequestError) as exc:
+            reg.register(src, tgt, profile="indoor")
+        assert exc.value.code == "registration_failed"
+        assert str(exc.value).startswith("ambiguous: two poses 40 deg and 1.20 m apart")
+        out = reg.register_batch([(src, tgt)])
+        assert isinstance(out[0], RequestError) and out[0].code == "registration_failed"
+
+
 def _real_app_or_skip():
     app_mod = pytest.importorskip("service.app", reason="service.app not written yet: the lead finishes this test")
     return app_mod.create_app
