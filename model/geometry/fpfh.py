@@ -81,7 +81,8 @@ def fpfh(
 
     # FPFH: own SPFH + normalised 1/d^2-weighted sum of the neighbours' SPFHs
     # the pairs come grouped by i (the query's rows), each (i, j) once: CSR directly,
-    # columns sorted as the COO route would (10x cheaper than that route)
+    # its columns sorted as the COO route sorts them (same sums, bit for bit; about
+    # 1.25x cheaper than that route, the sort being most of it)
     indptr = np.zeros(m + 1, np.int64)
     np.cumsum(np.bincount(i, minlength=m), out=indptr[1:])
     W = sparse.csr_matrix((1.0 / (dist * dist), j, indptr), shape=(m, m))

@@ -315,8 +315,8 @@ def solve(
         candidates: list[tuple[float, np.ndarray, dict]] = []
         refine_ms = 0.0
         for name in ("correspondence", "fpfh"):
-            if candidates and max(c[0] for c in candidates) >= HYBRID_ACCEPT_FITNESS:
-                break  # the network's refined pose is clearly good: skip the classical candidate
+            if candidates and candidates[0][0] >= HYBRID_ACCEPT_FITNESS:
+                break  # the network's refined pose is good enough: skip the classical candidate
             T, info = solve(pair, out, index, name, cache)
             if not np.isfinite(T).all():
                 continue
@@ -329,14 +329,14 @@ def solve(
         if not candidates:
             return np.full((4, 4), np.nan), {"refine_ms": refine_ms}
         best = max(candidates, key=lambda c: c[0])
-        other = [c for c in candidates if c is not best]
-        if other and _ambiguous(pair, best, other[0]):
-            o = other[0]
-            re, te = poses_apart(best[2]["T_refined"], o[2]["T_refined"], pair.source.centroid)
-            nan = np.full((4, 4), np.nan)
-            return nan, {"refine_ms": refine_ms, "T_refined": nan, "ambiguous": {
-                "fitness": [best[0], o[0]], "solvers": [best[2]["chosen"], o[2]["chosen"]],
-                "rotation_apart_deg": re, "translation_apart_m": te}}
+        other = next((c for c in candidates if c is not best), None)
+        if other is not None:
+            re, te = poses_apart(best[2]["T_refined"], other[2]["T_refined"], pair.source.centroid)
+            if _ambiguous(pair.profile, re, te, best[0], other[0]):
+                nan = np.full((4, 4), np.nan)
+                return nan, {"refine_ms": refine_ms, "T_refined": nan, "ambiguous": {
+                    "fitness": [best[0], other[0]], "solvers": [best[2]["chosen"], other[2]["chosen"]],
+                    "rotation_apart_deg": re, "translation_apart_m": te}}
         # the ICP runs inside this solver; callers book its time as refinement
         return best[1], {**best[2], "refine_ms": refine_ms}
     raise ValueError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}")
@@ -368,14 +368,11 @@ def poses_apart(Ta: np.ndarray, Tb: np.ndarray, at: np.ndarray) -> tuple[float, 
     return rotation_error_deg(Ta, Tb), float(np.linalg.norm(moved))
 
 
-def _ambiguous(pair: PreparedPair, a: tuple[float, np.ndarray, dict], b: tuple[float, np.ndarray, dict]) -> bool:
-    """Two refined candidates (fitness, T, info) that lie apart (at least the profile's
-    success thresholds, at the source's centroid) and score within ``AMBIGUITY_MARGIN``
-    of each other."""
-    prof = pair.profile
-    re, te = poses_apart(a[2]["T_refined"], b[2]["T_refined"], pair.source.centroid)
-    apart = re >= prof.max_re_deg or te >= prof.max_te_m
-    return bool(apart and abs(a[0] - b[0]) < AMBIGUITY_MARGIN - 1e-9)  # 0.60 vs 0.50 is not within 0.1
+def _ambiguous(prof: Profile, apart_deg: float, apart_m: float, fitness_a: float, fitness_b: float) -> bool:
+    """Two refined candidates that lie apart (at least the profile's success thresholds,
+    ``poses_apart``) and score within ``AMBIGUITY_MARGIN`` of each other."""
+    apart = apart_deg >= prof.max_re_deg or apart_m >= prof.max_te_m
+    return bool(apart and abs(fitness_a - fitness_b) < AMBIGUITY_MARGIN - 1e-9)  # 0.60 vs 0.50 is not within 0.1
 
 
 _POOL: ThreadPoolExecutor | None = None
