@@ -18,7 +18,10 @@ wrong poses that pass both: those would be answered with 200.
 ``fitness at GT`` is the share of the cut source within tau at the ground-truth pose
 (how much of it overlaps the target at all).
 
-    python benchmarks/cropped_pairs.py [--motions 3]
+    python benchmarks/cropped_pairs.py [--motions 3] [--accept-fitness 0.65]
+
+``--accept-fitness`` overrides ``hybrid``'s acceptance threshold
+(``HYBRID_ACCEPT_FITNESS``) for the run, to compare thresholds.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from model.geometry.metrics import fitness_and_rmse, rotation_error_deg, transla
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_cloud
 from model.geometry.profiles import PROFILES
+import model.geometry.registration as registration
 from model.geometry.registration import MIN_FITNESS, AmbiguousPoseError, register
 from model.geometry.transforms import random_transform, transform_points
 from service.engine import OnnxEngine
@@ -56,7 +60,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--motions", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--accept-fitness", type=float, default=None,
+                    help=f"hybrid's acceptance threshold (default {registration.HYBRID_ACCEPT_FITNESS:g})")
     args = ap.parse_args()
+    if args.accept_fitness is not None:
+        registration.HYBRID_ACCEPT_FITNESS = args.accept_fitness
+    print(f"hybrid acceptance threshold: {registration.HYBRID_ACCEPT_FITNESS:g}\n")
     engines = {p: OnnxEngine(REPO / "service" / "models" / f"{p}.onnx", providers=["CPUExecutionProvider"])
                for p in ("indoor", "outdoor")}
     rng = np.random.default_rng(args.seed)
