@@ -241,21 +241,26 @@ def test_hybrid_keeps_the_clearly_fitter_or_the_agreeing_candidate(monkeypatch):
     assert ran == ["correspondence"] and info["chosen"] == "correspondence"
 
 
+def _shipped_indoor_engine():
+    from pathlib import Path
+
+    from service.engine import OnnxEngine
+
+    return OnnxEngine(Path(__file__).resolve().parents[2] / "service" / "models" / "indoor.onnx",
+                      providers=["CPUExecutionProvider"])
+
+
 def test_a_partial_indoor_scan_with_two_fitting_places_gets_no_pose(real_pairs):
     """Fragment 4 cut to its half with x above the median, against fragment 1: the
     network's and the FPFH candidate's refined poses are both wrong and score alike
     (0.37 and 0.35; ``benchmarks/cropped_pairs.py``); ``register`` refuses instead of
     returning one."""
-    from pathlib import Path
-
     from model.geometry.registration import AmbiguousPoseError
-    from service.engine import OnnxEngine
 
     pair = next(p for p in real_pairs if p["id"] == "indoor-4-1")
     src, tgt = read_points(pair["source_path"]), read_points(pair["target_path"])
     src = src[src[:, 0] > np.median(src[:, 0])]
-    engine = OnnxEngine(Path(__file__).resolve().parents[2] / "service" / "models" / "indoor.onnx",
-                        providers=["CPUExecutionProvider"])
+    engine = _shipped_indoor_engine()
     with pytest.raises(AmbiguousPoseError, match="ambiguous: two poses") as exc:
         register(src, tgt, engine, "indoor")
     assert abs(exc.value.details["fitness"][0] - exc.value.details["fitness"][1]) < 0.1
@@ -296,18 +301,14 @@ def test_a_pair_far_from_the_origin_is_not_called_ambiguous(real_pairs):
     """indoor-4-1 moved about 1 km away (both clouds): its two candidates agree at the
     scan, though their translations differ by metres out there; comparing translations
     called this pair ambiguous. A right pose comes back."""
-    from pathlib import Path
-
     from model.geometry.registration import poses_apart
-    from service.engine import OnnxEngine
 
     pair = next(p for p in real_pairs if p["id"] == "indoor-4-1")
     off = np.array([1000.0, 600.0, 0.0])
     src = read_points(pair["source_path"]).astype(np.float64) + off
     tgt = read_points(pair["target_path"]).astype(np.float64) + off
     T_gt = make_transform(np.eye(3), off) @ pair["T"] @ make_transform(np.eye(3), -off)
-    engine = OnnxEngine(Path(__file__).resolve().parents[2] / "service" / "models" / "indoor.onnx",
-                        providers=["CPUExecutionProvider"])
+    engine = _shipped_indoor_engine()
     r = register(src.astype(np.float32), tgt.astype(np.float32), engine, "indoor")
     prof = PROFILES["indoor"]
     # errors at the scan: a translation difference 1 km out would grow with the offset
