@@ -215,10 +215,10 @@ class PointNetDescriptor(PointDescriptor):
         if graph is None:
             graph = slot_graph(idx, mask, points.dtype)
         k = graph.k
-        rows = points.reshape(-1, 3)  # (M, 3)
-        pv = tuple(rows.unbind(1))  # 3 x (M,), vectors as component tuples
+        cols = points.reshape(-1, 3).t()  # (3, M)
+        pv = tuple(cols.unbind(0))  # 3 x (M,), vectors as component tuples
         if geometry is None:
-            p_nb = gather_slots_cf(rows, graph)  # 3 x (k, M)
+            p_nb = gather_slots_cf(cols, graph)  # 3 x (k, M)
             centre = slot_centre_cf(pv, p_nb, graph)  # 3 x (M,)
         else:
             p_nb, centre = geometry

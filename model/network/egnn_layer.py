@@ -200,14 +200,14 @@ class EquivariantGraphLayer(nn.Module):
 
         # geometry, vectors as tuples of (k, M) / (M,) components: neighbours, centres,
         # frames, invariants
-        x_rows = x.reshape(-1, 3)  # (M, 3)
-        xv = tuple(x_rows.unbind(1))  # 3 x (M,)
+        x_cols = x.reshape(-1, 3).t()  # (3, M)
+        xv = tuple(x_cols.unbind(0))  # 3 x (M,)
         if geometry is None:
-            x_nb = gather_slots_cf(x_rows, graph)  # 3 x (k, M)
+            x_nb = gather_slots_cf(x_cols, graph)  # 3 x (k, M)
             centre = slot_centre_cf(xv, x_nb, graph)  # 3 x (M,)
         else:
             x_nb, centre = geometry  # computed on the same x (layer 0: the descriptor's)
-        centre_nb = gather_slots_cf(torch.stack(centre, dim=1), graph)  # 3 x (k, M)
+        centre_nb = gather_slots_cf(torch.stack(centre, dim=0), graph)  # 3 x (k, M)
         u = vec_sub(xv, centre)  # x_i - m_i, 3 x (M,), broadcast over the slots
         if torch.jit.is_tracing():
             a, b, c, s = _frames_and_scalars_export(xv, x_nb, u, vec_sub(centre_nb, centre), self.eps)
@@ -218,7 +218,8 @@ class EquivariantGraphLayer(nn.Module):
         s = s.reshape(N_EDGE_SCALARS, -1)  # (7, E)
 
         # phi_m: SiLU(W_i h_i + b + (W_k h)_k + W_s s_ik) -> Linear -> SiLU, edges slot-major
-        node_terms = self.msg_node(h).reshape(-1, 2 * eh)  # (M, 2 eh)
+        h_rows = h.reshape(-1, ch)  # (M, C): 2-D, so MatMul + bias export as one Gemm
+        node_terms = self.msg_node(h_rows)  # (M, 2 eh)
         hk = gather_slots(node_terms[:, eh:], graph)  # (E, eh)
         z = torch.addmm(hk, s.t(), self.msg_edge.weight.t())  # (E, eh), one Gemm
         z = F.silu(z.reshape(k, -1, eh) + node_terms[:, :eh]).reshape(-1, eh)  # (E, eh): 2-D for Gemm
@@ -233,8 +234,8 @@ class EquivariantGraphLayer(nn.Module):
         x_new = x + torch.stack(step, dim=-1).reshape(x.shape)  # (B, N, 3)
 
         # phi_h on invariant messages
-        m_mean = slot_mean(m.reshape(k, -1, ch), graph, ch).reshape(h.shape)  # (B, N, C)
-        h_new = h + self.node_mlp(torch.cat([h, m_mean], dim=-1))  # (B, N, C)
+        m_mean = slot_mean(m.reshape(k, -1, ch), graph, ch)  # (M, C)
+        h_new = h + self.node_mlp(torch.cat([h_rows, m_mean], dim=-1)).reshape(h.shape)  # (B, N, C)
         return h_new, x_new
 
     def extra_repr(self) -> str:

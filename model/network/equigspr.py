@@ -97,14 +97,14 @@ class EquiGSPREncoder(nn.Module):
         graph = slot_graph(idx, valid, points.dtype, k=cfg.k)  # slot-major form, shared by every block
         p = points / cfg.length_scale  # (B, N, 3), local units
         # neighbour positions and centres of p (component tuples): used by the descriptor and by layer 0
-        rows = p.reshape(-1, 3)
-        p_nb = gather_slots_cf(rows, graph)  # 3 x (k, M)
-        geometry = (p_nb, slot_centre_cf(tuple(rows.unbind(1)), p_nb, graph))
+        cols = p.reshape(-1, 3).t()  # (3, M)
+        p_nb = gather_slots_cf(cols, graph)  # 3 x (k, M)
+        geometry = (p_nb, slot_centre_cf(tuple(cols.unbind(0)), p_nb, graph))
         h = self.descriptor(p, idx, valid, descriptors, graph=graph, geometry=geometry)  # (B, N, C)
         x = p
         for i, layer in enumerate(self.layers):
             h, x = layer(h, x, idx, valid, graph=graph, geometry=geometry if i == 0 else None)
-        x_mean = torch.stack(slot_mean_cf(gather_slots_cf(x.reshape(-1, 3), graph), graph), dim=-1).reshape(x.shape)
+        x_mean = torch.stack(slot_mean_cf(gather_slots_cf(x.reshape(-1, 3).t(), graph), graph), dim=-1).reshape(x.shape)
         if valid is not None:
             x_mean = torch.where((graph.count > 0).reshape(x.shape[:-1]).unsqueeze(-1), x_mean, x)
         H = torch.cat([h, x_mean * (cfg.length_scale / cfg.coord_scale)], dim=-1)  # (B, N, C + 3)

@@ -176,14 +176,15 @@ def _nearest_others(x: Tensor, k: int, ordered: bool = True) -> tuple[Tensor, Te
         raise ValueError(f"k={k} neighbours need more than {n} points")
     n_int = _static_int(n)
     order = scan_order(n_int, x.device)  # (N,) constant
-    a = _scan_multiplier(n_int)
     xa, ya = _augment(x, x)
     ya = ya.index_select(1, order)  # candidates in scan order
     if torch.jit.is_tracing() or torch.compiler.is_compiling():
         d2 = torch.matmul(xa, ya.transpose(1, 2))  # (B, N, N)
         vals, pos = torch.topk(d2, k + 1, dim=-1, largest=False, sorted=ordered)  # (B, N, k+1)
-        # column -> point: (pos * a) mod N, elementwise (a Gather of single int64s is slower)
-        vals, idx = _drop_self(vals, torch.fmod(pos * a, n_int), k, ordered, n_int)
+        # column -> point through the scan order, as one element gather (GatherElements:
+        # 10x cheaper in onnxruntime than (pos * a) mod N on int64, or a row Gather)
+        idx = torch.gather(order.unsqueeze(0), 1, pos.reshape(1, -1)).reshape(pos.shape)
+        vals, idx = _drop_self(vals, idx, k, ordered, n_int)
     else:
         d2 = torch.baddbmm(_self_penalty(n_int, x.dtype, x.device), xa, ya.transpose(1, 2))  # (B, N, N)
         vals, pos = torch.topk(d2, k, dim=-1, largest=False, sorted=True)  # (B, N, k)
@@ -366,12 +367,18 @@ def gather_slots(table: Tensor, graph: SlotGraph) -> Tensor:
     return table.index_select(0, graph.flat)
 
 
-def gather_slots_cf(rows: Tensor, graph: SlotGraph) -> tuple[Tensor, Tensor, Tensor]:
-    """Neighbour 3-vectors as a tuple of components: rows (M, 3) -> 3 x (k, M).
+def gather_slots_cf(cols: Tensor, graph: SlotGraph) -> tuple[Tensor, Tensor, Tensor]:
+    """Neighbour 3-vectors as a tuple of components: cols (3, M) -> 3 x (k, M).
 
-    A row Gather, one transpose and one split (onnxruntime's Gather along a non-leading
-    axis, or of single elements, copies element by element and is 2.5x slower)."""
-    planes = rows.index_select(0, graph.flat).t().reshape(3, graph.k, -1)  # (3, k, M)
+    One element gather along the node axis, with the slot index expanded to (3, k * M)
+    once per graph (``graph.cache``): a GatherElements in onnxruntime, 4x cheaper than a
+    row Gather of (M, 3) plus a transpose there (its Gather pays ~9 ns per index whatever
+    the row width, and copies element by element along a non-leading axis), and also
+    cheaper in PyTorch. Exact (a gather), so eager and export agree bit for bit.
+    """
+    if "flat3" not in graph.cache:
+        graph.cache["flat3"] = graph.flat.unsqueeze(0).expand(3, -1)  # (3, E)
+    planes = torch.gather(cols, 1, graph.cache["flat3"]).reshape(3, graph.k, -1)  # (3, k, M)
     return tuple(planes.unbind(0))
 
 

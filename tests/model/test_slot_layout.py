@@ -53,7 +53,7 @@ def test_slot_gathers_and_means_match_the_node_layout(cloud, radius):
     torch.testing.assert_close(slots, nb.permute(2, 0, 1, 3).reshape(k, m, 5))
     ref = masked_mean(nb, mean_weights(valid, cloud.dtype)).reshape(m, 5)
     torch.testing.assert_close(slot_mean(slots, g, 5), ref)
-    x_nb = gather_slots_cf(cloud.reshape(-1, 3), g)  # 3 x (k, M)
+    x_nb = gather_slots_cf(cloud.reshape(-1, 3).t(), g)  # 3 x (k, M)
     ref_nb = gather_neighbours(cloud, idx)  # (B, N, k, 3)
     for j in range(3):
         torch.testing.assert_close(x_nb[j], ref_nb[..., j].permute(2, 0, 1).reshape(k, m))
@@ -90,7 +90,7 @@ def test_layer_with_shared_graph_and_geometry_matches_plain_call(cloud):
     h = torch.randn(2, 50, 8, dtype=torch.float64)
     ref = layer(h, cloud, idx, mask)
     g = slot_graph(idx, mask, cloud.dtype, k=6)
-    x_nb = gather_slots_cf(cloud.reshape(-1, 3), g)
+    x_nb = gather_slots_cf(cloud.reshape(-1, 3).t(), g)
     geometry = (x_nb, slot_centre_cf(tuple(cloud.reshape(-1, 3).unbind(1)), x_nb, g))
     out = layer(h, cloud, idx, mask, graph=g, geometry=geometry)
     torch.testing.assert_close(out[0], ref[0])
