@@ -151,7 +151,9 @@ def _drop_self(vals: Tensor, idx: Tensor, k: int, ordered: bool = True, n: int |
     return torch.where(before, vals[..., :k], vals[..., 1:]), torch.where(before, idx[..., :k], idx[..., 1:])
 
 
-def _nearest_others(x: Tensor, k: int, ordered: bool = True) -> tuple[Tensor, Tensor]:
+def _nearest_others(
+    x: Tensor, k: int, ordered: bool = True, ceiling: float | None = None
+) -> tuple[Tensor, Tensor]:
     """(idx (B, N, k) long, sq. distances (B, N, k)) of the k nearest points j != i.
 
     Self is excluded by index, so a duplicate of i at distance 0 is a neighbour while i
@@ -167,6 +169,13 @@ def _nearest_others(x: Tensor, k: int, ordered: bool = True) -> tuple[Tensor, Te
       not among them: then k + 1 points coincide with i and any k of them are right).
       No (N, N) constant in the ONNX file and no (N, N) pass at run time.
 
+    ``ceiling`` (export only; the ball query passes just above radius^2): distances are
+    clipped to it before the TopK. Candidates beyond it then tie at the ceiling and can no
+    longer displace one another from TopK's heap: on real indoor scans the TopK costs half
+    as much in onnxruntime. Distances below the ceiling, hence every neighbour inside the
+    ball, are unchanged. Only which outside points fill the masked slots changes, and the
+    network never reads those (``slot_graph``). The returned distances are then clipped too.
+
     Both select the same neighbours up to the order of exactly tied distances. Sorted by
     increasing distance unless ``ordered=False``, which lets the exported TopK skip its
     final sort (12 % of its time in onnxruntime; PyTorch's sorts for free and stays sorted).
@@ -180,6 +189,8 @@ def _nearest_others(x: Tensor, k: int, ordered: bool = True) -> tuple[Tensor, Te
     ya = ya.index_select(1, order)  # candidates in scan order
     if torch.jit.is_tracing() or torch.compiler.is_compiling():
         d2 = torch.matmul(xa, ya.transpose(1, 2))  # (B, N, N)
+        if ceiling is not None:
+            d2 = torch.clamp_max(d2, ceiling)
         vals, pos = torch.topk(d2, k + 1, dim=-1, largest=False, sorted=ordered)  # (B, N, k+1)
         # column -> point through the scan order, as one element gather (GatherElements:
         # 10x cheaper in onnxruntime than (pos * a) mod N on int64, or a row Gather)
@@ -222,7 +233,10 @@ def ball_query(x: Tensor, radius: float, k: int, ordered: bool = True) -> tuple[
         repeat the nearest neighbour's index (valid even if that one is outside the ball).
         mask (B, N, k) bool: True for real neighbours. A node may have no valid slot.
     """
-    idx, d2 = _nearest_others(x, k, ordered)
+    # unordered slots: a TopK ceiling just above radius^2 (still distinct from it in
+    # float32); ordered ones keep the true nearest point for the padding
+    ceiling = None if ordered else radius * radius * (1.0 + 2.0**-10)
+    idx, d2 = _nearest_others(x, k, ordered, ceiling=ceiling)
     mask = d2 <= radius * radius  # (B, N, k); sorted, so valid slots come first
     if ordered:
         idx = torch.where(mask, idx, idx[..., :1])
@@ -315,7 +329,7 @@ class SlotGraph(NamedTuple):
         representative's neighbour in ``flat``, so their values duplicate its values
         exactly; ``slot_mean`` uses that (see there).
     n_dup: (M, 1) float, invalid slots per node (k - count); inv_count: (M, 1) float,
-        1 / max(count, 1); both None without a mask.
+        1 / count, 0 where count = 0; both None without a mask.
     """
 
     flat: Tensor
@@ -358,7 +372,9 @@ def slot_graph(
     flat_km = flat.reshape(k, -1)  # (k, M)
     flat = torch.where(valid > 0, flat_km, flat.index_select(0, rep).unsqueeze(0)).reshape(-1)
     n_dup = (float(k) - count).unsqueeze(1)  # (M, 1)
-    inv_count = 1.0 / count.clamp_min(1.0).unsqueeze(1)  # (M, 1)
+    # 0 without a valid slot: that node's mean is then exactly 0, not the rounding residue
+    # of subtracting its copies (which depends on what the padding points at)
+    inv_count = ((count > 0).to(dtype) / count.clamp_min(1.0)).unsqueeze(1)  # (M, 1)
     return SlotGraph(flat, k, valid, count, w, {}, rep, n_dup, inv_count)
 
 

@@ -138,3 +138,33 @@ def test_export_path_matches_eager(duplicates):
     ei, em = ball_query(x, 0.8, 6)
     assert torch.equal(bm, em)
     torch.testing.assert_close(d(bi), d(ei))
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_unordered_export_ball_query_keeps_every_neighbour_in_the_ball():
+    """The exported unordered ball query clips distances at a ceiling above radius^2
+    before its TopK: the neighbours inside the ball must be exactly the eager ones, and
+    the padding must still be valid indices of points outside the ball."""
+    g = np.random.default_rng(11)
+    x = torch.from_numpy(g.uniform(-1.0, 1.0, (2, 300, 3)))  # 0 to ~16 neighbours within 0.25
+    radius, k = 0.25, 8
+    traced = torch.jit.trace(lambda p: ball_query(p, radius, k, ordered=False), (x,))
+    ti, tm = traced(x)
+    ei, em = ball_query(x, radius, k, ordered=False)
+    counts = em.sum(-1)
+    assert counts.min() == 0 and counts.max() == k  # isolated, partly filled and full rows
+    assert torch.equal(tm.sum(-1), counts)
+    dist2 = ((gather_neighbours(x, ti) - x.unsqueeze(2)) ** 2).sum(-1)
+    assert bool((dist2[tm] <= radius**2).all()) and bool((dist2[~tm] > radius**2).all())
+    assert int(ti.min()) >= 0 and int(ti.max()) < x.shape[1]
+    self_idx = torch.arange(x.shape[1]).view(1, -1, 1)
+    assert not (ti == self_idx).any()
+    for b in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            if counts[b, i] < k:  # every point of the ball fits: the same set as eager
+                assert set(ti[b, i][tm[b, i]].tolist()) == set(ei[b, i][em[b, i]].tolist())
+            else:  # full rows: the k nearest of the ball, the same distances
+                got = torch.sort(dist2[b, i][tm[b, i]]).values
+                ref = torch.sort(((x[b, ei[b, i]] - x[b, i]) ** 2).sum(-1)).values
+                torch.testing.assert_close(got, ref)
