@@ -151,6 +151,20 @@ def _drop_self(vals: Tensor, idx: Tensor, k: int, ordered: bool = True, n: int |
     return torch.where(before, vals[..., :k], vals[..., 1:]), torch.where(before, idx[..., :k], idx[..., 1:])
 
 
+def _pad_candidates(ya: Tensor, order: Tensor, groups: int) -> tuple[Tensor, Tensor]:
+    """Append far-away dummy candidates to ya (B, N, 5) (see ``_augment``) so that their
+    number is a multiple of ``groups``; their distance to any point is 1e30. ``order`` is
+    extended with point 0 for them, so a position can never map out of range."""
+    pad = (-_static_int(ya.shape[1])) % groups
+    if pad == 0:
+        return ya, order
+    # [x, 1, |x|^2] . [0, 0, 0, 1e30, 0] = 1e30 (a constant in an exported graph)
+    dummy = torch.zeros((1, pad, 5), dtype=ya.dtype, device=ya.device)
+    dummy[..., 3] = 1e30
+    ya = torch.cat([ya, dummy.expand(ya.shape[0], pad, 5)], dim=1)
+    return ya, torch.cat([order, order.new_zeros(pad)])
+
+
 def _nearest_others(
     x: Tensor, k: int, ordered: bool = True, ceiling: float | None = None
 ) -> tuple[Tensor, Tensor]:
@@ -169,12 +183,19 @@ def _nearest_others(
       not among them: then k + 1 points coincide with i and any k of them are right).
       No (N, N) constant in the ONNX file and no (N, N) pass at run time.
 
-    ``ceiling`` (export only; the ball query passes just above radius^2): distances are
-    clipped to it before the TopK. Candidates beyond it then tie at the ceiling and can no
-    longer displace one another from TopK's heap: on real indoor scans the TopK costs half
-    as much in onnxruntime. Distances below the ceiling, hence every neighbour inside the
-    ball, are unchanged. Only which outside points fill the masked slots changes, and the
-    network never reads those (``slot_graph``). The returned distances are then clipped too.
+    A ceiling on the distances before the exported TopK (speed only). onnxruntime's TopK
+    keeps a heap of the best k + 1 and re-heapifies for every candidate that beats its
+    worst; clipped candidates tie at the ceiling and no longer displace one another.
+    - ``ceiling`` given (the unordered ball query passes just above radius^2): on real
+      indoor scans the TopK costs half as much. Distances below it, hence every neighbour
+      inside the ball, are unchanged; only which outside points fill the masked slots
+      changes, and the network never reads those (``slot_graph``).
+    - otherwise a per-row bound: the columns are cut into k + 1 groups (padded with
+      ``_pad_candidates`` far-away dummies to a multiple of k + 1); the largest of the
+      group minima is the distance of one of k + 1 distinct candidates, so at least k + 1
+      candidates lie within it, and the ceiling sits just above it. The k + 1 nearest
+      keep their exact distances: the same neighbours, 20 % cheaper on KITTI scans.
+    The returned distances are clipped too.
 
     Both select the same neighbours up to the order of exactly tied distances. Sorted by
     increasing distance unless ``ordered=False``, which lets the exported TopK skip its
@@ -188,8 +209,14 @@ def _nearest_others(
     xa, ya = _augment(x, x)
     ya = ya.index_select(1, order)  # candidates in scan order
     if torch.jit.is_tracing() or torch.compiler.is_compiling():
-        d2 = torch.matmul(xa, ya.transpose(1, 2))  # (B, N, N)
-        if ceiling is not None:
+        if ceiling is None:
+            ya, order = _pad_candidates(ya, order, k + 1)  # (B, N + pad, 5), (N + pad,)
+        d2 = torch.matmul(xa, ya.transpose(1, 2))  # (B, N, N + pad)
+        if ceiling is None:
+            group_min = d2.reshape(-1, n_int, k + 1, d2.shape[-1] // (k + 1)).amin(-1)  # (B, N, k+1)
+            bound = group_min.amax(-1, keepdim=True)  # (B, N, 1): >= the (k+1)-th distance
+            d2 = torch.minimum(d2, bound + (bound.abs() + 1e-6) * 2.0**-10)  # just above it
+        else:
             d2 = torch.clamp_max(d2, ceiling)
         vals, pos = torch.topk(d2, k + 1, dim=-1, largest=False, sorted=ordered)  # (B, N, k+1)
         # column -> point through the scan order, as one element gather (GatherElements:

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from model.network.graph import (
+    _nearest_others,
     ball_query,
     gather_neighbours,
     knn_graph,
@@ -138,6 +139,33 @@ def test_export_path_matches_eager(duplicates):
     ei, em = ball_query(x, 0.8, 6)
     assert torch.equal(bm, em)
     torch.testing.assert_close(d(bi), d(ei))
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.parametrize("n", [63, 100])  # 63: a multiple of k + 1 (no dummy candidates)
+@pytest.mark.parametrize("ordered", [True, False])
+def test_export_knn_row_ceiling_keeps_the_exact_neighbours(n, ordered):
+    """The exported kNN clips each row's distances just above a bound from k + 1 group
+    minima before its TopK. Dense clusters with far outliers (bounds from very different
+    scales in one cloud) must still give exactly the eager neighbours and distances."""
+    g = np.random.default_rng(5)
+    centres = g.uniform(-50.0, 50.0, (4, 3))
+    x = centres[g.integers(0, 4, n)] + g.normal(scale=0.05, size=(n, 3))
+    x[: n // 10] = g.uniform(-500.0, 500.0, (n // 10, 3))  # isolated outliers
+    x = torch.from_numpy(x[None])
+    k = 6
+    traced = torch.jit.trace(lambda p: _nearest_others(p, k, ordered), (x,))
+    ti, td = traced(x)
+    ei, ed = _nearest_others(x, k)
+    assert int(ti.min()) >= 0 and int(ti.max()) < n
+    assert not (ti == torch.arange(n).view(1, -1, 1)).any()
+    true = ((gather_neighbours(x, ti) - x.unsqueeze(2)) ** 2).sum(-1)
+    ref = ((gather_neighbours(x, ei) - x.unsqueeze(2)) ** 2).sum(-1)
+    torch.testing.assert_close(torch.sort(true, -1).values, torch.sort(ref, -1).values)
+    assert torch.equal(torch.sort(ti, -1).values, torch.sort(ei, -1).values)  # no ties here
+    if ordered:
+        assert bool((true[..., 1:] >= true[..., :-1] - 1e-9).all())
 
 
 @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
