@@ -194,7 +194,8 @@ def _nearest_others(
       ``_pad_candidates`` far-away dummies to a multiple of k + 1); the largest of the
       group minima is the distance of one of k + 1 distinct candidates, so at least k + 1
       candidates lie within it, and the ceiling sits just above it. The k + 1 nearest
-      keep their exact distances: the same neighbours, 20 % cheaper on KITTI scans.
+      keep their exact distances: the same neighbours, with the TopK and its bound
+      together about 30 % cheaper on KITTI scans (``docs/latency.md``).
     The returned distances are clipped too.
 
     Both select the same neighbours up to the order of exactly tied distances. Sorted by
@@ -220,7 +221,7 @@ def _nearest_others(
             d2 = torch.clamp_max(d2, ceiling)
         vals, pos = torch.topk(d2, k + 1, dim=-1, largest=False, sorted=ordered)  # (B, N, k+1)
         # column -> point through the scan order, as one element gather (GatherElements:
-        # 10x cheaper in onnxruntime than (pos * a) mod N on int64, or a row Gather)
+        # several times cheaper in onnxruntime than (pos * a) mod N on int64, or a row Gather)
         idx = torch.gather(order.unsqueeze(0), 1, pos.reshape(1, -1)).reshape(pos.shape)
         vals, idx = _drop_self(vals, idx, k, ordered, n_int)
     else:
