@@ -150,10 +150,13 @@ def test_export_knn_row_ceiling_keeps_the_exact_neighbours(n, ordered):
     minima before its TopK. Dense clusters with far outliers (bounds from very different
     scales in one cloud) must still give exactly the eager neighbours and distances."""
     g = np.random.default_rng(5)
-    centres = g.uniform(-50.0, 50.0, (4, 3))
-    x = centres[g.integers(0, 4, n)] + g.normal(scale=0.05, size=(n, 3))
-    x[: n // 10] = g.uniform(-500.0, 500.0, (n // 10, 3))  # isolated outliers
-    x = torch.from_numpy(x[None])
+    clouds = []
+    for _ in range(2):  # a batch of two different clouds
+        centres = g.uniform(-50.0, 50.0, (4, 3))
+        c = centres[g.integers(0, 4, n)] + g.normal(scale=0.05, size=(n, 3))
+        c[: n // 10] = g.uniform(-500.0, 500.0, (n // 10, 3))  # isolated outliers
+        clouds.append(c)
+    x = torch.from_numpy(np.stack(clouds))
     k = 6
     traced = torch.jit.trace(lambda p: _nearest_others(p, k, ordered), (x,))
     ti, td = traced(x)
