@@ -153,14 +153,18 @@ def _drop_self(vals: Tensor, idx: Tensor, k: int, ordered: bool = True, n: int |
 
 def _pad_candidates(ya: Tensor, order: Tensor, groups: int) -> tuple[Tensor, Tensor]:
     """Append far-away dummy candidates to ya (B, N, 5) (see ``_augment``) so that their
-    number is a multiple of ``groups``; their distance to any point is 1e30. ``order`` is
-    extended with point 0 for them, so a position can never map out of range."""
+    number is a multiple of ``groups``; their distance to any point is the dtype's largest
+    finite value. ``order`` is extended with point 0 for them, so a position can never map
+    out of range."""
     pad = (-_static_int(ya.shape[1])) % groups
     if pad == 0:
         return ya, order
-    # [x, 1, |x|^2] . [0, 0, 0, 1e30, 0] = 1e30 (a constant in an exported graph)
-    dummy = torch.zeros((1, pad, 5), dtype=ya.dtype, device=ya.device)
-    dummy[..., 3] = 1e30
+    # [x, 1, |x|^2] . [0, 0, 0, fmax, 0] = the largest finite value: no real candidate
+    # (finite coordinates) is farther, so a dummy can never be selected. A constant in an
+    # exported graph (an initializer, not a run-time scatter).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        dummy = torch.tensor([0.0, 0.0, 0.0, torch.finfo(ya.dtype).max, 0.0], dtype=ya.dtype, device=ya.device)
     ya = torch.cat([ya, dummy.expand(ya.shape[0], pad, 5)], dim=1)
     return ya, torch.cat([order, order.new_zeros(pad)])
 
@@ -196,16 +200,16 @@ def _nearest_others(
       candidates lie within it, and the ceiling sits just above it. The k + 1 nearest
       keep their exact distances: the same neighbours, with the TopK and its bound
       together about 30 % cheaper on KITTI scans (``docs/latency.md``).
-    The returned distances are clipped too.
+    The returned distances are clipped too. Coordinates must be finite (the service drops
+    non-finite points): a NaN reaches every row's bound in PyTorch's reductions.
 
     Both select the same neighbours up to the order of exactly tied distances. Sorted by
     increasing distance unless ``ordered=False``, which lets the exported TopK skip its
     final sort (12 % of its time in onnxruntime; PyTorch's sorts for free and stays sorted).
     """
-    n = x.shape[1]
-    if not torch.jit.is_tracing() and k >= n:
-        raise ValueError(f"k={k} neighbours need more than {n} points")
-    n_int = _static_int(n)
+    n_int = _static_int(x.shape[1])
+    if k >= n_int:  # also while tracing: the padded export would otherwise hide it
+        raise ValueError(f"k={k} neighbours need more than {n_int} points")
     order = scan_order(n_int, x.device)  # (N,) constant
     xa, ya = _augment(x, x)
     ya = ya.index_select(1, order)  # candidates in scan order
@@ -261,6 +265,8 @@ def ball_query(x: Tensor, radius: float, k: int, ordered: bool = True) -> tuple[
         repeat the nearest neighbour's index (valid even if that one is outside the ball).
         mask (B, N, k) bool: True for real neighbours. A node may have no valid slot.
     """
+    if not radius > 0:  # also NaN; a zero ceiling would mark every slot valid
+        raise ValueError(f"ball query radius must be > 0, got {radius}")
     # unordered slots: a TopK ceiling just above radius^2 (still distinct from it in
     # float32); ordered ones keep the true nearest point for the padding
     ceiling = None if ordered else radius * radius * (1.0 + 2.0**-10)

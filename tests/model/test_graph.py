@@ -173,6 +173,42 @@ def test_export_knn_row_ceiling_keeps_the_exact_neighbours(n, ordered):
 
 @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_export_knn_dummy_candidates_are_never_selected(dtype):
+    """The dummies that pad the columns sit at the dtype's largest finite distance: even
+    with neighbours 1e15 - 1e18 away (squared distances beyond any fixed sentinel such
+    as 1e30), only real points are chosen (review finding: a 1e30 sentinel was chosen)."""
+    g = np.random.default_rng(3)
+    n, k = 20, 16  # 20 % 17 = 3: 14 dummy candidates, the last group mostly dummies
+    for scale in (1e15, 1e18):
+        x = torch.from_numpy(g.uniform(-1.0, 1.0, (1, n, 3)) * scale).to(dtype)
+        ti, _ = torch.jit.trace(lambda p: _nearest_others(p, k, False), (x,))(x)
+        ei, _ = _nearest_others(x, k)
+        for i in range(n):  # k = n - 4: every other point but 3; a wrong pick shows up
+            assert i not in ti[0, i].tolist()
+            assert len(set(ti[0, i].tolist())) == k
+        d = lambda idx: torch.sort(((gather_neighbours(x, idx) - x.unsqueeze(2)) ** 2).sum(-1), -1).values  # noqa: E731
+        torch.testing.assert_close(d(ti), d(ei))
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+def test_graph_arguments_are_checked_while_tracing_too():
+    """k >= N and a non-positive radius fail loudly, in eager and in an export alike."""
+    x = torch.randn(1, 10, 3)
+    for fn in (lambda p: knn_graph(p, 10), lambda p: ball_query(p, 0.5, 12, ordered=False)):
+        with pytest.raises(ValueError, match="need more than"):
+            fn(x)
+        with pytest.raises(ValueError, match="need more than"):
+            torch.jit.trace(fn, (x,))
+    for radius in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="radius"):
+            ball_query(x, radius, 4, ordered=False)
+        with pytest.raises(ValueError, match="radius"):
+            torch.jit.trace(lambda p: ball_query(p, radius, 4, ordered=False), (x,))
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_unordered_export_ball_query_keeps_every_neighbour_in_the_ball():
     """The exported unordered ball query clips distances at a ceiling above radius^2
     before its TopK: the neighbours inside the ball must be exactly the eager ones, and
