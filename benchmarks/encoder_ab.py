@@ -24,20 +24,14 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from model.data.datasets import JsonPairs
-from model.geometry.preprocess import prepare_pair
-
-PAIRS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json"
+from latency import DEFAULT_PAIRS as PAIRS
+from latency import real_pairs
 
 
 def real_clouds(profile: str, pairs_json: Path, n_points: int) -> list[np.ndarray]:
     """The preprocessed source and target clouds of every pair of ``profile``, (1, N, 3)."""
-    out = []
-    for s in JsonPairs(pairs_json, profiles=[profile]):
-        a, b = s.load()
-        pair = prepare_pair(a, b, profile, n_points)
-        out += [pair.source.points[None].astype(np.float32), pair.target.points[None].astype(np.float32)]
-    return out
+    return [c.points[None].astype(np.float32)
+            for _, pair, _ in real_pairs(profile, pairs_json, n_points) for c in (pair.source, pair.target)]
 
 
 def session(path: str) -> ort.InferenceSession:
