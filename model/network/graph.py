@@ -423,8 +423,8 @@ def gather_slots_cf(cols: Tensor, graph: SlotGraph) -> tuple[Tensor, Tensor, Ten
     One element gather along the node axis, with the slot index expanded to (3, k * M)
     once per graph (``graph.cache``): a GatherElements in onnxruntime, 4x cheaper than a
     row Gather of (M, 3) plus a transpose there (its Gather pays ~9 ns per index whatever
-    the row width, and copies element by element along a non-leading axis), and also
-    cheaper in PyTorch. Exact (a gather), so eager and export agree bit for bit.
+    the row width, and copies element by element along a non-leading axis; profile in
+    ``docs/latency.md``). Exact (a gather), so eager and export agree bit for bit.
     """
     if "flat3" not in graph.cache:
         graph.cache["flat3"] = graph.flat.unsqueeze(0).expand(3, -1)  # (3, E)
