@@ -1,0 +1,65 @@
+"""Synthetic registration pairs: procedural scenes scanned by simulated sensors (numpy only).
+
+Two profiles, matching the real data the network must generalise to (DESIGN.md,
+``shared/data/README.md``):
+
+- indoor (3DMatch-like RGB-D fragments): a furnished room scanned by a depth camera on a
+  hand-held trajectory; two fused fragments of one trajectory at a chosen overlap.
+- outdoor (KITTI-like LiDAR sweeps): a street scanned by a spinning LiDAR on a car from
+  two poses 0.5-15 m apart.
+
+One module per concept:
+
+| module | what |
+|---|---|
+| ``primitives`` | analytic primitives (box, cylinder, ellipsoid, plane), rigid helpers |
+| ``raycast`` | batched nearest-hit ray casting, ``Scene`` |
+| ``furniture`` | indoor furniture pieces and clutter |
+| ``scenes_indoor`` / ``scenes_outdoor`` | scene builders |
+| ``cameras`` / ``lidars`` | simulated sensors |
+| ``trajectories`` | sensor poses: hand-held camera path, vehicle pose |
+| ``synthetic_pair`` | ``SyntheticPair``, overlap |
+| ``pairs_indoor`` / ``pairs_outdoor`` / ``pairs`` | pair makers, ``make_pair`` |
+
+Ground truth: each scan is produced in the world and expressed in its sensor's frame
+``P_world_sensor``; ``T_target_source = inv(P_world_target) @ P_world_source``, exact in
+float64. Deterministic by seed: all randomness comes from ``numpy.random.Generator``
+streams derived from the seed (``seeds.rng_stream``).
+"""
+
+from model.data.synthetic.cameras import DepthCamera
+from model.data.synthetic.lidars import HDL64E_ELEVATIONS_DEG, LidarScan, SpinningLidar
+from model.data.synthetic.pairs import GENERATOR_VERSION, make_pair, rebuild_scene
+from model.data.synthetic.pairs_indoor import make_indoor_pair
+from model.data.synthetic.pairs_outdoor import make_outdoor_pair
+from model.data.synthetic.primitives import Primitive, box, cylinder, ellipsoid, plane
+from model.data.synthetic.raycast import Hits, RayCaster, Scene
+from model.data.synthetic.scenes_indoor import IndoorScene
+from model.data.synthetic.scenes_outdoor import OutdoorScene
+from model.data.synthetic.synthetic_pair import OVERLAP_DISTANCE, OVERLAP_VOXEL, SyntheticPair, overlap_ratio
+
+__all__ = [
+    "GENERATOR_VERSION",
+    "OVERLAP_DISTANCE",
+    "OVERLAP_VOXEL",
+    "HDL64E_ELEVATIONS_DEG",
+    "Primitive",
+    "Hits",
+    "RayCaster",
+    "Scene",
+    "IndoorScene",
+    "OutdoorScene",
+    "DepthCamera",
+    "SpinningLidar",
+    "LidarScan",
+    "SyntheticPair",
+    "overlap_ratio",
+    "make_indoor_pair",
+    "make_outdoor_pair",
+    "make_pair",
+    "rebuild_scene",
+    "box",
+    "cylinder",
+    "ellipsoid",
+    "plane",
+]
