@@ -20,7 +20,10 @@ Per keypoint p (``keypoint_descriptors``):
      sqrt(r^2 - h^2) in 6 bins x height h in 8 bins (48 values);
    - n_p . n_q in 8 bins (surface bending);
    - n_q . d / |d| in 8 bins (how the neighbour's surface faces p).
-   Each of the three parts sums to 1; a keypoint with no neighbour gets zeros.
+   Each of the three parts sums to 1; the descriptor is their element-wise square root
+   (the Hellinger map: cosine similarity of the result is the Bhattacharyya coefficient
+   of the histograms, which matches histograms better than their raw dot product; the
+   measurement is in docs/training.md). A keypoint with no neighbour gets zeros.
 
 Shapes: keypoints (N, 3), voxels (m, 3) in one frame (metres) -> (N, ``DIM``) float32.
 """
@@ -124,5 +127,5 @@ def keypoint_descriptors(keypoints: np.ndarray, voxels: np.ndarray, voxel_size: 
                        minlength=m * _RADIAL_BINS * _HEIGHT_BINS).reshape(m, -1)
     bend = _histogram(rows, c, _ANGLE_BINS, 0.0, 1.0, w, m)
     face = _histogram(rows, facing, _ANGLE_BINS, -1.0, 1.0, w, m)
-    out[:] = np.concatenate([spin, bend, face], axis=1)
+    out[:] = np.sqrt(np.concatenate([spin, bend, face], axis=1))
     return out

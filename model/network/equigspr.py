@@ -82,7 +82,9 @@ class EquiGSPREncoder(nn.Module):
                 config.feature_dim, config.feature_dim, config.descriptor_layers, config.frame_eps
             )
         else:
-            self.descriptor = SuppliedDescriptor(config.supplied_dim, config.feature_dim, config.feature_dim)
+            self.descriptor = SuppliedDescriptor(
+                config.supplied_dim, config.feature_dim, max(config.feature_dim, config.supplied_dim)
+            )
         self.layers = nn.ModuleList(
             EquivariantGraphLayer(
                 config.feature_dim, config.edge_hidden, config.node_hidden, config.max_coord_step, config.frame_eps

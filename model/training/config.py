@@ -28,6 +28,10 @@ class TrainConfig(BaseSettings):
     data: Literal["synthetic", "3dmatch", "kitti", "json"] = "synthetic"
     data_root: Path | None = None
     cache_dir: Path = Path("runs/cache")
+    pool_dir: Path | None = Field(
+        None, description="directory of grown synthetic shards (python -m model.training.pool); "
+                          "when set, training reads every 'train' shard there instead of building train_pairs")
+    pool_reload_every: int = Field(500, ge=1, description="steps between rereads of pool_dir (new shards join)")
     train_pairs: int = Field(2000, ge=1, description="synthetic pairs in the training pool")
     val_pairs: int = Field(64, ge=1, description="synthetic pairs held out (other seeds)")
     samples_per_pair: int = Field(2, ge=1, description="sampling seeds per pair in the pool")
@@ -49,6 +53,10 @@ class TrainConfig(BaseSettings):
     feature_weight: float = Field(1.0, ge=0, description="0 trains the paper's loss alone")
     feature_temperature: float = 0.07
     match_radius_factor: float = Field(1.5, description="partners within factor * max(voxel, spacing)")
+    objective: Literal["exact", "radius"] = Field(
+        "exact", description="feature term: InfoNCE on the nearest partner ('exact') or multi-positive "
+                             "InfoNCE with every target point within the partner radius ('radius')")
+    safe_factor: float = Field(2.0, ge=1.0, description="radius objective: negatives lie beyond this x the radius")
 
     # augmentation (applied on the fly in the canonical frame)
     rotation: Literal["full", "yaw"] | None = None  # None: "full" indoor, "yaw" outdoor

@@ -12,7 +12,8 @@ from model.geometry.transforms import make_transform, random_rotation
 from model.training.config import load_config
 from model.training.data import PairPool, augment_batch, partner_labels
 from model.training.evaluate import METHODS, TorchEngine, evaluate_cases, fitness_separation, markdown_table, summarise
-from model.training.objectives import feature_matching_loss
+from model.training.objectives import feature_matching_loss, radius_matching_loss
+from model.training.pool import grow_pool, load_pool
 from model.training.train import load_checkpoint, train
 
 from ..conftest import SHARED_DATA
@@ -28,18 +29,23 @@ def tiny_pool(rng, P=3, N=64):
     tgt = (tgt - c).astype(np.float32)
     T[:, :3, 3] -= c[:, 0]
     labels = np.stack([partner_labels(src[p], tgt[p], T[p], 0.01) for p in range(P)])
-    return PairPool(src, tgt, T, labels)
+    desc = rng.random((P, N, 8)).astype(np.float16)
+    return PairPool(src, tgt, T, labels, np.full(P, 0.01, np.float32), desc, desc.copy())
 
 
 @pytest.mark.parametrize("mode", ["full", "yaw"])
 def test_augmentation_keeps_ground_truth(rng, mode):
     pool = tiny_pool(rng)
     assert np.all(pool.labels == np.arange(64))  # exact copies: partner i is i
-    src, tgt, T, labels = augment_batch(pool, np.array([0, 1, 2, 0]), rng, mode)
+    batch = augment_batch(pool, np.array([0, 1, 2, 0]), rng, mode)
+    src, tgt, T = batch.source, batch.target, batch.T
     moved = np.einsum("bij,bnj->bni", T[:, :3, :3], src.astype(np.float64)) + T[:, None, :3, 3]
     np.testing.assert_allclose(moved, tgt, atol=1e-4)
     np.testing.assert_allclose(src.mean(1), 0, atol=1e-5)
-    np.testing.assert_array_equal(labels, pool.labels[[0, 1, 2, 0]])
+    np.testing.assert_array_equal(batch.labels, pool.labels[[0, 1, 2, 0]])
+    # descriptors are invariant: carried over unchanged, as float32
+    np.testing.assert_array_equal(batch.source_desc, pool.source_desc[[0, 1, 2, 0]].astype(np.float32))
+    np.testing.assert_array_equal(batch.radius, pool.radius[[0, 1, 2, 0]])
 
 
 def test_outdoor_rotations_are_yaw_with_small_tilt(rng):
@@ -63,6 +69,53 @@ def test_feature_matching_loss():
     assert float(acc) == 1.0 and float(good) < 0.1 < float(bad)
     none, _ = feature_matching_loss(f, f, torch.full((2, 50), -1), 0.05)
     assert float(none) == 0.0
+
+
+def test_radius_matching_loss_counts_every_partner_within_the_radius():
+    """Features that identify each point's place give a low loss and full accuracy even
+    when the target is another sample of the surface (no exact partners), and random
+    features a high one; points with no partner in the radius do not count."""
+    g = torch.Generator().manual_seed(0)
+    src = torch.rand(2, 60, 3, generator=g)
+    tgt = src + 0.002 * torch.randn(2, 60, 3, generator=g)  # other samples, within the radius
+    T = torch.eye(4).expand(2, 4, 4).contiguous()
+    radius = torch.full((2,), 0.01)
+    f = torch.randn(2, 60, 16, generator=g)
+    good, acc = radius_matching_loss(f, f + 0.01 * torch.randn(2, 60, 16, generator=g), src, tgt, T, radius, 0.05)
+    bad, acc_bad = radius_matching_loss(f, torch.randn(2, 60, 16, generator=g), src, tgt, T, radius, 0.05)
+    assert float(acc) == 1.0 and float(good) < 0.1 < 1.0 < float(bad) and float(acc_bad) < 0.5
+    # every target point moved far away: no positives at all, zero loss with a gradient path
+    f.requires_grad_(True)
+    none, _ = radius_matching_loss(f, f, src, tgt + 10.0, T, radius, 0.05)
+    assert float(none) == 0.0
+    none.backward()
+    # a target point between the radius and the safe band is ignored, not a negative
+    tgt2 = src.clone()
+    tgt2[:, 1] = src[:, 0] + torch.tensor([0.015, 0.0, 0.0])  # 1.5 radii from source 0
+    near, _ = radius_matching_loss(f.detach(), f.detach(), src, tgt2, T, radius, 0.05, safe_factor=2.0)
+    tgt2[:, 1] = src[:, 0] + torch.tensor([0.015, 0.0, 0.0])
+    f2 = f.detach().clone()
+    f2[:, 1] = f2[:, 0]  # a look-alike of source 0's partner in the ignored band
+    same, _ = radius_matching_loss(f.detach(), f2, src, tgt2, T, radius, 0.05, safe_factor=2.0)
+    counted, _ = radius_matching_loss(f.detach(), f2, src, tgt2, T, radius, 0.05, safe_factor=1.0)
+    assert float(same) < float(counted)
+
+
+def test_pool_grows_in_shards_and_reloads(tmp_path):
+    """grow_pool writes one shard per seed block, keeps shards on rerun, and load_pool
+    concatenates the current ones with descriptors and radii."""
+    paths = grow_pool(tmp_path, "outdoor", 0, 2, shard=1, samples_per_pair=1, log=lambda m: None)
+    assert len(paths) == 2 and all(p.exists() for p in paths)
+    mtimes = [p.stat().st_mtime_ns for p in paths]
+    grow_pool(tmp_path, "outdoor", 0, 2, shard=1, samples_per_pair=1, log=lambda m: None)
+    assert [p.stat().st_mtime_ns for p in paths] == mtimes  # nothing regenerated
+    pool = load_pool(tmp_path, "outdoor")
+    from model.geometry.descriptors import DIM
+
+    assert len(pool) == 2 and pool.source_desc.shape == (2, 1024, DIM) and pool.source_desc.dtype == np.float16
+    assert np.all(pool.radius > 0) and np.all(np.isfinite(pool.T))
+    assert (pool.labels >= 0).mean() > 0.1  # real partners within the radius
+    assert load_pool(tmp_path, "indoor") is None
 
 
 @pytest.fixture(scope="module")
