@@ -24,6 +24,8 @@ from model.data.synthetic import (
 from model.geometry.transforms import invert_transform, is_rigid, rotation_angle_deg, transform_points
 
 PROFILES = ("indoor", "outdoor")
+#: the presets of the original generator: Kinect fragments, HDL-64E on a car
+LEGACY = {"indoor": {"sensor": "kinect"}, "outdoor": {"sensor": "hdl64", "mount": "car"}}
 NOISE_FREE = {
     "indoor": {"camera": DepthCamera(noise_a=0.0, noise_b=0.0)},
     "outdoor": {"lidar": SpinningLidar(range_noise=0.0)},
@@ -33,7 +35,7 @@ NOISE_FREE = {
 @functools.lru_cache(maxsize=None)
 def _pair(profile: str, seed: int, noise_free: bool = False, **options) -> SyntheticPair:
     extra = NOISE_FREE[profile] if noise_free else {}
-    return make_pair(profile, seed, **extra, **options)
+    return make_pair(profile, seed, **LEGACY[profile], **extra, **options)
 
 
 def _nn(pair: SyntheticPair, T: np.ndarray | None = None) -> np.ndarray:
@@ -47,7 +49,7 @@ def _nn(pair: SyntheticPair, T: np.ndarray | None = None) -> np.ndarray:
 @pytest.mark.parametrize("profile", PROFILES)
 def test_deterministic_by_seed(profile):
     a = _pair(profile, 0)
-    b = make_pair(profile, 0)
+    b = make_pair(profile, 0, **LEGACY[profile])
     assert a.source.tobytes() == b.source.tobytes()
     assert a.target.tobytes() == b.target.tobytes()
     assert a.T_target_source.tobytes() == b.T_target_source.tobytes()

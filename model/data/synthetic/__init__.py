@@ -5,8 +5,13 @@ Two profiles, matching the real data the network must generalise to (DESIGN.md,
 
 - indoor (3DMatch-like RGB-D fragments): a furnished room scanned by a depth camera on a
   hand-held trajectory; two fused fragments of one trajectory at a chosen overlap.
-- outdoor (KITTI-like LiDAR sweeps): a street scanned by a spinning LiDAR on a car from
-  two poses 0.5-15 m apart.
+- outdoor (KITTI-like LiDAR sweeps): a street scanned by a LiDAR on a car or carried by
+  a pedestrian, from two poses 0.5-15 m apart.
+
+``make_pair(profile, seed, split=..., sensor=..., scene=..., mount=..., exclude_scenes=...)``
+draws a sensor preset (``SENSORS``: the single list of sensor names, each in the
+``train`` or the ``heldout`` split), a scene type (``SCENES``) and a mount (``MOUNTS``)
+by seed, unless named; ``draw_recipe`` tells what a seed draws without scanning.
 
 One module per concept:
 
@@ -18,6 +23,9 @@ One module per concept:
 | ``scenes_indoor`` / ``scenes_outdoor`` | scene builders |
 | ``cameras`` / ``lidars`` | simulated sensors |
 | ``trajectories`` | sensor poses: hand-held camera path, vehicle pose |
+| ``trajectories`` | also the mounts (``Mount``, ``MOUNTS``) |
+| ``sensors`` | the sensor presets (``SensorPreset``, ``SENSORS``) |
+| ``scene_types`` | the scene types (``SceneType``, ``SCENES``) |
 | ``synthetic_pair`` | ``SyntheticPair``, overlap |
 | ``pairs_indoor`` / ``pairs_outdoor`` / ``pairs`` | pair makers, ``make_pair`` |
 
@@ -28,21 +36,48 @@ streams derived from the seed (``seeds.rng_stream``).
 """
 
 from model.data.synthetic.cameras import DepthCamera
-from model.data.synthetic.lidars import HDL64E_ELEVATIONS_DEG, LidarScan, SpinningLidar
-from model.data.synthetic.pairs import GENERATOR_VERSION, make_pair, rebuild_scene
+from model.data.synthetic.lidars import (
+    HDL32E_ELEVATIONS_DEG,
+    HDL64E_ELEVATIONS_DEG,
+    OS0_128_ELEVATIONS_DEG,
+    OS1_64_ELEVATIONS_DEG,
+    PANDAR40_ELEVATIONS_DEG,
+    VLP16_ELEVATIONS_DEG,
+    LidarScan,
+    SpinningLidar,
+)
+from model.data.synthetic.pairs import GENERATOR_VERSION, PairRecipe, draw_recipe, make_pair, rebuild_scene
 from model.data.synthetic.pairs_indoor import make_indoor_pair
 from model.data.synthetic.pairs_outdoor import make_outdoor_pair
 from model.data.synthetic.primitives import Primitive, box, cylinder, ellipsoid, plane
 from model.data.synthetic.raycast import Hits, RayCaster, Scene
+from model.data.synthetic.scene_types import SCENES, SceneType
 from model.data.synthetic.scenes_indoor import IndoorScene
 from model.data.synthetic.scenes_outdoor import OutdoorScene
+from model.data.synthetic.sensors import SENSORS, SPLITS, SensorPreset, presets
 from model.data.synthetic.synthetic_pair import OVERLAP_DISTANCE, OVERLAP_VOXEL, SyntheticPair, overlap_ratio
+from model.data.synthetic.trajectories import MOUNTS, Mount
 
 __all__ = [
     "GENERATOR_VERSION",
     "OVERLAP_DISTANCE",
     "OVERLAP_VOXEL",
     "HDL64E_ELEVATIONS_DEG",
+    "HDL32E_ELEVATIONS_DEG",
+    "OS1_64_ELEVATIONS_DEG",
+    "OS0_128_ELEVATIONS_DEG",
+    "PANDAR40_ELEVATIONS_DEG",
+    "VLP16_ELEVATIONS_DEG",
+    "SENSORS",
+    "SPLITS",
+    "SensorPreset",
+    "presets",
+    "SCENES",
+    "SceneType",
+    "MOUNTS",
+    "Mount",
+    "PairRecipe",
+    "draw_recipe",
     "Primitive",
     "Hits",
     "RayCaster",

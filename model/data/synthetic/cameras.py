@@ -27,11 +27,18 @@ from model.geometry.transforms import invert_transform
 
 @dataclass(frozen=True)
 class DepthCamera:
-    """A Kinect-like structured-light depth camera (OpenCV axes: x right, y down, z forward).
+    """A depth camera, Kinect-like structured light by default (OpenCV axes: x right,
+    y down, z forward).
 
     ``pixel_step``: each frame is rendered on every ``pixel_step``-th pixel of the image
     at a random sub-pixel offset (a speed/density trade-off; fusing many frames fills the
     image plane). Depth limits apply to z (the depth the sensor measures), not to range.
+    Noise along the ray: sigma(z) = a + b (z - z0)^2 + c z (structured light and active
+    stereo: quadratic; time of flight: linear). ``baseline`` = 0 means no projector
+    shadow (time of flight: the illumination sits at the lens). ``flying_pixels``: the
+    share of lattice pixels beside a depth jump of more than ``flying_jump`` m (to a
+    lattice neighbour) that report a depth between the two surfaces, as time-of-flight
+    pixels that integrate both do; 0 = none.
     """
 
     width: int = 640
@@ -47,16 +54,19 @@ class DepthCamera:
     noise_a: float = 0.0012  # sigma(z) = a + b (z - z0)^2 (Nguyen et al. 2012)
     noise_b: float = 0.0019
     noise_z0: float = 0.4
+    noise_c: float = 0.0
     dropout: float = 0.01  # random per-pixel loss
     grazing_deg: tuple[float, float] = (70.0, 87.0)  # loss ramps from 0 to 1 between these
     tile: int = 8  # lattice pixels per tile side (ray-casting culling)
+    flying_pixels: float = 0.0
+    flying_jump: float = 0.1
 
     @property
     def lattice(self) -> tuple[int, int]:
         return self.height // self.pixel_step, self.width // self.pixel_step
 
     def depth_sigma(self, z: np.ndarray) -> np.ndarray:
-        return self.noise_a + self.noise_b * (z - self.noise_z0) ** 2
+        return self.noise_a + self.noise_b * (z - self.noise_z0) ** 2 + self.noise_c * z
 
     def scan_frames(self, scene: Scene, poses: np.ndarray, rng: np.random.Generator,
                     reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -110,12 +120,30 @@ class DepthCamera:
         keep &= rng.random((F, n)) >= p_loss
         zf = np.where(keep, z, self.min_depth)
         zn = zf + rng.standard_normal((F, n)) * self.depth_sigma(zf)
+        if self.flying_pixels > 0:
+            zn = self._flying(np.where(prim >= 0, z, np.inf).reshape(F, hl, wl), zn, rng)
         keep &= (zn >= self.min_depth) & (zn <= self.max_depth)  # the sensor reports only in range
         # camera -> reference per frame, applied frame-wise (no per-point 3x3 gathers)
         rel = poses if reference is None else np.einsum("ij,fjk->fik", invert_transform(reference), poses)
         pts = rotate_frames(rel[:, :3, :3], ray_c * zn[..., None]) + rel[:, None, :3, 3]
         fi = np.nonzero(keep)[0]
         return pts[keep], fi
+
+    def _flying(self, zg: np.ndarray, zn: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Depths ``zn`` (F, n) with flying pixels: beside the largest depth jump to a
+        lattice neighbour (true depths ``zg`` (F, hl, wl), inf = no hit), a random mix of
+        the two depths along the pixel's own ray."""
+        F, hl, wl = zg.shape
+        pad = np.pad(zg, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
+        nbs = np.stack([pad[:, 1:-1, 2:], pad[:, 1:-1, :-2], pad[:, 2:, 1:-1], pad[:, :-2, 1:-1]])
+        with np.errstate(invalid="ignore"):
+            jump = np.where(np.isfinite(nbs) & np.isfinite(zg), nbs - zg, 0.0)
+        k = np.argmax(np.abs(jump), axis=0)
+        j = np.take_along_axis(jump, k[None], 0)[0].reshape(F, -1)
+        edge = np.abs(j) > self.flying_jump
+        fly = edge & (rng.random(edge.shape) < self.flying_pixels)
+        mix = rng.uniform(0.1, 0.9, edge.shape)
+        return np.where(fly, zn + mix * j, zn)
 
     def scan(self, scene: Scene, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One frame's points in the camera frame (n, 3) float64."""

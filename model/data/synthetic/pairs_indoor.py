@@ -16,7 +16,7 @@ import numpy as np
 from model.data.synthetic.cameras import DepthCamera
 from model.data.synthetic.primitives import apply_transform
 from model.data.synthetic.raycast import Scene
-from model.data.synthetic.scenes_indoor import IndoorScene
+from model.data.synthetic.scene_types import scene_type as get_scene_type
 from model.data.synthetic.seeds import rng_stream
 from model.data.synthetic.synthetic_pair import OVERLAP_VOXEL, SyntheticPair, overlap_voxels
 from model.data.synthetic.trajectories import hand_held_trajectory
@@ -53,6 +53,14 @@ def _fragment(scene: Scene, cam: DepthCamera, poses: np.ndarray, rng: np.random.
     return frag
 
 
+def _yaw_deg(P0: np.ndarray, P1: np.ndarray) -> float:
+    """Heading change (deg, -180..180) between two world-from-camera poses (OpenCV axes:
+    the heading is the optical axis z projected on the world's horizontal plane)."""
+    a0 = np.arctan2(P0[1, 2], P0[0, 2])
+    a1 = np.arctan2(P1[1, 2], P1[0, 2])
+    return float(np.degrees((a1 - a0 + np.pi) % (2 * np.pi) - np.pi))
+
+
 def make_indoor_pair(
     seed: int,
     *,
@@ -62,6 +70,7 @@ def make_indoor_pair(
     fps: float = 30.0,
     voxel_size: float = 0.015,
     camera: DepthCamera | None = None,
+    scene_type: str = "room",
     max_gap_s: float = 20.0,
     min_points: int = 2000,
     max_attempts: int = 16,
@@ -75,11 +84,13 @@ def make_indoor_pair(
     z-buffer), B is rendered and the true overlap measured; if it falls outside the
     range, another gap is tried (correcting the proxy by the error seen), then a new
     trajectory, then a new room. ``min_points`` = fewest 5 cm voxels a fragment must
-    have. Deterministic by seed.
+    have. ``scene_type``: an indoor name in ``SCENES`` whose scenes have a ``free_half``
+    region for the camera path. Deterministic by seed.
     """
     if not 0.0 <= min_overlap < max_overlap <= 1.0:
         raise ValueError("need 0 <= min_overlap < max_overlap <= 1")
     cam = camera or DepthCamera()
+    st = get_scene_type(scene_type, "indoor")
     F = int(frames_per_fragment)
     n_total = F + int(max_gap_s * fps)
     attempts = 0
@@ -88,7 +99,7 @@ def make_indoor_pair(
     target = rng_stream(seed, 0).uniform(min_overlap, max_overlap)
     for scene_try in range(max_attempts):
         scene_key = [int(seed), 1, scene_try]
-        scene = IndoorScene.random(rng_stream(*scene_key))
+        scene = st.build(rng_stream(*scene_key))
         for traj_try in range(3):
             rng = rng_stream(seed, 2, scene_try, traj_try)
             poses = hand_held_trajectory(rng, scene, n_total, fps)
@@ -128,7 +139,9 @@ def make_indoor_pair(
                     return SyntheticPair(
                         frag_a, frag_b, T, ov, "indoor", int(seed),
                         info={
-                            "scene_key": scene_key, "gap_frames": g, "frames_per_fragment": F,
+                            "scene_key": scene_key, "scene": st.name, "mount": "handheld",
+                            "distance": float(np.linalg.norm(T[:3, 3])), "yaw_deg": _yaw_deg(poses[0], poses[g]),
+                            "gap_frames": g, "frames_per_fragment": F,
                             "target_overlap": float(target),
                             "proxy_overlap": float(proxy[k]), "attempts": attempts, "scene_try": scene_try,
                             "room": scene.room.tolist(), "n_primitives": len(scene.primitives),

@@ -22,11 +22,15 @@ class OutdoorScene(Scene):
     parked cars follow the ground.
 
     Attributes: ``ground_rotation`` (maps flat-street axes to the sloped ground),
-    ``road_half_width``.
+    ``road_half_width`` (a car drives within it, clear of the parked cars),
+    ``walk_half_width`` (a pedestrian walks within |y| below it), ``open_ground`` (whether
+    a pedestrian walks in any direction, or along the road).
     """
 
     ground_rotation: np.ndarray
     road_half_width: float
+    walk_half_width: float
+    open_ground: bool = False
 
     @classmethod
     def random(cls, rng: np.random.Generator) -> "OutdoorScene":
@@ -148,6 +152,7 @@ class OutdoorScene(Scene):
         scene = cls(prims)
         scene.ground_rotation = Rg
         scene.road_half_width = road
+        scene.walk_half_width = road + walk - 0.3
         return scene
 
 

@@ -1,0 +1,176 @@
+"""Sensor presets, mounts and scene-type draws of the synthetic generator: every preset
+makes a pair whose ground truth an oracle confirms, LiDAR fields of view and hand-held
+tilts hold, and the heldout split never leaks into training draws."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from model.data.synthetic import (
+    MOUNTS,
+    SCENES,
+    SENSORS,
+    SPLITS,
+    SpinningLidar,
+    SyntheticPair,
+    draw_recipe,
+    make_pair,
+    overlap_ratio,
+    rebuild_scene,
+)
+from model.data.synthetic.sensors import SensorPreset, _by_name
+from model.geometry.transforms import invert_transform, is_rigid, transform_points
+
+
+@functools.lru_cache(maxsize=None)
+def _pair(name: str, seed: int = 0, **options) -> SyntheticPair:
+    return make_pair(SENSORS[name].profile, seed, sensor=name, **options)
+
+
+def _surface_error(pair: SyntheticPair, T: np.ndarray, n: int = 3000) -> tuple[float, float]:
+    """Oracle: map source points by T into the target frame, then into the rebuilt scene's
+    world, and cast rays at them from the target sensor. Returns (share of points whose
+    ray hits the scene within 5 cm of them, median |hit distance - point distance| over
+    those). A right T puts most of the overlap on the surfaces the target sensor sees."""
+    scene = rebuild_scene(pair)
+    P_t = np.asarray(pair.info["P_world_target"])
+    src = pair.source[:: max(1, len(pair.source) // n)].astype(np.float64)
+    x = transform_points(P_t @ T, src)
+    o = P_t[:3, 3]
+    v = x - o
+    dist = np.linalg.norm(v, axis=1)
+    hits = scene.caster.cast(o[None], v / dist[:, None], np.array([0]), np.array([len(v)]),
+                             np.random.default_rng(0))
+    err = np.abs(hits.t - dist)
+    on = np.isfinite(err) & (err < 0.05)
+    return float(on.mean()), float(np.median(err[on])) if on.any() else np.inf
+
+
+def test_preset_names_are_unique_and_refer_to_known_mounts_and_scenes():
+    assert len(SENSORS) == len(set(SENSORS)) >= 10
+    for name, p in SENSORS.items():
+        assert p.name == name and p.split in SPLITS and p.profile in ("indoor", "outdoor")
+        assert p.mounts and all(m in MOUNTS for m in p.mounts)
+        assert p.scenes and all(SCENES[s].profile == p.profile for s in p.scenes)
+    for profile in ("indoor", "outdoor"):  # each profile has both splits
+        assert {p.split for p in SENSORS.values() if p.profile == profile} == set(SPLITS)
+    dup = SensorPreset("kinect", "indoor", "train", "rgbd", None, ("handheld",), ("room",))
+    with pytest.raises(ValueError, match="duplicate"):
+        _by_name((SENSORS["kinect"], dup))
+
+
+@pytest.mark.parametrize("name", list(SENSORS))
+def test_every_preset_makes_a_pair_with_an_exact_rigid_ground_truth(name):
+    p = _pair(name)
+    assert p.info["sensor"] == name and p.info["split"] == SENSORS[name].split
+    assert p.info["scene"] in SENSORS[name].scenes and p.info["mount"] in SENSORS[name].mounts
+    assert p.T_target_source.dtype == np.float64 and is_rigid(p.T_target_source)
+    P_s, P_t = np.asarray(p.info["P_world_source"]), np.asarray(p.info["P_world_target"])
+    np.testing.assert_allclose(p.T_target_source, invert_transform(P_t) @ P_s, atol=1e-12)
+    for cloud in (p.source, p.target):
+        assert cloud.dtype == np.float32 and len(cloud) > 5000 and np.isfinite(cloud).all()
+    assert p.overlap == overlap_ratio(p.source, p.target, p.T_target_source, p.profile)
+    assert p.info["overlap"] == p.overlap
+    # the oracle: under T the source lies on the surfaces the target sensor sees (up to
+    # the sensor's noise), and a transform 2 deg / 20 cm off does not
+    share, median = _surface_error(p, p.T_target_source)
+    assert share > 0.25 and median < 0.02
+    W = np.eye(4)
+    a = np.radians(2.0)
+    W[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    W[:3, 3] = [0.2, 0.0, 0.0]
+    wrong_share, _ = _surface_error(p, p.T_target_source @ W)
+    assert wrong_share < 0.6 * share
+
+
+LIDARS = [n for n, p in SENSORS.items() if isinstance(p.sensor, SpinningLidar)]
+
+
+@pytest.mark.parametrize("name", LIDARS)
+def test_lidar_points_span_exactly_the_elevation_range(name):
+    """Noise is along the ray, so each point's elevation in the sensor frame is one of the
+    preset's beam elevations; together they span the preset's vertical field."""
+    el_table = np.asarray(SENSORS[name].sensor.elevations_deg)
+    p = _pair(name)
+    for cloud in (p.source, p.target):
+        c = cloud.astype(np.float64)
+        el = np.degrees(np.arctan2(c[:, 2], np.hypot(c[:, 0], c[:, 1])))
+        assert el.max() <= el_table.max() + 1e-3 and el.min() >= el_table.min() - 1e-3
+        assert el.max() - el.min() > 0.8 * (el_table.max() - el_table.min())
+        nearest = np.abs(el[:, None] - el_table[None, :]).min(axis=1)
+        assert np.percentile(nearest, 99) < 1e-3
+
+
+def _tilt_deg(P: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(np.asarray(P)[2, 2], -1.0, 1.0))))
+
+
+def test_handheld_tilt_really_tilts_and_a_car_stays_level():
+    hand = [make_pair("outdoor", s, sensor="os1-64", mount="handheld") for s in range(3)]
+    tilts = [_tilt_deg(p.info[k]) for p in hand for k in ("P_world_source", "P_world_target")]
+    assert max(tilts) > 5.0 and max(tilts) <= MOUNTS["handheld"].max_tilt_deg + 1e-6
+    assert tilts == pytest.approx([t for p in hand for t in p.info["tilt_deg"]])
+    # the tilt shows in the points: the ground (lowest decile) is not level in the sensor frame
+    p = hand[int(np.argmax([max(q.info["tilt_deg"]) for q in hand]))]
+    k = int(np.argmax(p.info["tilt_deg"]))
+    cloud = (p.source, p.target)[k].astype(np.float64)
+    R_ws = np.asarray(p.info[("P_world_source", "P_world_target")[k]])[:3, :3]
+    up_in_sensor = R_ws.T @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(up_in_sensor[2])) > 5.0
+    low = cloud[cloud @ up_in_sensor < np.percentile(cloud @ up_in_sensor, 10)]
+    # the lowest points in world terms are not the lowest in sensor z
+    assert np.std(low[:, 2]) > np.std(low @ up_in_sensor)
+    car = make_pair("outdoor", 0, sensor="hdl64", mount="car")
+    assert max(car.info["tilt_deg"]) < MOUNTS["car"].max_tilt_deg + 2.0
+
+
+def test_handheld_yaw_and_distance_options():
+    p = make_pair("outdoor", 1, sensor="hdl64", mount="handheld", min_distance=8.0, max_distance=12.0,
+                  min_yaw_deg=90.0, max_yaw_deg=120.0)
+    assert 8.0 <= p.info["distance"] <= 12.0 and 90.0 <= abs(p.info["yaw_deg"]) <= 120.0
+    assert 8.0 <= np.linalg.norm(p.T_target_source[:3, 3]) <= 12.0
+
+
+def test_os0_handheld_preset_defaults():
+    p = _pair("ouster-os0-128-handheld", 1)
+    assert 3.0 <= p.info["distance"] <= 14.0 and 20.0 <= abs(p.info["yaw_deg"]) <= 170.0
+    assert max(p.info["tilt_deg"]) <= 30.0 + 1e-6
+
+
+@pytest.mark.parametrize("profile", ["indoor", "outdoor"])
+def test_deterministic_by_seed(profile):
+    a, b = make_pair(profile, 5), make_pair(profile, 5)
+    assert a.info["sensor"] == b.info["sensor"] and a.info["scene"] == b.info["scene"]
+    assert a.source.tobytes() == b.source.tobytes() and a.target.tobytes() == b.target.tobytes()
+    assert a.T_target_source.tobytes() == b.T_target_source.tobytes()
+    r = draw_recipe(profile, 5)
+    assert (r.preset.name, r.scene, r.mount) == (a.info["sensor"], a.info["scene"], a.info["mount"])
+
+
+@pytest.mark.parametrize("profile", ["indoor", "outdoor"])
+def test_heldout_presets_are_never_drawn_for_training(profile):
+    train = {r.preset.name for r in (draw_recipe(profile, s) for s in range(400))}
+    assert train == {n for n, p in SENSORS.items() if p.profile == profile and p.split == "train"}
+    held = {draw_recipe(profile, s, split="heldout").preset.name for s in range(400)}
+    assert held == {n for n, p in SENSORS.items() if p.profile == profile and p.split == "heldout"}
+    assert {draw_recipe(profile, s, split="train").preset.name for s in range(50)} <= train
+
+
+def test_named_sensors_must_fit_profile_split_scene_and_mount():
+    with pytest.raises(ValueError, match="heldout"):
+        make_pair("outdoor", 0, split="train", sensor="vlp16")
+    with pytest.raises(ValueError, match="outdoor"):
+        make_pair("indoor", 0, sensor="hdl64")
+    with pytest.raises(ValueError, match="unknown sensor"):
+        make_pair("indoor", 0, sensor="kinect-v9")
+    with pytest.raises(ValueError, match="mounts"):
+        draw_recipe("outdoor", 0, sensor="hdl32", mount="handheld")
+    with pytest.raises(ValueError, match="split"):
+        draw_recipe("outdoor", 0, split="validation")
+    with pytest.raises(ValueError, match="unknown scene"):
+        draw_recipe("outdoor", 0, exclude_scenes=["moon"])
+    with pytest.raises(ValueError):
+        draw_recipe("outdoor", 0, scene="room")
