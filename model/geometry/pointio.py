@@ -73,7 +73,7 @@ __all__ = [
     "write_npy",
 ]
 
-SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "npy", "bin")
+SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "npy", "bin", "las", "laz")  # las / laz: lasio.py
 
 BytesLike = Union[bytes, bytearray, memoryview]
 PathLike = Union[str, os.PathLike]
@@ -132,6 +132,8 @@ def _sniff(data: BytesLike) -> str | None:
         return "npy"
     if head.lstrip().startswith((b"# .PCD", b"VERSION", b"FIELDS")):
         return "pcd"
+    if head.startswith(b"LASF"):  # LAS and LAZ share the signature; lasio reads both
+        return "las"
     return None
 
 
@@ -613,11 +615,19 @@ def _read_bin(view: memoryview) -> np.ndarray:
     return np.array(rec[:, :3], dtype=np.float32, order="C")
 
 
+def _read_las(view: memoryview) -> np.ndarray:
+    from .lasio import read_las  # laspy is imported only when a LAS / LAZ file comes
+
+    return read_las(view)
+
+
 _READERS: dict[str, Callable[[memoryview], np.ndarray]] = {
     "ply": _read_ply,
     "pcd": _read_pcd,
     "npy": _read_npy,
     "bin": _read_bin,
+    "las": _read_las,
+    "laz": _read_las,
 }
 
 

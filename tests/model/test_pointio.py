@@ -423,7 +423,7 @@ def test_npy_wide_fortran_structured_and_v2() -> None:
 
 
 def test_supported_formats() -> None:
-    assert SUPPORTED_FORMATS == ("ply", "pcd", "npy", "bin")
+    assert SUPPORTED_FORMATS == ("ply", "pcd", "npy", "bin", "las", "laz")
 
 
 def test_detect_format() -> None:
