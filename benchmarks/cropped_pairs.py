@@ -39,7 +39,7 @@ from model.geometry.profiles import PROFILES
 import model.geometry.registration as registration
 from model.geometry.registration import MIN_FITNESS, AmbiguousPoseError, register
 from model.geometry.transforms import random_transform, transform_points
-from service.engine import OnnxEngine
+from model.engine.onnx_engine import OnnxEngine
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

@@ -48,7 +48,7 @@ def main() -> None:
     args = ap.parse_args()
     limit_blas_threads(args.blas_threads)
     keep_freed_memory()  # as the service runs (EQUIGSPR_MALLOC_KEEP_FREED)
-    from service.engine import OnnxEngine
+    from model.engine.onnx_engine import OnnxEngine
 
     engines = {}
     print(f"BLAS threads: {blas_threads()}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}; "

@@ -39,7 +39,7 @@ Method.
   x pairs per second (p50), shown against this machine's fp32 matrix-multiply peak,
   measured here: the best of a few 2048 x 2048 x 2048 sgemm (torch.mm) at each T.
 - ``onnxruntime split`` rows (T >= 2, unless ``--no-split``): the service's engine
-  (``service.engine.OnnxEngine``) running the model's split files (``NAME.encoder.onnx``,
+  (``model.engine.onnx_engine.OnnxEngine``) running the model's split files (``NAME.encoder.onnx``,
   ``NAME.head.onnx``, written by the export beside ``NAME.onnx``): the source and target
   encoders as two concurrent onnxruntime calls with T / 2 threads each, then the head.
   The plain ``onnxruntime`` rows run ``NAME.onnx`` in one session with T intra-op
@@ -149,7 +149,7 @@ def worker(spec: dict) -> dict:
         feed = {"source_points": src, "target_points": tgt}
         fn = lambda: sess.run(OUTPUT_NAMES, feed)  # noqa: E731
     elif kind == "ort-split":
-        from service.engine import OnnxEngine
+        from model.engine.onnx_engine import OnnxEngine
 
         spin = {"on": True, "off": False}.get(spec.get("spinning"))
         rss_import = _rss_mb()

@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--motions", type=int, default=3)
     args = ap.parse_args()
     limit_blas_threads(1)
-    from service.engine import OnnxEngine
+    from model.engine.onnx_engine import OnnxEngine
 
     engines: dict = {}
     print("| case | network matches | network inliers (%) | FPFH matches | FPFH inliers (%) |")

@@ -19,7 +19,7 @@ import numpy as np
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
 from model.geometry.registration import AmbiguousPoseError, register
-from service.engine import OnnxEngine
+from model.engine.onnx_engine import OnnxEngine
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

@@ -32,7 +32,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from model.geometry.registration import EngineOutput
+from model.engine.contract import EngineOutput
 
 __all__ = ["MicroBatcher", "BatchedOutput", "BatcherClosed"]
 

@@ -83,7 +83,7 @@ class LocalRegistrar:
             if profile not in self._engines:
                 import onnxruntime as ort  # only when a model is really needed
 
-                from .engine import OnnxEngine
+                from model.engine.onnx_engine import OnnxEngine
 
                 providers = self.providers
                 if providers is None:

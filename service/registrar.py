@@ -35,7 +35,7 @@ from model.geometry.threads import limit_blas_threads
 from model.geometry.transforms import make_transform, matrix_to_quaternion
 
 from .batching import BatcherClosed, MicroBatcher
-from .engine import ModelInfo, OnnxEngine, ProviderError
+from model.engine.onnx_engine import ModelInfo, OnnxEngine, ProviderError
 from .errors import ApiError
 from .metrics import Metrics
 from .settings import CUDA, Settings

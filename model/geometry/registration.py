@@ -39,10 +39,12 @@ import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable, Literal, NamedTuple, Protocol
+from typing import Callable, Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from model.engine.contract import Engine, EngineOutput
 
 from .correspondence import consistent_pose, mutual_matches
 from .fpfh import fpfh
@@ -121,21 +123,6 @@ __all__ = [
     "register",
     "sample_spacing",
 ]
-
-
-class EngineOutput(NamedTuple):
-    """Network outputs for a batch, canonical frame (ONNX contract names)."""
-
-    quaternion: np.ndarray  # (B, 4) w x y z
-    translation: np.ndarray  # (B, 3)
-    source_features: np.ndarray  # (B, N, C)
-    target_features: np.ndarray  # (B, N, C)
-
-
-class Engine(Protocol):
-    def __call__(self, source_points: np.ndarray, target_points: np.ndarray) -> EngineOutput:
-        """(B, N, 3) float32 canonical source and target -> outputs for the batch."""
-        ...
 
 
 @dataclass

@@ -26,7 +26,8 @@ from model.data.cases import Case, real_cases
 from model.geometry.metrics import PairMetrics, evaluate_pair
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.registration import EngineOutput, geometry_pool, refined_pose, score, solve
+from model.engine.contract import EngineOutput
+from model.geometry.registration import geometry_pool, refined_pose, score, solve
 from model.geometry.threads import limit_blas_threads
 
 __all__ = ["TorchEngine", "evaluate_cases", "summarise", "markdown_table", "main"]
@@ -38,20 +39,27 @@ DEFAULT_PAIRS = Path(__file__).resolve().parents[2].parent / "shared" / "data" /
 
 
 class TorchEngine:
-    """A PyTorch EquiGSPR as an ``Engine`` (numpy in, numpy out)."""
+    """A PyTorch EquiGSPR as an ``Engine`` (numpy in, numpy out).
+
+    ``needs_descriptors``: the network takes supplied per-point descriptors
+    (``config.descriptor == "supplied"``), as a descriptor ONNX model does.
+    """
 
     def __init__(self, net, threads: int | None = None):
         import torch
 
         self.torch = torch
         self.net = net.eval()
+        self.needs_descriptors = getattr(net.config, "descriptor", "pointnet") == "supplied"
         if threads:
             torch.set_num_threads(threads)
 
-    def __call__(self, source_points: np.ndarray, target_points: np.ndarray) -> EngineOutput:
+    def __call__(self, source_points: np.ndarray, target_points: np.ndarray,
+                 source_descriptors: np.ndarray | None = None,
+                 target_descriptors: np.ndarray | None = None) -> EngineOutput:
+        t = lambda a: None if a is None else self.torch.from_numpy(np.ascontiguousarray(a, np.float32))  # noqa: E731
         with self.torch.no_grad():
-            o = self.net(self.torch.from_numpy(np.ascontiguousarray(source_points, np.float32)),
-                         self.torch.from_numpy(np.ascontiguousarray(target_points, np.float32)))
+            o = self.net(t(source_points), t(target_points), t(source_descriptors), t(target_descriptors))
         return EngineOutput(o.quaternion.numpy(), o.translation.numpy(),
                             o.source_features.numpy(), o.target_features.numpy())
 
@@ -176,7 +184,7 @@ def _engine_for(args: argparse.Namespace, profile: str):
     ckpt = getattr(args, f"{profile}_checkpoint", None)
     onnx = getattr(args, f"{profile}_onnx", None)
     if onnx:
-        from service.engine import OnnxEngine
+        from model.engine.onnx_engine import OnnxEngine
 
         return OnnxEngine(onnx, providers=["CPUExecutionProvider"], threads=args.threads)
     if ckpt:

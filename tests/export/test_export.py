@@ -90,7 +90,7 @@ def test_split_files_metadata_and_parity(exported):
 
 
 def test_engine_split_equals_full_model(exported):
-    from service.engine import OnnxEngine
+    from model.engine.onnx_engine import OnnxEngine
 
     profile, net, path, _ = exported
     full = OnnxEngine(path, providers=["CPUExecutionProvider"], threads=2, split=False)
@@ -111,7 +111,7 @@ def test_engine_split_equals_full_model(exported):
 def test_engine_ignores_split_files_of_another_export(exported, tmp_path):
     import shutil
 
-    from service.engine import OnnxEngine
+    from model.engine.onnx_engine import OnnxEngine
 
     profile, net, path, _ = exported
     dst = tmp_path / "m.onnx"

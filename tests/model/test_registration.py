@@ -244,7 +244,7 @@ def test_hybrid_keeps_the_clearly_fitter_or_the_agreeing_candidate(monkeypatch):
 def _shipped_indoor_engine():
     from pathlib import Path
 
-    from service.engine import OnnxEngine
+    from model.engine.onnx_engine import OnnxEngine
 
     return OnnxEngine(Path(__file__).resolve().parents[2] / "service" / "models" / "indoor.onnx",
                       providers=["CPUExecutionProvider"])

@@ -17,7 +17,7 @@ import pytest
 
 from model.geometry import pointio
 from service.app import create_app
-from service.engine import ProviderError
+from model.engine.onnx_engine import ProviderError
 
 from .conftest import free_port
 from .fakes import box_scene, make_settings, running_app
@@ -122,7 +122,7 @@ def test_cli_serve_on_the_shipped_models(tmp_path: Path) -> None:
 def test_service_never_imports_torch() -> None:
     code = (
         "import sys\n"
-        "import service.app, service.cli, service.engine, service.codecs, service.batching, service.settings\n"
+        "import service.app, service.cli, model.engine.onnx_engine, service.local, service.codecs, service.batching, service.settings\n"
         "from service.app import create_app\n"
         "from service.settings import Settings\n"
         "app = create_app(Settings())\n"
