@@ -37,7 +37,7 @@ def _yaw_difference(rng: np.random.Generator, min_yaw: float, max_yaw: float, no
 def _car_poses(scene: OutdoorScene, rng: np.random.Generator, mrng: np.random.Generator, m: Mount,
                min_distance: float, max_distance: float, min_yaw: float, max_yaw: float):
     """(P0, P1, sensor-from-vehicle rotation, yaw difference) of a car on the road, or None."""
-    lane = max(scene.road_half_width - 2.4 - 1.0, 0.0)  # clear of cars parked at the curb
+    lane = scene.lane_half_width  # clear of cars parked at the curb
     heading = 0.0 if rng.random() < 0.5 else np.pi
     x0, y0 = rng.uniform(-5, 5), rng.uniform(-lane, lane)
     dist = rng.uniform(min_distance, max_distance)

@@ -10,7 +10,7 @@ import numpy as np
 
 from model.data.synthetic.raycast import Scene
 from model.data.synthetic.scenes_indoor import IndoorScene
-from model.data.synthetic.scenes_outdoor import OutdoorScene
+from model.data.synthetic.scenes_outdoor import OutdoorScene, ParkScene, SuburbScene
 from model.data.synthetic.synthetic_pair import Profile
 
 
@@ -31,6 +31,10 @@ SCENES: dict[str, SceneType] = {
                   "a furnished room 3-8 m (3DMatch-like): shelves, cabinets, sofas, tables, clutter"),
         SceneType("street", "outdoor", OutdoorScene.random,
                   "an urban canyon (KITTI-like): building rows, sidewalks, poles, trees, parked cars"),
+        SceneType("suburb", "outdoor", SuburbScene.random,
+                  "detached houses with gable roofs set back from a narrow road, fences, hedges, many trees"),
+        SceneType("park", "outdoor", ParkScene.random,
+                  "open sloped ground with mounds, tree clusters, bushes, rocks, a path, sparse structures"),
     )
 }
 

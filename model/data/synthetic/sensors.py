@@ -87,7 +87,7 @@ def _lidar(elevations, n_azimuth: int, **kw: Any) -> SpinningLidar:
 
 
 _RGBD_SCENES = ("room",)
-_LIDAR_SCENES = ("street",)
+_LIDAR_SCENES = ("street", "suburb", "park")
 
 _PRESETS: tuple[SensorPreset, ...] = (
     # indoor, train
