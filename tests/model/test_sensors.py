@@ -62,6 +62,12 @@ def test_preset_names_are_unique_and_refer_to_known_mounts_and_scenes():
         _by_name((SENSORS["kinect"], dup))
 
 
+def _noise_sigma(name: str, scale: float) -> float:
+    """The preset's noise (range noise; RGB-D: depth noise at 2 m), times the pair's scale."""
+    s = SENSORS[name].sensor
+    return scale * (float(s.depth_sigma(2.0)) if hasattr(s, "depth_sigma") else s.range_noise)
+
+
 @pytest.mark.parametrize("name", list(SENSORS))
 def test_every_preset_makes_a_pair_with_an_exact_rigid_ground_truth(name):
     p = _pair(name)
@@ -75,13 +81,15 @@ def test_every_preset_makes_a_pair_with_an_exact_rigid_ground_truth(name):
     assert p.overlap == overlap_ratio(p.source, p.target, p.T_target_source, p.profile)
     assert p.info["overlap"] == p.overlap
     # the oracle: under T the source lies on the surfaces the target sensor sees (up to
-    # the sensor's noise), and a transform 2 deg / 20 cm off does not
+    # the source's own noise: the median |N(0, sigma)| is 0.67 sigma), and a transform
+    # 2 deg (about a horizontal axis: yaw alone keeps ground points on flat ground) and
+    # 10 cm off does not
     share, median = _surface_error(p, p.T_target_source)
-    assert share > 0.25 and median < 0.02
+    assert share > 0.25 and median < 0.005 + _noise_sigma(name, p.info["noise_scale"])
     W = np.eye(4)
     a = np.radians(2.0)
-    W[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
-    W[:3, 3] = [0.2, 0.0, 0.0]
+    W[:3, :3] = [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]]
+    W[:3, 3] = [0.1, 0.0, 0.1]
     wrong_share, _ = _surface_error(p, p.T_target_source @ W)
     assert wrong_share < 0.6 * share
 
