@@ -87,6 +87,15 @@ class NetworkConfig(BaseModel):
     # --- decoder ------------------------------------------------------------------
     decoder_hidden: int = Field(128, ge=1, description="width of the decoder's shared MLP and FC")
 
+    # --- pose heads ---------------------------------------------------------------
+    pose_head: Literal["regression", "procrustes"] = Field(
+        "regression", description="head whose pose the exported graph outputs: the paper's decoder or "
+                                  "the equivariant Procrustes head (model.network.procrustes_head)")
+    head_candidates: int = Field(256, ge=3, description="Procrustes head: feature matches kept")
+    head_seeds: int = Field(32, ge=1, description="Procrustes head: hypotheses")
+    head_inlier_factor: float = Field(1.5, gt=0, description="Procrustes head: inlier threshold / sample spacing")
+    head_min_spacing: float = Field(0.05, gt=0, description="Procrustes head: spacing floor in metres (voxel size)")
+
     @model_validator(mode="after")
     def _check(self) -> "NetworkConfig":
         if self.k >= self.n_points:
@@ -117,6 +126,7 @@ class NetworkConfig(BaseModel):
             "radius": p.radius,
             "length_scale": p.radius / 3.0,
             "coord_scale": _COORD_SCALE[p.name],
+            "head_min_spacing": p.voxel_size,
         }
         values.update(overrides)
         return cls(**values)

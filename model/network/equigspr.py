@@ -41,6 +41,7 @@ from .descriptor import PointDescriptor, PointNetDescriptor, SuppliedDescriptor
 from .egnn_layer import EquivariantGraphLayer
 from .graph import GraphBuilder, gather_slots_cf, slot_centre_cf, slot_graph, slot_mean_cf
 from .lrft import LowRankFeatureTransform
+from .procrustes_head import ProcrustesHead
 from .similarity import SimilarityMatcher
 
 __all__ = [
@@ -132,6 +133,8 @@ class EquiGSPR(nn.Module):
         self.lrft = LowRankFeatureTransform(config.n_points, config.rank, config.n_prime)
         self.matcher = SimilarityMatcher(config.temperature, config.rank, config.det_threshold, config.min_rank)
         self.decoder = PoseDecoder(config.lrft_width, config.decoder_hidden, config.coord_scale)
+        self.procrustes = ProcrustesHead(config.head_candidates, config.head_seeds, config.head_inlier_factor,
+                                         config.head_min_spacing)
 
     def forward(
         self,
@@ -170,8 +173,9 @@ class EquiGSPR(nn.Module):
 class OnnxWrapper(nn.Module):
     """Export view of :class:`EquiGSPR`: forward(source_points, target_points) ->
     (quaternion (B, 4), translation (B, 3), source_features (B, N, C), target_features (B, N, C)),
-    the ONNX contract's outputs (DESIGN.md). Descriptors may be passed for a model with
-    supplied descriptors."""
+    the ONNX contract's outputs (DESIGN.md). Descriptors are passed for a model with
+    supplied descriptors. The pose is the head named by ``config.pose_head``: the
+    paper's decoder or the Procrustes head on the features and input points."""
 
     output_names = ("quaternion", "translation", "source_features", "target_features")
 
@@ -187,6 +191,9 @@ class OnnxWrapper(nn.Module):
         target_descriptors: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         out = self.model(source_points, target_points, source_descriptors, target_descriptors)
+        if self.model.config.pose_head == "procrustes":
+            q, t = self.model.procrustes(source_points, target_points, out.source_features, out.target_features)
+            return q, t, out.source_features, out.target_features
         return out.quaternion, out.translation, out.source_features, out.target_features
 
 

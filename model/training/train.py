@@ -50,7 +50,8 @@ VAL_SEED_OFFSET = 1_000_000
 
 LOG_FIELDS = ["kind", "step", "time_s", "lr", "total", "rot", "trans", "reg", "feature", "feature_acc",
               "regression_rr", "regression_re_med", "regression_te_med",
-              "correspondence_rr", "correspondence_re_med", "correspondence_te_med", "inlier_ratio", "pool_size"]
+              "correspondence_rr", "correspondence_re_med", "correspondence_te_med",
+              "procrustes_rr", "procrustes_re_med", "procrustes_te_med", "inlier_ratio", "pool_size"]
 
 
 def git_commit() -> str:
@@ -241,22 +242,27 @@ def train_step(cfg: TrainConfig, net: EquiGSPR, opt: torch.optim.Optimizer, batc
 
 @torch.no_grad()
 def validate(net: EquiGSPR, batches: list[Batch], profile: str) -> dict[str, float]:
-    """RE / TE / RR of the regression head and of the correspondence solver (no ICP),
-    and the median ground-truth inlier share of the mutual feature matches."""
+    """RE / TE / RR of the regression head, the in-graph Procrustes head and the numpy
+    correspondence solver (no ICP), and the median ground-truth inlier share of the
+    mutual feature matches."""
     prof = get_profile(profile)
     net.eval()
-    res: dict[str, list] = {"regression": [], "correspondence": []}
+    res: dict[str, list] = {"regression": [], "correspondence": [], "procrustes": []}
     inliers = []
     for batch in batches:
         out = forward(net, batch)
         q = out.quaternion.double().numpy()
         t = out.translation.double().numpy()
+        qp, tp = net.procrustes(torch.from_numpy(batch.source), torch.from_numpy(batch.target),
+                                out.source_features, out.target_features)
+        qp, tp = qp.double().numpy(), tp.double().numpy()
         fs, ft = out.source_features.numpy(), out.target_features.numpy()
         for b in range(len(batch.source)):
             src, tgt, T = batch.source[b], batch.target[b], batch.T[b]
             T_reg = make_transform(quaternion_to_matrix(q[b]), t[b])
+            T_pro = make_transform(quaternion_to_matrix(qp[b]), tp[b])
             T_cor, _ = correspondence_pose(src, tgt, fs[b], ft[b], prof.voxel_size)
-            for name, Tp in (("regression", T_reg), ("correspondence", T_cor)):
+            for name, Tp in (("regression", T_reg), ("correspondence", T_cor), ("procrustes", T_pro)):
                 re, te = rotation_error_deg(Tp, T), translation_error_m(Tp, T)
                 res[name].append((re, te, prof.success(re, te)))
             i, j, _ = mutual_matches(fs[b], ft[b])
@@ -298,7 +304,7 @@ def plot_log(log_path: Path, png: Path) -> None:
     vrows = [r for r in rows if r["kind"] == "val"]
     if vrows:
         vs = [int(r["step"]) for r in vrows]
-        for key in ("regression_rr", "correspondence_rr", "inlier_ratio"):
+        for key in ("regression_rr", "correspondence_rr", "procrustes_rr", "inlier_ratio"):
             ys = [float(r[key]) if r.get(key) not in (None, "") else math.nan for r in vrows]
             axes[1].plot(vs, ys, marker="o", label=key)
         axes[1].set_ylim(0, 1)
@@ -364,7 +370,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
             writer.writerow({"kind": "val", "step": step, "time_s": round(time.time() - t_start, 1), **m})
             log_f.flush()
             print(f"step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items()), flush=True)
-            score = max(m["regression_rr"], m["correspondence_rr"]) + 1e-3 * m["inlier_ratio"]
+            score = max(m["regression_rr"], m["correspondence_rr"], m["procrustes_rr"]) + 1e-3 * m["inlier_ratio"]
             if score > state.best:
                 state.best = score
                 save_checkpoint(best_path, net, opt, cfg, state, m)
