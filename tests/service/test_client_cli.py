@@ -14,11 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.geometry.pointio import read_points, write_bin, write_npy
+from model.geometry.pointio import read_points, write_bin, write_npy, write_ply
 from model.geometry.preprocess import clean_points
 from model.geometry.transforms import make_transform, yaw_rotation
 from service import client_cli
-from service.client_cli import chain_poses, read_done, read_manifest, trajectory_drift, write_kitti_poses
+from service.client_batch import read_done, read_manifest
+from service.client_trajectory import chain_poses, trajectory_drift, write_kitti_poses
 from tests.service.test_client import LoopbackServer, StubState, centroid_transform, make_stub_app
 
 
@@ -163,7 +164,7 @@ def test_batch_killed_midway_keeps_what_it_wrote(stub, tmp_path: Path) -> None:
 
     import httpx
 
-    from service.client_cli import run_batch
+    from service.client_batch import run_batch
     from tests.service.test_client import ok_body
 
     server, state = stub
@@ -230,15 +231,26 @@ def test_batch_records_failures_and_goes_on(stub, tmp_path: Path, capsys) -> Non
     assert not missing["ok"] and missing["error"]["code"] == "bad_file"
     text = capsys.readouterr().out
     assert "succeeded 2" in text and "failed 2" in text and "422 too_few_points" in text and "bad_file" in text
-    # failed pairs are skipped on a plain rerun, run again (and replaced) with --retry-failed
+    # a plain rerun sends nothing, but does not hide the failures still in the output:
+    # it exits 1, says how many remain and how to retry them
     state.requests.clear()
-    assert client_cli.main(args) == 0 and state.requests == []
+    assert client_cli.main(args) == 1 and state.requests == []
+    text = capsys.readouterr().out
+    assert "4 already done, 0 run now" in text
+    assert "2 pair(s) skipped as done had failed in an earlier run" in text and "tiny.npy|t0.npy: 422" in text
+    assert "2 pair(s) of the manifest have no result, only a failure" in text and "--retry-failed" in text
     write_npy(tmp_path / "tiny.npy", np.ones((50, 3), np.float32) * np.arange(50, dtype=np.float32)[:, None])
     assert client_cli.main(args + ["--retry-failed"]) == 1  # nope.ply still missing
     recs = lines(out)
     assert sorted(r["id"] for r in recs) == sorted(["s0.npy|t0.npy", "s1.npy|t1.npy", "tiny.npy|t0.npy",
                                                     "nope.ply|t0.npy"])
     assert next(r for r in recs if r["id"] == "tiny.npy|t0.npy")["ok"]
+    assert "1 pair(s) of the manifest have no result" in capsys.readouterr().out
+    # once the last failure is retried with success, nothing is left: exit 0, and 0 again
+    write_ply(tmp_path / "nope.ply", np.ones((50, 3), np.float32) * np.arange(50, dtype=np.float32)[:, None])
+    assert client_cli.main(args + ["--retry-failed"]) == 0
+    assert all(r["ok"] for r in lines(out)) and len(lines(out)) == 4
+    assert client_cli.main(args) == 0
 
 
 def test_batch_needs_a_url() -> None:
