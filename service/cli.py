@@ -72,6 +72,26 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+#: help of the evaluate flags that model/training/evaluate.py declares without one
+_EVALUATE_HELP = {
+    "indoor_checkpoint": "indoor checkpoint (.pt) to evaluate with PyTorch (needs the train extra)",
+    "outdoor_checkpoint": "outdoor checkpoint (.pt) to evaluate with PyTorch (needs the train extra)",
+    "indoor_onnx": "indoor ONNX model to evaluate, e.g. service/models/indoor.onnx",
+    "outdoor_onnx": "outdoor ONNX model to evaluate, e.g. service/models/outdoor.onnx",
+    "pairs": "pairs.json of the real pairs (default ../shared/data/pairs.json)",
+    "seed": "seed of the random motions (default 0)",
+    "threads": "onnxruntime / torch threads (default 2)",
+    "no_progress": "no progress bar",
+}
+
+
+def _fill_help(parser: argparse.ArgumentParser, helps: dict[str, str]) -> None:
+    """Give the flags of ``parser`` that have no help text the one in ``helps`` (by dest)."""
+    for action in parser._actions:  # argparse has no public iterator over a parser's arguments
+        if not action.help and action.dest in helps:
+            action.help = helps[action.dest]
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="equigspr", description="Equi-GSPR point cloud registration")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -81,22 +101,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, help="TCP port (default EQUIGSPR_PORT or 8000)")
     s.set_defaults(func=_serve)
 
-    t = sub.add_parser("train", help="train a model (needs the train extra)")
-    t.add_argument("--config", type=Path, help="JSON or YAML file of TrainConfig fields")
-    t.add_argument("--profile", choices=["indoor", "outdoor"])
+    t = sub.add_parser("train", help="train a model (needs the train extra)",
+                       description="Train the network. Flags override the --config file's fields, which "
+                                   "override the defaults (model/training/config.py, TrainConfig).")
+    t.add_argument("--config", type=Path, help="JSON or YAML file of TrainConfig fields (e.g. configs/indoor.json)")
+    t.add_argument("--profile", choices=["indoor", "outdoor"], help="sensor profile the model is trained for")
     t.add_argument("--out", type=Path, help="run directory (checkpoints, log.csv, curve.png)")
-    t.add_argument("--steps", type=int)
-    t.add_argument("--batch-size", type=int)
-    t.add_argument("--lr", type=float)
-    t.add_argument("--train-pairs", type=int)
-    t.add_argument("--threads", type=int)
-    t.add_argument("--workers", type=int)
-    t.add_argument("--seed", type=int)
-    t.add_argument("--feature-weight", type=float)
-    t.add_argument("--data", choices=["synthetic", "3dmatch", "kitti", "json"])
-    t.add_argument("--data-root", type=Path)
-    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="any other TrainConfig field")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--steps", type=int, help="optimiser steps (the run resumes from --out's last.pt)")
+    t.add_argument("--batch-size", type=int, help="pairs per optimiser step")
+    t.add_argument("--lr", type=float, help="Adam learning rate")
+    t.add_argument("--train-pairs", type=int, help="synthetic pairs in the training pool")
+    t.add_argument("--threads", type=int, help="torch intra-op threads")
+    t.add_argument("--workers", type=int, help="processes generating the pair pool")
+    t.add_argument("--seed", type=int, help="seed of the data and the initial weights")
+    t.add_argument("--feature-weight", type=float, help="weight of the feature-matching loss (0: the paper's loss alone)")
+    t.add_argument("--data", choices=["synthetic", "3dmatch", "kitti", "json"],
+                   help="training data: generated scenes, or a real layout under --data-root")
+    t.add_argument("--data-root", type=Path, help="folder of the real data (with --data 3dmatch / kitti / json)")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="any other TrainConfig field (JSON value)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
     from service.client_cli import add_client_commands
@@ -105,15 +128,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     from model.training.evaluate import add_arguments as add_eval_arguments  # torch-free at import
 
-    e = sub.add_parser("evaluate", help="RE / TE / RR / F1 per solver on real pairs with random motions")
+    e = sub.add_parser("evaluate", help="RE / TE / RR / F1 per solver on real pairs with random motions",
+                       description="Evaluate ONNX models or checkpoints on the real pairs (--pairs), each under "
+                                   "--motions random rigid motions: RE / TE / RR / F1 per solver.")
     add_eval_arguments(e)
+    _fill_help(e, _EVALUATE_HELP)
     e.set_defaults(func=_evaluate)
 
-    x = sub.add_parser("export", help="checkpoint -> ONNX with a parity check (needs the train extra)")
-    x.add_argument("checkpoint", type=Path)
-    x.add_argument("-o", "--output", type=Path, required=True)
-    x.add_argument("--opset", type=int, default=17)
-    x.add_argument("--random", type=int, default=50, help="random inputs in the parity check")
+    x = sub.add_parser("export", help="checkpoint -> ONNX with a parity check (needs the train extra)",
+                       description="Export a checkpoint to ONNX (main and split encoder / head files) and "
+                                   "write nothing unless the ONNX outputs match PyTorch's.")
+    x.add_argument("checkpoint", type=Path, help="a training checkpoint (.pt), e.g. runs/indoor/best.pt")
+    x.add_argument("-o", "--output", type=Path, required=True, help="the ONNX file to write")
+    x.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    x.add_argument("--random", type=int, default=50, help="random inputs in the parity check (default 50)")
     x.add_argument("--pairs", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json",
                    help="pairs.json whose pairs of the model's profile join the parity check")
     x.add_argument("--version", help="model_version metadata (default: <profile>-step<N>)")
