@@ -30,11 +30,12 @@ def _pair(name: str, seed: int = 0, **options) -> SyntheticPair:
     return make_pair(SENSORS[name].profile, seed, sensor=name, **options)
 
 
-def _surface_error(pair: SyntheticPair, T: np.ndarray, n: int = 3000) -> tuple[float, float]:
+def _surface_error(pair: SyntheticPair, T: np.ndarray, n: int = 3000) -> tuple[float, float, float]:
     """Oracle: map source points by T into the target frame, then into the rebuilt scene's
     world, and cast rays at them from the target sensor. Returns (share of points whose
     ray hits the scene within 5 cm of them, median |hit distance - point distance| over
-    those). A right T puts most of the overlap on the surfaces the target sensor sees."""
+    those, their median distance from the target sensor). A right T puts most of the
+    overlap on the surfaces the target sensor sees."""
     scene = rebuild_scene(pair)
     P_t = np.asarray(pair.info["P_world_target"])
     src = pair.source[:: max(1, len(pair.source) // n)].astype(np.float64)
@@ -46,7 +47,9 @@ def _surface_error(pair: SyntheticPair, T: np.ndarray, n: int = 3000) -> tuple[f
                              np.random.default_rng(0))
     err = np.abs(hits.t - dist)
     on = np.isfinite(err) & (err < 0.05)
-    return float(on.mean()), float(np.median(err[on])) if on.any() else np.inf
+    if not on.any():
+        return 0.0, np.inf, np.inf
+    return float(on.mean()), float(np.median(err[on])), float(np.median(dist[on]))
 
 
 def test_preset_names_are_unique_and_refer_to_known_mounts_and_scenes():
@@ -62,10 +65,11 @@ def test_preset_names_are_unique_and_refer_to_known_mounts_and_scenes():
         _by_name((SENSORS["kinect"], dup))
 
 
-def _noise_sigma(name: str, scale: float) -> float:
-    """The preset's noise (range noise; RGB-D: depth noise at 2 m), times the pair's scale."""
+def _noise_sigma(name: str, scale: float, depth: float) -> float:
+    """The preset's noise (range noise; RGB-D: depth noise at ``depth``), times the pair's
+    scale."""
     s = SENSORS[name].sensor
-    return scale * (float(s.depth_sigma(2.0)) if hasattr(s, "depth_sigma") else s.range_noise)
+    return scale * (float(s.depth_sigma(depth)) if hasattr(s, "depth_sigma") else s.range_noise)
 
 
 @pytest.mark.parametrize("name", list(SENSORS))
@@ -84,13 +88,13 @@ def test_every_preset_makes_a_pair_with_an_exact_rigid_ground_truth(name):
     # the source's own noise: the median |N(0, sigma)| is 0.67 sigma), and a transform
     # 2 deg (about a horizontal axis: yaw alone keeps ground points on flat ground) and
     # 10 cm off does not
-    share, median = _surface_error(p, p.T_target_source)
-    assert share > 0.25 and median < 0.005 + _noise_sigma(name, p.info["noise_scale"])
+    share, median, depth = _surface_error(p, p.T_target_source)
+    assert share > 0.25 and median < 0.005 + _noise_sigma(name, p.info["noise_scale"], depth)
     W = np.eye(4)
     a = np.radians(2.0)
     W[:3, :3] = [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]]
     W[:3, 3] = [0.1, 0.0, 0.1]
-    wrong_share, _ = _surface_error(p, p.T_target_source @ W)
+    wrong_share, _, _ = _surface_error(p, p.T_target_source @ W)
     assert wrong_share < 0.6 * share
 
 
@@ -182,3 +186,59 @@ def test_named_sensors_must_fit_profile_split_scene_and_mount():
         draw_recipe("outdoor", 0, exclude_scenes=["moon"])
     with pytest.raises(ValueError):
         draw_recipe("outdoor", 0, scene="room")
+
+
+SCENE_SENSOR = {"room": "kinect", "office": "structure-sensor", "hall": "tls",
+                "street": "hdl32", "suburb": "pandar40", "park": "os1-64"}
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_every_scene_type_makes_a_pair_on_its_surfaces(scene):
+    assert set(SCENE_SENSOR) == set(SCENES)
+    p = make_pair(SCENES[scene].profile, 3, sensor=SCENE_SENSOR[scene], scene=scene)
+    assert p.info["scene"] == scene and is_rigid(p.T_target_source)
+    share, median, _ = _surface_error(p, p.T_target_source)
+    assert share > 0.25 and median < 0.03
+    assert type(rebuild_scene(p)) is type(SCENES[scene].build(np.random.default_rng(0)))
+
+
+def test_scene_types_differ_in_content():
+    """Primitive counts and extents differ between the scene types of a profile."""
+    rng = np.random.default_rng
+    size = {s: [len(SCENES[s].build(rng(i)).primitives) for i in range(3)] for s in SCENES}
+    assert np.mean(size["office"]) > np.mean(size["room"])
+    room = [SCENES["room"].build(rng(i)).room for i in range(3)]
+    hall = [SCENES["hall"].build(rng(i)).room for i in range(3)]
+    assert max(r[0] for r in room) <= 8.0 < min(h[0] for h in hall)
+    park = SCENES["park"].build(rng(0))
+    assert park.open_ground and not SCENES["street"].build(rng(0)).open_ground
+
+
+def test_exclude_scenes_leaves_a_scene_type_out():
+    for profile, left_out in (("indoor", "office"), ("indoor", "hall"), ("outdoor", "park")):
+        drawn = [draw_recipe(profile, s, exclude_scenes=[left_out]) for s in range(300)]
+        assert all(r.scene != left_out for r in drawn)
+        assert {r.scene for r in drawn} == {n for n, t in SCENES.items() if t.profile == profile} - {left_out}
+    # the TLS still scans offices when halls are left out; with both gone it is never drawn
+    assert any(r.preset.name == "tls" for r in (draw_recipe("indoor", s, exclude_scenes=["hall"])
+                                                for s in range(100)))
+    assert all(r.preset.name != "tls" for r in (draw_recipe("indoor", s, exclude_scenes=["hall", "office"])
+                                                for s in range(100)))
+
+
+def test_tls_stations_elevation_field_and_level():
+    p = _pair("tls", 2)
+    assert 3.0 <= p.info["distance"] <= 12.0 and p.info["scene"] in ("hall", "office")
+    for cloud, key in ((p.source, "P_world_source"), (p.target, "P_world_target")):
+        c = cloud.astype(np.float64)
+        el = np.degrees(np.arctan2(c[:, 2], np.hypot(c[:, 0], c[:, 1])))
+        assert el.min() >= -60.5 and el.max() > 60.0  # the tripod's blind cone; up to the ceiling
+        assert _tilt_deg(p.info[key]) < 0.1  # levelled: z up
+        h = np.asarray(p.info[key])[2, 3]
+        assert MOUNTS["tripod"].height[0] <= h <= MOUNTS["tripod"].height[1]
+
+
+@pytest.mark.parametrize("name", ["tls", "realsense-d435"])
+def test_indoor_overlap_option_down_to_a_quarter(name):
+    p = make_pair("indoor", 4, sensor=name, min_overlap=0.25, max_overlap=0.45)
+    assert 0.25 <= p.overlap <= 0.45

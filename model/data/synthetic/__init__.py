@@ -20,14 +20,15 @@ One module per concept:
 | ``primitives`` | analytic primitives (box, cylinder, ellipsoid, plane), rigid helpers |
 | ``raycast`` | batched nearest-hit ray casting, ``Scene`` |
 | ``furniture`` | indoor furniture pieces and clutter |
-| ``scenes_indoor`` / ``scenes_outdoor`` | scene builders |
-| ``cameras`` / ``lidars`` | simulated sensors |
+| ``scenes_indoor`` / ``scenes_office_hall`` | indoor scene builders (room; office, hall) |
+| ``outdoor_objects`` / ``scenes_outdoor`` | outdoor objects, scene builders (street, suburb, park) |
+| ``cameras`` / ``lidars`` / ``terrestrial`` | simulated sensors |
 | ``trajectories`` | sensor poses: hand-held camera path, vehicle pose |
 | ``trajectories`` | also the mounts (``Mount``, ``MOUNTS``) |
 | ``sensors`` | the sensor presets (``SensorPreset``, ``SENSORS``) |
 | ``scene_types`` | the scene types (``SceneType``, ``SCENES``) |
 | ``synthetic_pair`` | ``SyntheticPair``, overlap |
-| ``pairs_indoor`` / ``pairs_outdoor`` / ``pairs`` | pair makers, ``make_pair`` |
+| ``pairs_indoor`` / ``pairs_tls`` / ``pairs_outdoor`` / ``pairs`` | pair makers, ``make_pair`` |
 
 Ground truth: each scan is produced in the world and expressed in its sensor's frame
 ``P_world_sensor``; ``T_target_source = inv(P_world_target) @ P_world_source``, exact in
@@ -49,11 +50,14 @@ from model.data.synthetic.lidars import (
 from model.data.synthetic.pairs import GENERATOR_VERSION, PairRecipe, draw_recipe, make_pair, rebuild_scene
 from model.data.synthetic.pairs_indoor import make_indoor_pair
 from model.data.synthetic.pairs_outdoor import make_outdoor_pair
+from model.data.synthetic.pairs_tls import make_tls_pair
 from model.data.synthetic.primitives import Primitive, box, cylinder, ellipsoid, plane
 from model.data.synthetic.raycast import Hits, RayCaster, Scene
 from model.data.synthetic.scene_types import SCENES, SceneType
 from model.data.synthetic.scenes_indoor import IndoorScene
-from model.data.synthetic.scenes_outdoor import OutdoorScene
+from model.data.synthetic.scenes_office_hall import HallScene, OfficeScene
+from model.data.synthetic.scenes_outdoor import OutdoorScene, ParkScene, SuburbScene
+from model.data.synthetic.terrestrial import TerrestrialScanner
 from model.data.synthetic.sensors import SENSORS, SPLITS, SensorPreset, presets
 from model.data.synthetic.synthetic_pair import OVERLAP_DISTANCE, OVERLAP_VOXEL, SyntheticPair, overlap_ratio
 from model.data.synthetic.trajectories import MOUNTS, Mount
@@ -91,6 +95,12 @@ __all__ = [
     "overlap_ratio",
     "make_indoor_pair",
     "make_outdoor_pair",
+    "make_tls_pair",
+    "OfficeScene",
+    "HallScene",
+    "SuburbScene",
+    "ParkScene",
+    "TerrestrialScanner",
     "make_pair",
     "rebuild_scene",
     "box",

@@ -10,6 +10,7 @@ import numpy as np
 
 from model.data.synthetic.pairs_indoor import make_indoor_pair
 from model.data.synthetic.pairs_outdoor import make_outdoor_pair
+from model.data.synthetic.pairs_tls import make_tls_pair
 from model.data.synthetic.raycast import Scene
 from model.data.synthetic.scene_types import SCENES, scene_type
 from model.data.synthetic.seeds import rng_stream
@@ -119,9 +120,11 @@ def make_pair(
         exclude_scenes: scene types never drawn (leave-one-scene-type-out training);
             sensors that scan only those are not drawn either.
         **options: passed to the pair maker (``make_indoor_pair``: min_overlap,
-            max_overlap, ...; ``make_outdoor_pair``: min_distance, max_distance,
+            max_overlap, ...; ``make_tls_pair``: min_overlap, max_overlap, min_distance,
+            max_distance; ``make_outdoor_pair``: min_distance, max_distance,
             min_yaw_deg, max_yaw_deg, max_tilt_deg, min_overlap, ...), over the preset's
-            defaults. A ``camera`` / ``lidar`` option replaces the preset's sensor model.
+            defaults. A ``camera`` / ``lidar`` / ``scanner`` option replaces the preset's sensor
+            model.
 
     Returns:
         The pair; ``info`` adds sensor, split, scene, mount, noise_scale, overlap, distance
@@ -142,6 +145,9 @@ def make_pair(
     elif preset.kind == "lidar":
         opts.setdefault("lidar", preset.scaled_sensor(r.noise_scale))
         pair = make_outdoor_pair(seed, mount=MOUNTS[r.mount], scene_type=r.scene, **opts)
+    elif preset.kind == "tls":
+        opts.setdefault("scanner", preset.scaled_sensor(r.noise_scale))
+        pair = make_tls_pair(seed, scene_type=r.scene, mount=MOUNTS[r.mount], **opts)
     else:
         raise ValueError(f"preset kind {preset.kind!r} has no pair maker")
     pair.info.update({

@@ -273,6 +273,16 @@ def _local_normal(kind: str, x: np.ndarray, s: np.ndarray) -> np.ndarray:
         return n / np.maximum(np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), np.float32(1e-12))
 
 
+def group_tiles(tile: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For rays labelled by tile id (n,): a permutation putting them in tile order, and per
+    non-empty tile its start and count in that order (``RayCaster.cast``'s layout)."""
+    order = np.argsort(tile, kind="stable")
+    counts = np.bincount(tile)
+    counts = counts[counts > 0]
+    starts = np.cumsum(counts) - counts
+    return order, starts, counts
+
+
 def grid_tiles(rows: int, cols: int, tile_rows: int, tile_cols: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For a rows x cols ray grid: a permutation putting rays in tile order, and per tile
     its start and count in that order."""

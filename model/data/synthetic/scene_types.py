@@ -10,6 +10,7 @@ import numpy as np
 
 from model.data.synthetic.raycast import Scene
 from model.data.synthetic.scenes_indoor import IndoorScene
+from model.data.synthetic.scenes_office_hall import HallScene, OfficeScene
 from model.data.synthetic.scenes_outdoor import OutdoorScene, ParkScene, SuburbScene
 from model.data.synthetic.synthetic_pair import Profile
 
@@ -29,6 +30,11 @@ SCENES: dict[str, SceneType] = {
     for s in (
         SceneType("room", "indoor", IndoorScene.random,
                   "a furnished room 3-8 m (3DMatch-like): shelves, cabinets, sofas, tables, clutter"),
+        SceneType("office", "indoor", OfficeScene.random,
+                  "an open-plan office 8-15 m: desk clusters with partitions along an aisle, cabinets, "
+                  "ceiling panels"),
+        SceneType("hall", "indoor", HallScene.random,
+                  "a hall 10-30 m across, 4-10 m high: warehouse racks, a lobby or a large open-plan office"),
         SceneType("street", "outdoor", OutdoorScene.random,
                   "an urban canyon (KITTI-like): building rows, sidewalks, poles, trees, parked cars"),
         SceneType("suburb", "outdoor", SuburbScene.random,

@@ -10,6 +10,8 @@ indoor (RGB-D fragments, hand-held)
     kinect (train): Kinect v1 structured light, 640x480, fx 585, 0.3-4 m.
     realsense-d435 (train): active stereo, fx 385 (wider field), 0.2-6 m, noisier.
     structure-sensor (train): structured light, fx 570, 0.4-3.5 m.
+    tls (train, tripod): a terrestrial laser scanner, 360 x -60..+90 deg, 2 mm noise, in
+    halls 10-30 m across and offices; stations 3-12 m apart.
     azure-kinect-nfov (heldout): time of flight, 640x576, fx 504, 0.5-3.9 m, noise linear
     in depth, no projector shadow, flying pixels at depth edges.
 
@@ -40,6 +42,7 @@ from model.data.synthetic.lidars import (
     SpinningLidar,
 )
 from model.data.synthetic.synthetic_pair import Profile
+from model.data.synthetic.terrestrial import TerrestrialScanner
 
 Split = Literal["train", "heldout"]
 SPLITS: tuple[str, ...] = ("train", "heldout")
@@ -86,7 +89,8 @@ def _lidar(elevations, n_azimuth: int, **kw: Any) -> SpinningLidar:
     return SpinningLidar(elevations_deg=tuple(float(e) for e in elevations), n_azimuth=n_azimuth, **kw)
 
 
-_RGBD_SCENES = ("room",)
+_RGBD_SCENES = ("room", "office")
+_TLS_SCENES = ("hall", "office")
 _LIDAR_SCENES = ("street", "suburb", "park")
 
 _PRESETS: tuple[SensorPreset, ...] = (
@@ -95,12 +99,14 @@ _PRESETS: tuple[SensorPreset, ...] = (
                  frames=(30, 80), noise_scale=(0.8, 1.3)),
     SensorPreset("realsense-d435", "indoor", "train", "rgbd",
                  DepthCamera(fx=385.0, fy=385.0, cx=320.0, cy=240.0, min_depth=0.2, max_depth=6.0, baseline=0.05,
-                             noise_a=0.001, noise_b=0.004, noise_z0=0.0, dropout=0.03, grazing_deg=(65.0, 85.0)),
+                             noise_a=0.001, noise_b=0.003, noise_z0=0.0, dropout=0.03, grazing_deg=(65.0, 85.0)),
                  ("handheld",), _RGBD_SCENES, frames=(30, 80), noise_scale=(0.8, 1.3)),
     SensorPreset("structure-sensor", "indoor", "train", "rgbd",
                  DepthCamera(fx=570.0, fy=570.0, cx=320.0, cy=240.0, min_depth=0.4, max_depth=3.5, baseline=0.065,
                              noise_a=0.0015, noise_b=0.0025, dropout=0.02),
                  ("handheld",), _RGBD_SCENES, frames=(30, 80), noise_scale=(0.8, 1.3)),
+    SensorPreset("tls", "indoor", "train", "tls", TerrestrialScanner(), ("tripod",), _TLS_SCENES,
+                 noise_scale=(0.7, 2.0)),
     # indoor, heldout
     SensorPreset("azure-kinect-nfov", "indoor", "heldout", "rgbd",
                  DepthCamera(width=640, height=576, fx=504.0, fy=504.0, cx=320.0, cy=288.0, min_depth=0.5,
