@@ -69,17 +69,6 @@ class RegisterRequest(RegisterOptions):
     target: PointArray = Field(description="the fixed cloud (its frame is the pose's target frame)")
 
 
-class RegisterUpload(BaseModel):
-    """`POST /register` as multipart/form-data (documentation of the form; parsed by hand)."""
-
-    source: bytes = Field(json_schema_extra={"format": "binary"},
-                          description="source cloud file: .ply, .pcd, .npy or KITTI .bin (by extension, else sniffed)")
-    target: bytes = Field(json_schema_extra={"format": "binary"}, description="target cloud file, as `source`")
-    profile: Optional[ProfileName] = None
-    refine: Optional[bool] = None
-    solver: Optional[SolverName] = None
-
-
 class BatchRequest(BaseModel):
     """`POST /register/batch`: several registrations in one request (bounded by `max_batch_pairs`)."""
 

@@ -242,3 +242,29 @@ def test_tls_stations_elevation_field_and_level():
 def test_indoor_overlap_option_down_to_a_quarter(name):
     p = make_pair("indoor", 4, sensor=name, min_overlap=0.25, max_overlap=0.45)
     assert 0.25 <= p.overlap <= 0.45
+
+
+@pytest.mark.parametrize("name", ["livox-rosette", "livox-random"])
+def test_livox_points_fill_a_forward_circular_field(name):
+    lv = SENSORS[name].sensor
+    p = _pair(name, 2)
+    for cloud in (p.source, p.target):
+        c = cloud.astype(np.float64)
+        off_axis = np.degrees(np.arccos(np.clip(c[:, 0] / np.linalg.norm(c, axis=1), -1, 1)))
+        assert off_axis.max() <= lv.fov_deg / 2 + 1e-3 and np.percentile(off_axis, 99) > 0.8 * lv.fov_deg / 2
+        around = np.degrees(np.arctan2(c[:, 2], c[:, 1]))  # every direction around the axis is covered
+        assert np.histogram(around, bins=12, range=(-180, 180))[0].min() > 0
+    assert abs(p.info["yaw_deg"]) <= 30.0
+    # the integration time sets the ray count: no more points than rate x longest time
+    assert len(p.source) <= lv.rate_hz * lv.integration_s[1]
+
+
+def test_livox_rosette_is_non_repetitive():
+    """Longer integration covers more of the field: the share of occupied 1-deg cells grows."""
+    lv = SENSORS["livox-rosette"].sensor
+    rng = np.random.default_rng(0)
+    cover = []
+    for seconds in (0.05, 0.2, 0.5):
+        a = np.degrees(lv.pattern_angles(rng, int(lv.rate_hz * seconds)))
+        cover.append(len(np.unique(np.floor(a).astype(int), axis=0)))
+    assert cover[0] < cover[1] < cover[2]

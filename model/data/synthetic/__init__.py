@@ -22,7 +22,7 @@ One module per concept:
 | ``furniture`` | indoor furniture pieces and clutter |
 | ``scenes_indoor`` / ``scenes_office_hall`` | indoor scene builders (room; office, hall) |
 | ``outdoor_objects`` / ``scenes_outdoor`` | outdoor objects, scene builders (street, suburb, park) |
-| ``cameras`` / ``lidars`` / ``terrestrial`` | simulated sensors |
+| ``cameras`` / ``lidars`` / ``terrestrial`` / ``livox`` | simulated sensors |
 | ``trajectories`` | sensor poses: hand-held camera path, vehicle pose |
 | ``trajectories`` | also the mounts (``Mount``, ``MOUNTS``) |
 | ``sensors`` | the sensor presets (``SensorPreset``, ``SENSORS``) |
@@ -47,6 +47,7 @@ from model.data.synthetic.lidars import (
     LidarScan,
     SpinningLidar,
 )
+from model.data.synthetic.livox import LivoxLidar
 from model.data.synthetic.pairs import GENERATOR_VERSION, PairRecipe, draw_recipe, make_pair, rebuild_scene
 from model.data.synthetic.pairs_indoor import make_indoor_pair
 from model.data.synthetic.pairs_outdoor import make_outdoor_pair
@@ -101,6 +102,7 @@ __all__ = [
     "SuburbScene",
     "ParkScene",
     "TerrestrialScanner",
+    "LivoxLidar",
     "make_pair",
     "rebuild_scene",
     "box",

@@ -63,7 +63,7 @@ def _car_poses(scene: OutdoorScene, rng: np.random.Generator, mrng: np.random.Ge
 
 
 def _handheld_poses(scene: OutdoorScene, rng: np.random.Generator, m: Mount, min_distance: float,
-                    max_distance: float, min_yaw: float, max_yaw: float):
+                    max_distance: float, min_yaw: float, max_yaw: float, look_along_path: bool):
     """(P0, P1, None, yaw difference) of a pedestrian's sensor, or None where a pose is blocked."""
     walk = scene.walk_half_width
     x0, y0 = rng.uniform(-5, 5), rng.uniform(-walk, walk)
@@ -75,7 +75,7 @@ def _handheld_poses(scene: OutdoorScene, rng: np.random.Generator, m: Mount, min
     x1, y1 = x0 + dist * math.cos(ang), y0 + dist * math.sin(ang)
     if abs(y1) > walk:
         return None
-    yaw0 = rng.uniform(0, 2 * np.pi)
+    yaw0 = ang + rng.normal(0, np.radians(15.0)) if look_along_path else rng.uniform(0, 2 * np.pi)
     dyaw = _yaw_difference(rng, min_yaw, max_yaw, normal=False)
     h0, h1 = rng.uniform(*m.height, 2)
     P0 = handheld_pose(scene, x0, y0, yaw0, rng, h0, m.max_tilt_deg)
@@ -99,6 +99,7 @@ def make_outdoor_pair(
     mount: Mount | None = None,
     sensor_height: float | None = None,
     max_tilt_deg: float | None = None,
+    look_along_path: bool = False,
     scene_type: str = "street",
     min_overlap: float = 0.0,
     max_overlap: float = 1.0,
@@ -117,6 +118,8 @@ def make_outdoor_pair(
             (along the street, or anywhere on open ground), turns by a magnitude uniform in
             [min_yaw_deg, max_yaw_deg], and tilts each scan; its sensor has no ego vehicle.
         sensor_height, max_tilt_deg: override the mount's height (fixed) and tilt.
+        look_along_path: hand-held: the first scan looks where the operator walks (+-15
+            deg) instead of anywhere (forward-looking sensors).
         max_yaw_deg: default the mount's.
         scene_type: an outdoor name in ``SCENES``.
         min_overlap, max_overlap: scans are redrawn until the overlap lies in range.
@@ -149,7 +152,8 @@ def make_outdoor_pair(
             if m.vehicle:
                 poses = _car_poses(scene, rng, mrng, m, min_distance, max_distance, min_yaw, max_yaw)
             else:
-                poses = _handheld_poses(scene, rng, m, min_distance, max_distance, min_yaw, max_yaw)
+                poses = _handheld_poses(scene, rng, m, min_distance, max_distance, min_yaw, max_yaw,
+                                        look_along_path)
             if poses is None:
                 continue
             P0, P1, ego_R, dyaw = poses

@@ -23,6 +23,9 @@ outdoor (LiDAR sweeps, car or hand-held / backpack)
     vlp16 (heldout, car or hand-held): Velodyne VLP-16, +-15 deg.
     ouster-os0-128-handheld (heldout): 128 beams, +-45 deg, hand-held, tilts up to 30 deg,
     scans 3-14 m and 20-170 deg apart.
+    livox-rosette, livox-random (heldout, car or hand-held): Livox-like forward-looking
+    70 deg circular field, a non-repetitive rosette or random pattern integrated over
+    0.1-0.5 s; scans that look the same way (headings within 30 deg).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from model.data.synthetic.lidars import (
     VLP16_ELEVATIONS_DEG,
     SpinningLidar,
 )
+from model.data.synthetic.livox import LivoxLidar
 from model.data.synthetic.synthetic_pair import Profile
 from model.data.synthetic.terrestrial import TerrestrialScanner
 
@@ -93,6 +97,9 @@ _RGBD_SCENES = ("room", "office")
 _TLS_SCENES = ("hall", "office")
 _LIDAR_SCENES = ("street", "suburb", "park")
 
+#: a forward-looking sensor: scans that look the same way, so that they overlap
+_LIVOX_OPTIONS = {"look_along_path": True, "max_yaw_deg": 30.0, "min_overlap": 0.05}
+
 _PRESETS: tuple[SensorPreset, ...] = (
     # indoor, train
     SensorPreset("kinect", "indoor", "train", "rgbd", DepthCamera(), ("handheld",), _RGBD_SCENES,
@@ -135,6 +142,10 @@ _PRESETS: tuple[SensorPreset, ...] = (
                  ("handheld",), _LIDAR_SCENES, noise_scale=(0.7, 1.5),
                  options={"min_distance": 3.0, "max_distance": 14.0, "min_yaw_deg": 20.0, "max_yaw_deg": 170.0,
                           "max_tilt_deg": 30.0}),
+    SensorPreset("livox-rosette", "outdoor", "heldout", "lidar", LivoxLidar(pattern="rosette"),
+                 ("car", "handheld"), _LIDAR_SCENES, noise_scale=(0.7, 1.5), options=_LIVOX_OPTIONS),
+    SensorPreset("livox-random", "outdoor", "heldout", "lidar", LivoxLidar(pattern="random"),
+                 ("car", "handheld"), _LIDAR_SCENES, noise_scale=(0.7, 1.5), options=_LIVOX_OPTIONS),
 )
 
 
