@@ -237,19 +237,26 @@ def test_ply_integer_and_float_xyz(dtype: str) -> None:
         assert _equal(read_points(data, fmt="ply"), pts)
 
 
-@pytest.mark.filterwarnings("ignore:loadtxt")  # plyfile parsing empty ascii lists
 @pytest.mark.parametrize("text", [False, True], ids=["binary", "ascii"])
 def test_ply_vertex_after_another_element_and_with_list_property(text: bool) -> None:
     pts = _cloud(40)
-    # Element before the vertex, then a vertex with a list property: the plyfile path.
     cams = np.array([(1.0, 2.0), (3.0, 4.0)], dtype=[("u", "f4"), ("v", "f4")])
+    # a vertex with a list property of varying length after x, y, z: ascii reads the
+    # coordinates' columns; binary cannot locate the rows without a per-row scan
     v = np.empty(len(pts), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("tags", "O")])
     v["x"], v["y"], v["z"] = pts.T
     v["tags"] = [np.arange(i % 3, dtype=np.int32) for i in range(len(pts))]
     data = _ply_bytes([PlyElement.describe(cams, "camera"), PlyElement.describe(v, "vertex")],
                       text)
+    if text:
+        assert _equal(read_points(data), pts)
+    else:
+        _raises(data, "element 'vertex' has lists of varying length .*'tags'")
+    # the same list with one length in every row is read (as a fixed-size record)
+    v["tags"] = [np.arange(2, dtype=np.int32) for _ in range(len(pts))]
+    data = _ply_bytes([PlyElement.describe(cams, "camera"), PlyElement.describe(v, "vertex")], text)
     assert _equal(read_points(data), pts)
-    # Element before the vertex without lists: binary takes the offset, ascii plyfile.
+    # Element before the vertex without lists: binary takes the offset, ascii skips its lines.
     plain = np.empty(len(pts), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
     plain["x"], plain["y"], plain["z"] = pts.T
     data = _ply_bytes([PlyElement.describe(cams, "camera"),

@@ -9,11 +9,13 @@ import numpy as np
 from .detect import MAX_HEADER_BYTES, wrong_format_hint
 from .errors import PointCloudFormatError, format_error
 from .fields import XYZ, xyz_from_fields
+from .limits import NO_LIMITS, CloudHeader, ReadLimits
 
-__all__ = ["read_npy"]
+__all__ = ["read_npy", "probe_npy"]
 
 
-def read_npy(view: memoryview) -> np.ndarray:
+def _plan(view: memoryview, limits: ReadLimits) -> tuple[tuple, bool, np.dtype, int]:
+    """(shape, fortran order, dtype, data offset), checked against the body and the limits."""
     prefix = bytes(view[:MAX_HEADER_BYTES])
     if not prefix.startswith(b"\x93NUMPY"):
         pickled = prefix[:1] == b"\x80"
@@ -53,12 +55,36 @@ def read_npy(view: memoryview) -> np.ndarray:
         kinds = {dtype.kind}
     if not kinds <= {"f", "i", "u"}:
         raise format_error("npy", f"dtype {dtype} is not an integer or floating-point type")
+    if any(int(d) < 0 for d in shape):
+        raise format_error("npy", f"bad header: shape {shape} has a negative dimension")
+    limits.check_points("npy", int(shape[0]))
 
     count = int(np.prod(shape, dtype=np.int64)) if shape else 1
     need = count * dtype.itemsize
     if need > len(view) - body:
         raise format_error("npy", f"truncated: shape {shape} of {dtype} needs {need} bytes, but only "
                    f"{len(view) - body} follow the header")
+    if need < len(view) - body:
+        raise format_error("npy", f"the file holds {len(view) - body - need} bytes after the {shape} array "
+                           "its header declares; fix the header's shape")
+    return shape, fortran, dtype, body
+
+
+def _decode_bytes(shape: tuple, fortran: bool, dtype: np.dtype) -> int:
+    # a Fortran-order array is copied once into C order on the way to float32
+    return int(np.prod(shape, dtype=np.int64)) * dtype.itemsize if fortran else 0
+
+
+def probe_npy(view: memoryview) -> CloudHeader:
+    """The row count and decode size the header declares (checked against the body)."""
+    shape, fortran, dtype, _ = _plan(view, NO_LIMITS)
+    return CloudHeader("npy", int(shape[0]), _decode_bytes(shape, fortran, dtype))
+
+
+def read_npy(view: memoryview, limits: ReadLimits = NO_LIMITS) -> np.ndarray:
+    shape, fortran, dtype, body = _plan(view, limits)
+    limits.check(CloudHeader("npy", int(shape[0]), _decode_bytes(shape, fortran, dtype)), "the array")
+    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
     flat = np.frombuffer(view, dtype=dtype, count=count, offset=body)
     if dtype.names is not None:
         return xyz_from_fields(flat)

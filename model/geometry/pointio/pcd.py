@@ -7,12 +7,13 @@ import struct
 
 import numpy as np
 
-from .ascii_rows import ascii_shape_message, loadtxt
+from .ascii_rows import ascii_decode_bytes, ascii_shape_message, is_blank, loadtxt, skip_lines
 from .detect import MAX_HEADER_BYTES, wrong_format_hint
 from .errors import format_error
 from .fields import XYZ, xyz_from_fields
+from .limits import NO_LIMITS, CloudHeader, ReadLimits
 
-__all__ = ["read_pcd", "PCD_ENCODINGS"]
+__all__ = ["read_pcd", "probe_pcd", "PCD_ENCODINGS"]
 
 # LZF's longest back-reference encodes 264 bytes in 3, so no valid block expands by
 # more than 88x; a larger declared size is corruption, not a reason to allocate it.
@@ -121,40 +122,93 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
     return _PcdHeader(fields, sizes, types, counts, points, encoding, pos)
 
 
-def read_pcd(view: memoryview) -> np.ndarray:
+def _ascii_counts(h: _PcdHeader) -> dict[int, list[int]]:
+    # PCL's reader expects tokens for "_" padding fields, its writer emits none:
+    # accept rows with or without them ({values per row: values per field}).
+    return {sum(h.counts): h.counts,
+            sum(0 if f == "_" else c for f, c in zip(h.fields, h.counts)):
+                [0 if f == "_" else c for f, c in zip(h.fields, h.counts)]}
+
+
+def _plan(view: memoryview, limits: ReadLimits) -> tuple[_PcdHeader, int]:
+    """The header, checked against the body and the limits; and the decode size."""
     h = _parse_pcd_header(view)
+    limits.check_points("pcd", h.points)  # before the body is looked at
     n = h.points
     remaining = len(view) - h.body
-    widths = [s * c for s, c in zip(h.sizes, h.counts)]  # bytes per point per field
-    point_size = sum(widths)
-    ix = [h.fields.index(a) for a in XYZ]
-
+    point_size = sum(s * c for s, c in zip(h.sizes, h.counts))
     if h.encoding == "ascii":
-        # PCL's reader expects tokens for "_" padding fields, its writer emits none:
-        # accept rows with or without them.
-        counts = {sum(h.counts): h.counts,
-                  sum(0 if f == "_" else c for f, c in zip(h.fields, h.counts)):
-                      [0 if f == "_" else c for f, c in zip(h.fields, h.counts)]}
-        cols = sum(h.counts)
+        counts = _ascii_counts(h)
         least = min(counts) * n * 2
         if least > remaining + 1:
             raise format_error("pcd", f"truncated ascii body: {n} points of {min(counts)} values need "
-                       f"at least {least} bytes, but only {remaining} follow the header")
-        if n == 0:
-            return np.empty((0, 3), dtype=np.float32)
+                               f"at least {least} bytes, but only {remaining} follow the header")
+        end = skip_lines(view, h.body, n)
+        if end >= 0 and not is_blank(view, end):
+            raise format_error("pcd", f"the ascii body holds more rows than the header declares ({n} points); "
+                               "fix WIDTH, HEIGHT and POINTS")
+        decode = ascii_decode_bytes((end if end >= 0 else len(view)) - h.body, n, max(counts))
+    elif h.encoding == "binary":
+        if n * point_size > remaining:
+            raise format_error("pcd", f"truncated binary body: the header declares {n} points of "
+                               f"{point_size} bytes ({n * point_size} bytes), but only {remaining} "
+                               "bytes follow the header")
+        if n * point_size < remaining:
+            extra = remaining - n * point_size
+            what = f"{extra // point_size} points" if extra % point_size == 0 else f"{extra} bytes"
+            raise format_error("pcd", f"the binary body holds {what} more than the header declares ({n} points); "
+                               "fix WIDTH, HEIGHT and POINTS")
+        decode = 0
+    else:
+        decode = 0 if n == 0 else _compressed_size(view, h, remaining, point_size)
+    return h, decode
+
+
+def _compressed_size(view: memoryview, h: _PcdHeader, remaining: int, point_size: int) -> int:
+    """Bytes a binary_compressed body decodes through: its compressed and raw blocks."""
+    n = h.points
+    if remaining < 8:
+        raise format_error("pcd", "truncated binary_compressed body: the 8-byte size prefix is missing")
+    csize, usize = struct.unpack_from("<II", view, h.body)
+    if csize > remaining - 8:
+        raise format_error("pcd", f"truncated binary_compressed body: the block is {csize} bytes "
+                           f"but only {remaining - 8} follow")
+    unpadded = sum(0 if f == "_" else s * c for f, s, c in zip(h.fields, h.sizes, h.counts))
+    if usize not in (n * point_size, n * unpadded):
+        raise format_error("pcd", f"corrupt binary_compressed body: the header declares {n} points "
+                           f"of {point_size} bytes ({n * point_size} bytes) but the block says it "
+                           f"holds {usize} bytes")
+    if usize > _LZF_MAX_RATIO * csize + 64:
+        raise format_error("pcd", f"corrupt binary_compressed body: {csize} compressed bytes cannot "
+                           f"hold {usize} bytes (LZF expands at most {_LZF_MAX_RATIO}x)")
+    return csize + usize
+
+
+def probe_pcd(view: memoryview) -> CloudHeader:
+    """The point count and decode size the header declares (checked against the body)."""
+    h, decode = _plan(view, NO_LIMITS)
+    return CloudHeader("pcd", h.points, decode)
+
+
+def read_pcd(view: memoryview, limits: ReadLimits = NO_LIMITS) -> np.ndarray:
+    h, decode = _plan(view, limits)
+    limits.check(CloudHeader("pcd", h.points, decode), f"the {h.encoding} body")
+    n = h.points
+    widths = [s * c for s, c in zip(h.sizes, h.counts)]  # bytes per point per field
+    point_size = sum(widths)
+    ix = [h.fields.index(a) for a in XYZ]
+    if n == 0:
+        return np.empty((0, 3), dtype=np.float32)
+
+    if h.encoding == "ascii":
+        counts = _ascii_counts(h)
         table = loadtxt(view[h.body:], n, "pcd")
         if table.shape[0] != n or table.shape[1] not in counts:
-            raise format_error("pcd", ascii_shape_message(table, n, cols, "point"))
+            raise format_error("pcd", ascii_shape_message(table, n, sum(h.counts), "point"))
         starts = np.cumsum([0] + counts[table.shape[1]])
         return np.ascontiguousarray(table[:, [starts[i] for i in ix]], dtype=np.float32)
 
     if h.encoding == "binary":
-        if n * point_size > remaining:
-            raise format_error("pcd", f"truncated binary body: the header declares {n} points of "
-                       f"{point_size} bytes ({n * point_size} bytes), but only {remaining} "
-                       "bytes follow the header")
-        if n == 0:
-            return np.empty((0, 3), dtype=np.float32)
         offsets = np.cumsum([0] + widths)
         rec_dtype = np.dtype({"names": list(XYZ),
                               "formats": [h.dtype_of(i) for i in ix],
@@ -165,37 +219,20 @@ def read_pcd(view: memoryview) -> np.ndarray:
 
     # binary_compressed: uint32 compressed size, uint32 raw size, then one LZF block
     # holding each field's values for all points, field after field (PCL layout).
-    if n == 0:
-        return np.empty((0, 3), dtype=np.float32)
-    if remaining < 8:
-        raise format_error("pcd", "truncated binary_compressed body: the 8-byte size prefix is missing")
-    csize, usize = struct.unpack_from("<II", view, h.body)
-    if csize > remaining - 8:
-        raise format_error("pcd", f"truncated binary_compressed body: the block is {csize} bytes "
-                   f"but only {remaining - 8} follow")
     # PCL's writer skips "_" padding fields in this encoding; accept either layout.
-    unpadded = [0 if f == "_" else w for f, w in zip(h.fields, widths)]
-    if usize == n * point_size:
-        layout = widths
-    elif usize == n * sum(unpadded):
-        layout = unpadded
-    else:
-        raise format_error("pcd", f"corrupt binary_compressed body: the header declares {n} points "
-                   f"of {point_size} bytes ({n * point_size} bytes) but the block says it "
-                   f"holds {usize} bytes")
-    if usize > _LZF_MAX_RATIO * csize + 64:
-        raise format_error("pcd", f"corrupt binary_compressed body: {csize} compressed bytes cannot "
-                   f"hold {usize} bytes (LZF expands at most {_LZF_MAX_RATIO}x)")
+    csize, usize = struct.unpack_from("<II", view, h.body)
+    layout = widths if usize == n * point_size else [0 if f == "_" else w for f, w in zip(h.fields, widths)]
     import lzf  # python-neo-lzf, installed with pypcd4
 
     try:
+        # the output buffer is exactly the declared (and checked) size: lzf stops there
         raw = lzf.decompress(bytes(view[h.body + 8: h.body + 8 + csize]), usize)
     except Exception as exc:  # lzf raises its own error types on corrupt input
         raise format_error("pcd", f"corrupt binary_compressed body: LZF decompression failed ({exc})") from None
     if raw is None or len(raw) != usize:
         got = "more" if raw is None else len(raw)
         raise format_error("pcd", f"corrupt binary_compressed body: LZF block decompressed to {got} "
-                   f"bytes, expected {usize}")
+                           f"bytes, expected {usize}")
     blocks = np.cumsum([0] + [n * w for w in layout])
     out = np.empty((n, 3), dtype=np.float32)
     for j, i in enumerate(ix):
