@@ -20,7 +20,7 @@ from model.data.synthetic.trajectories import MOUNTS
 from model.geometry.transforms import rotation_angle_deg
 
 #: Bump when a change alters the pairs a seed produces (cache keys include it).
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
 
 _DRAW_STREAM = 7  # rng_stream(seed, 7): the preset, scene type, mount and jitter draws
 
