@@ -4,6 +4,7 @@ tilts hold, and the heldout split never leaks into training draws."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -14,11 +15,14 @@ from model.data.synthetic import (
     SCENES,
     SENSORS,
     SPLITS,
+    Scene,
     SpinningLidar,
     SyntheticPair,
+    box,
     draw_recipe,
     make_pair,
     overlap_ratio,
+    plane,
     rebuild_scene,
 )
 from model.data.synthetic.sensors import SensorPreset, _by_name
@@ -268,3 +272,36 @@ def test_livox_rosette_is_non_repetitive():
         a = np.degrees(lv.pattern_angles(rng, int(lv.rate_hz * seconds)))
         cover.append(len(np.unique(np.floor(a).astype(int), axis=0)))
     assert cover[0] < cover[1] < cover[2]
+
+
+def test_tof_camera_flying_pixels_lie_between_surfaces_at_depth_edges():
+    """A box 1 m in front of a wall 3 m away: the time-of-flight preset (noise off) returns
+    points between the two depths, only near the box's silhouette; without flying pixels
+    there are none; and with no projector no shadow band appears beside the box."""
+    tof = dataclasses.replace(SENSORS["azure-kinect-nfov"].sensor, noise_a=0.0, noise_c=0.0, dropout=0.0,
+                              pixel_step=4)
+    scene = Scene([plane((0, 0, 3.0), (0, 0, -1)), box((0, 0, 1.0), (0.6, 0.6, 0.05))])
+    rngs = [np.random.default_rng(i) for i in range(2)]
+    pts = np.concatenate([tof.scan(scene, np.eye(4), r) for r in rngs])
+    between = (pts[:, 2] > 1.05) & (pts[:, 2] < 2.95)
+    assert between.sum() > 20
+    # on rays through the box's edge: |x| or |y| near the silhouette at 0.3 m / 1 m
+    xy = np.abs(pts[between, :2] / pts[between, 2:3] * 1.0)
+    assert np.all(np.abs(np.max(xy, axis=1) - 0.3) < 0.05)
+    none = dataclasses.replace(tof, flying_pixels=0.0)
+    clean = np.concatenate([none.scan(scene, np.eye(4), np.random.default_rng(i)) for i in range(2)])
+    assert not np.any((clean[:, 2] > 1.05) & (clean[:, 2] < 2.95))
+    # no shadow: the wall is seen right up to the box's silhouette on both sides
+    wall = clean[clean[:, 2] > 2.9]
+    u = wall[:, 0] / wall[:, 2]
+    rows = np.abs(wall[:, 1] / wall[:, 2]) < 0.05
+    assert u[rows & (u > 0)].min() < 0.3 * 1.05 and (-u[rows & (u < 0)]).min() < 0.3 * 1.05
+
+
+def test_tof_noise_grows_linearly_with_depth():
+    tof = dataclasses.replace(SENSORS["azure-kinect-nfov"].sensor, dropout=0.0, flying_pixels=0.0)
+    for z0 in (1.0, 3.0):
+        scene = Scene([plane((0, 0, z0), (0, 0, -1))])
+        pts = np.concatenate([tof.scan(scene, np.eye(4), np.random.default_rng(i)) for i in range(3)])
+        assert abs(np.std(pts[:, 2] - z0) / tof.depth_sigma(z0) - 1.0) < 0.1
+    assert tof.depth_sigma(3.0) - tof.depth_sigma(2.0) == pytest.approx(tof.depth_sigma(2.0) - tof.depth_sigma(1.0))
