@@ -2,8 +2,11 @@
 
 One route takes two content types (the contract's): ``application/json`` (a
 ``RegisterRequest``: PointArrays) and ``multipart/form-data`` (files ``source`` and
-``target`` plus form fields), so the body is read and dispatched by hand instead of by
-FastAPI's body parameter; the OpenAPI document still describes both (see ``app.py``).
+``target`` plus the JSON request's other fields as text parts, ``multipart_form.py``),
+so the body is read and dispatched by hand instead of by FastAPI's body parameter. The
+OpenAPI document gives each content type its own operation, so that generated clients
+get one body type per function: ``/register`` (JSON) and ``/register/upload``
+(multipart only), each also under ``/v1``.
 
 Batch answers: the envelope (JSON, ``pairs`` a list of at most ``max_batch_pairs``) is
 validated as a whole (400/413/415/422 for the request); each pair then succeeds or fails
@@ -25,12 +28,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from model.geometry.pointio import PointCloudFormatError, detect_format, read_points
+from model.geometry.pointio import PointCloudFormatError, TooManyPointsError, detect_format, read_points
 from model.geometry.registration import default_solver
 
 from ..codecs import CodecError, decode_point_array
 from ..deps import get_registrar, get_settings, in_flight_slot, require_api_key
 from ..errors import ApiError, from_validation_error
+from ..multipart_form import CLOUD_FIELDS, FormFieldError, form_field_names, max_text_parts, read_form_fields
 from ..registrar import PairInput, Registrar
 from ..schemas import BatchItem, BatchResponse, ErrorResponse, PointArray, RegisterOptions, RegisterRequest, RegisterResponse
 from ..settings import Settings
@@ -51,13 +55,20 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     }.items()
 }
 
+# one content type per documented operation, so that generated clients get one body type
+# each; /register itself takes both at run time (the contract's curl -F form)
 _REGISTER_BODY = {
     "requestBody": {
         "required": True,
-        "content": {
-            "application/json": {"schema": {"$ref": "#/components/schemas/RegisterRequest"}},
-            "multipart/form-data": {"schema": {"$ref": "#/components/schemas/RegisterUpload"}},
-        },
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/RegisterRequest"}}},
+    }
+}
+_UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {"$ref": "#/components/schemas/RegisterUpload"},
+                                            "encoding": {"source": {"contentType": "application/octet-stream"},
+                                                         "target": {"contentType": "application/octet-stream"}}}},
     }
 }
 _BATCH_BODY = {
@@ -66,7 +77,7 @@ _BATCH_BODY = {
         "content": {"application/json": {"schema": {"$ref": "#/components/schemas/BatchRequest"}}},
     }
 }
-_FORM_FIELDS = ("source", "target", "profile", "refine", "solver")
+_FORM_FIELDS = form_field_names()  # the JSON request's fields, by construction (multipart_form.py)
 
 
 class _Envelope(BaseModel):
@@ -139,7 +150,10 @@ def _read_upload(name: str, filename: str | None, data: bytes, settings: Setting
     except PointCloudFormatError as exc:
         raise ApiError(415, "unknown_format", f"{name}: {exc}", name) from None
     try:
-        pts = read_points(data, fmt)
+        # the header's count is checked before a single point is read or decompressed
+        pts = read_points(data, fmt, max_points=settings.max_points)
+    except TooManyPointsError as exc:
+        raise ApiError(422, "too_many_points", f"{name}: {exc}", name) from None
     except PointCloudFormatError as exc:
         raise ApiError(400, "invalid_file", f"{name}: {exc}", name) from None
     if len(pts) > settings.max_points:
@@ -157,7 +171,7 @@ def _read_upload(name: str, filename: str | None, data: bytes, settings: Setting
 async def _parse_multipart(request: Request, settings: Settings, registrar: Registrar) -> tuple[RegisterOptions, PairInput]:
     try:
         # two files, a few small fields; starlette spools files over 1 MiB to disk
-        form = await request.form(max_files=2, max_fields=len(_FORM_FIELDS), max_part_size=64 * 1024)
+        form = await request.form(max_files=2, max_fields=max_text_parts(), max_part_size=64 * 1024)
     except StarletteHTTPException as exc:
         if exc.status_code == 413:
             raise
@@ -176,23 +190,29 @@ async def _parse_multipart(request: Request, settings: Settings, registrar: Regi
             if not isinstance(values[0], UploadFile):
                 raise ApiError(422, "validation_error", f"{name}: must be a file upload, not a text field", name)
             uploads[name] = values[0]
-        fields: dict[str, Any] = {}
-        for key in ("profile", "refine", "solver"):
+        texts: dict[str, list[str]] = {}
+        for key in _FORM_FIELDS:
+            if key in CLOUD_FIELDS:
+                continue
             values = form.getlist(key)
-            if len(values) > 1 or (values and not isinstance(values[0], str)):
-                raise ApiError(422, "validation_error", f"{key}: give one text value", key)
-            if values and values[0].strip():
-                fields[key] = values[0].strip()
+            if not all(isinstance(v, str) for v in values):
+                raise ApiError(422, "validation_error", f"{key}: must be a text value, not a file", key)
+            texts[key] = values  # type: ignore[assignment]
         try:
-            options = RegisterOptions.model_validate(fields)
+            fields = read_form_fields(texts)
+        except FormFieldError as exc:
+            raise ApiError(422, "validation_error", str(exc), exc.field) from None
         except ValidationError as exc:
             raise from_validation_error(exc) from None
+        options = _options(fields)  # type: ignore[arg-type]  # the form has the JSON request's option fields
         datas = {name: await up.read() for name, up in uploads.items()}
     finally:
         await form.close()
     src = await registrar.run_cpu(_read_upload, "source", uploads["source"].filename, datas["source"], settings)
     tgt = await registrar.run_cpu(_read_upload, "target", uploads["target"].filename, datas["target"], settings)
-    return options, PairInput(src, tgt, None, None, "source", "target")
+    origins = [None if o is None else np.asarray(o, np.float64)
+               for o in (getattr(fields, "source_origin", None), getattr(fields, "target_origin", None))]
+    return options, PairInput(src, tgt, origins[0], origins[1], "source", "target")
 
 
 # ------------------------------------------------------------------------------------
@@ -223,7 +243,9 @@ async def register(
     _slot: None = Depends(in_flight_slot),
 ) -> RegisterResponse:
     """Register `source` onto `target`: the rigid `T_target_source` (y = R x + t), with
-    fitness and timings. JSON with PointArrays, or multipart with two point-cloud files."""
+    fitness and timings. Documented here as JSON with PointArrays; the same path also takes
+    the multipart form of `/register/upload` (so `curl -F source=@a.ply -F target=@b.ply`
+    works)."""
     media = _media_type(request)
     request_id = request.state.request_id
     registrar.check_ready()  # before reading the body: a warming server answers at once
@@ -248,6 +270,22 @@ async def register(
     request.state.solver = res["solver"]
     request.state.batch_size = batch_size
     return RegisterResponse.model_validate(res)
+
+
+async def register_upload(
+    request: Request,
+    settings: Settings = Depends(get_settings),
+    registrar: Registrar = Depends(get_registrar),
+    _slot: None = Depends(in_flight_slot),
+) -> RegisterResponse:
+    """Register two point-cloud files (multipart/form-data: files `source` and `target`, .ply,
+    .pcd, .npy, KITTI .bin, .las, .laz), with every option of the JSON request as a text
+    part: `profile`, `refine`, `solver`, `source_origin`, `target_origin` ..."""
+    media = _media_type(request)
+    if media != "multipart/form-data":
+        raise ApiError(415, "unsupported_media_type", f"content type {media or '(none)'!r} is not supported here; "
+                       "send multipart/form-data (files source and target), or JSON to /register")
+    return await register(request, settings, registrar, _slot)
 
 
 async def register_batch(
@@ -319,6 +357,9 @@ async def register_batch(
 for _path, _op in (("/register", "register"), ("/v1/register", "register_v1")):
     router.add_api_route(_path, register, methods=["POST"], response_model=RegisterResponse, responses=_ERRORS,
                          openapi_extra=_REGISTER_BODY, operation_id=_op, summary="Register two point clouds")
+for _path, _op in (("/register/upload", "register_upload"), ("/v1/register/upload", "register_upload_v1")):
+    router.add_api_route(_path, register_upload, methods=["POST"], response_model=RegisterResponse, responses=_ERRORS,
+                         openapi_extra=_UPLOAD_BODY, operation_id=_op, summary="Register two point-cloud files")
 for _path, _op in (("/register/batch", "register_batch"), ("/v1/register/batch", "register_batch_v1")):
     router.add_api_route(_path, register_batch, methods=["POST"], response_model=BatchResponse, responses=_ERRORS,
                          openapi_extra=_BATCH_BODY, operation_id=_op, summary="Register several pairs")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.geometry.registration import SOLVERS
+from model.registration import SOLVER_NAMES as SOLVERS
 from model.geometry import pointio
 from model.geometry.transforms import is_rigid, matrix_to_quaternion
 from service.codecs import encode_point_array
@@ -224,10 +224,14 @@ async def test_access_log_is_one_json_line_per_request(capsys: pytest.CaptureFix
 
 
 async def test_openapi_describes_both_body_types() -> None:
+    """One content type per operation (generated clients get one body type each):
+    /register is JSON, /register/upload multipart, both also under /v1."""
     async with running_app() as (client, _):
         doc = (await client.get("/openapi.json")).json()
-        body = doc["paths"]["/register"]["post"]["requestBody"]["content"]
-        assert set(body) == {"application/json", "multipart/form-data"}
+        for prefix in ("", "/v1"):
+            assert set(doc["paths"][f"{prefix}/register"]["post"]["requestBody"]["content"]) == {"application/json"}
+            upload = doc["paths"][f"{prefix}/register/upload"]["post"]["requestBody"]["content"]
+            assert set(upload) == {"multipart/form-data"}
         schemas = doc["components"]["schemas"]
         assert {"RegisterRequest", "PointArray", "RegisterUpload", "BatchRequest", "RegisterResponse"} <= set(schemas)
         assert set(schemas["PointArray"]["properties"]) == {"data", "dtype", "count", "compression", "origin"}
