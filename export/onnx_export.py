@@ -5,7 +5,11 @@ query padded to k with a mask, gathers, explicit cross products, Det for the sub
 check: all standard operators, no custom op at run time). N and k are fixed at export;
 the batch axis is dynamic. Input and output names follow DESIGN.md:
 ``source_points``, ``target_points`` (B, N, 3) -> ``quaternion`` (B, 4), ``translation``
-(B, 3), ``source_features``, ``target_features`` (B, N, C).
+(B, 3), ``source_features``, ``target_features`` (B, N, C). A network with supplied
+descriptors also takes ``source_descriptors``, ``target_descriptors`` (B, N, D), the
+keypoint descriptors of ``model.geometry.descriptors`` (metadata ``descriptor``). The
+pose outputs come from the head named by the network's ``pose_head`` (metadata
+``pose_head``: ``regression``, the paper's decoder, or ``procrustes``).
 
 ``metadata_props`` carry what the service needs (it reads its settings from here):
 model name and version, profile, voxel size, N, k, opset, git commit, training data,
@@ -19,9 +23,11 @@ float32 differences of the order of 1e-4 of the largest feature are normal after
 graph layers and are reported as ``max_feature_abs``). The model is written only if parity holds.
 
 Split files (speed, CPU). Beside ``NAME.onnx`` the export writes ``NAME.encoder.onnx``
-(``points`` (B, N, 3) -> ``features`` (B, N, C), ``H`` (B, N, C + 3): the encoder of one
-cloud) and ``NAME.head.onnx`` (``source_H``, ``target_H`` -> ``quaternion``,
-``translation``): the same network cut after the encoder, so that
+(``points`` (B, N, 3)[, ``descriptors`` (B, N, D)] -> ``features`` (B, N, C), ``H``
+(B, N, C + 3): the encoder of one cloud) and ``NAME.head.onnx`` (regression head:
+``source_H``, ``target_H``; Procrustes head: ``source_points``, ``target_points``,
+``source_features``, ``target_features``; -> ``quaternion``, ``translation``): the same
+network cut after the encoder, so that
 ``service.engine.OnnxEngine`` can run the source and target encoders (97 % of the work)
 as two concurrent onnxruntime calls, one per core, which onnxruntime does not do for
 one graph on CPU (ORT_PARALLEL ran every node on one thread, measured). All three files
@@ -56,9 +62,10 @@ __all__ = [
 
 MODEL_NAME = "equigspr"
 INPUT_NAMES = ["source_points", "target_points"]
+DESCRIPTOR_INPUTS = ["source_descriptors", "target_descriptors"]
 OUTPUT_NAMES = ["quaternion", "translation", "source_features", "target_features"]
-ENCODER_INPUTS, ENCODER_OUTPUTS = ["points"], ["features", "H"]
-HEAD_INPUTS, HEAD_OUTPUTS = ["source_H", "target_H"], ["quaternion", "translation"]
+ENCODER_OUTPUTS = ["features", "H"]
+HEAD_OUTPUTS = ["quaternion", "translation"]
 DEFAULT_PAIRS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json"
 
 
@@ -86,9 +93,14 @@ class ParityReport:
         return self._line() + ("" if self.split is None else f"; split encoder + head: {self.split._line()}")
 
 
-def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path | None, seed: int = 0) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(name, source (1, N, 3), target (1, N, 3)) canonical inputs: random clouds shaped
-    like the profile's scans, plus the real pairs of that profile after preprocessing."""
+def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path | None, seed: int = 0,
+                  ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """(name, source (1, N, 3), target (1, N, 3), source descriptors (1, N, D), target
+    descriptors (1, N, D)) canonical inputs: random clouds shaped like the profile's
+    scans (described on themselves), plus the real pairs of that profile after
+    preprocessing (described on their voxels)."""
+    from model.geometry.descriptors import keypoint_descriptors
+
     rng = np.random.default_rng(seed)
     prof = get_profile(profile)
     extent = 2.0 if profile == "indoor" else 25.0
@@ -107,7 +119,8 @@ def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path |
             r = np.linalg.norm(p, axis=1)
             p = p[np.argsort(-r, kind="stable")]
             clouds.append((p - p.mean(0)).astype(np.float32)[None])
-        out.append((f"random-{k}", clouds[0], clouds[1]))
+        desc = [keypoint_descriptors(c[0], c[0], prof.voxel_size)[None] for c in clouds]
+        out.append((f"random-{k}", clouds[0], clouds[1], desc[0], desc[1]))
     if pairs_json is not None and Path(pairs_json).exists():
         from model.data.datasets import JsonPairs
         from model.geometry.preprocess import prepare_pair
@@ -115,7 +128,9 @@ def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path |
         for s in JsonPairs(pairs_json, profiles=[profile]):
             src, tgt = s.load()
             pair = prepare_pair(src, tgt, prof, n_points)
-            out.append((s.id, pair.source.points[None], pair.target.points[None]))
+            desc = [keypoint_descriptors(c.caller_points, c.voxels, prof.voxel_size)[None]
+                    for c in (pair.source, pair.target)]
+            out.append((s.id, pair.source.points[None], pair.target.points[None], desc[0], desc[1]))
     return out
 
 
@@ -133,22 +148,36 @@ def split_paths(onnx_path: str | Path) -> dict[str, Path]:
     return {role: p.with_name(f"{p.stem}.{role}.onnx") for role in ("encoder", "head")}
 
 
+def _supplied(net: EquiGSPR) -> bool:
+    return net.config.descriptor == "supplied"
+
+
 def check_parity(onnx_path: str | Path, net: EquiGSPR, inputs, atol: float = 1e-4, rtol: float = 1e-4) -> ParityReport:
     sess = _session(onnx_path)
-    return _parity(lambda src, tgt: sess.run(OUTPUT_NAMES, {"source_points": src, "target_points": tgt}),
-                   net, inputs, atol, rtol)
+
+    def run(src, tgt, ds, dt):
+        feed = {"source_points": src, "target_points": tgt}
+        if _supplied(net):
+            feed.update(source_descriptors=ds, target_descriptors=dt)
+        return sess.run(OUTPUT_NAMES, feed)
+
+    return _parity(run, net, inputs, atol, rtol)
 
 
 def check_split_parity(encoder_path: str | Path, head_path: str | Path, net: EquiGSPR, inputs,
                        atol: float = 1e-4, rtol: float = 1e-4) -> ParityReport:
     """Parity of the split files run as the engine runs them: the encoder on each cloud,
-    then the head on the two H."""
+    then the head on the two H (regression) or on the points and features (Procrustes)."""
     enc, head = _session(encoder_path), _session(head_path)
 
-    def run(src, tgt):
-        fs, hs = enc.run(ENCODER_OUTPUTS, {"points": src})
-        ft, ht = enc.run(ENCODER_OUTPUTS, {"points": tgt})
-        q, t = head.run(HEAD_OUTPUTS, {"source_H": hs, "target_H": ht})
+    def run(src, tgt, ds, dt):
+        fs, hs = enc.run(ENCODER_OUTPUTS, {"points": src, **({"descriptors": ds} if _supplied(net) else {})})
+        ft, ht = enc.run(ENCODER_OUTPUTS, {"points": tgt, **({"descriptors": dt} if _supplied(net) else {})})
+        if net.config.pose_head == "procrustes":
+            feed = {"source_points": src, "target_points": tgt, "source_features": fs, "target_features": ft}
+        else:
+            feed = {"source_H": hs, "target_H": ht}
+        q, t = head.run(HEAD_OUTPUTS, feed)
         return [q, t, fs, ft]
 
     return _parity(run, net, inputs, atol, rtol)
@@ -157,10 +186,13 @@ def check_split_parity(encoder_path: str | Path, head_path: str | Path, net: Equ
 def _parity(run, net: EquiGSPR, inputs, atol: float, rtol: float) -> ParityReport:
     rep = ParityReport()
     wrapper = OnnxWrapper(net).eval()
-    for name, src, tgt in inputs:
+    for name, src, tgt, ds, dt in inputs:
+        args = [torch.from_numpy(src), torch.from_numpy(tgt)]
+        if _supplied(net):
+            args += [torch.from_numpy(ds), torch.from_numpy(dt)]
         with torch.no_grad():
-            ref = [t.numpy() for t in wrapper(torch.from_numpy(src), torch.from_numpy(tgt))]
-        got = run(src, tgt)
+            ref = [t.numpy() for t in wrapper(*args)]
+        got = run(src, tgt, ds, dt)
         dq = float(np.abs(got[0] - ref[0]).max())
         dt = float(np.abs(got[1] - ref[1]).max())
         # relative error of a feature tensor: |onnx - torch|_F / |torch|_F per cloud
@@ -213,7 +245,7 @@ def export_network(
 ) -> ParityReport:
     """Trace ``net`` to ONNX, check it, and write ``out_path`` only if parity holds.
 
-    ``split`` (pointnet descriptor only) also writes the encoder and head files of
+    ``split`` also writes the encoder and head files of
     :func:`split_paths` (module docstring), under the same gate; without it, stale split
     files of an earlier export are removed. Raises RuntimeError (and writes nothing)
     when parity fails.
@@ -225,9 +257,12 @@ def export_network(
     n = cfg.n_points
     # a realistic input to trace with (zeros would make every edge degenerate)
     dummy = tuple(torch.from_numpy(x) for x in parity_inputs(profile, n, 1, None, seed=123)[0][1:])
+    supplied = _supplied(net)
+    inputs_main = INPUT_NAMES + (DESCRIPTOR_INPUTS if supplied else [])
+    if not supplied:
+        dummy = dummy[:2]
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    split = split and cfg.descriptor == "pointnet"
     targets = {"main": out_path, **(split_paths(out_path) if split else {})}
     tmps: dict[str, str] = {}
     for role in targets:
@@ -237,21 +272,26 @@ def export_network(
     try:
         dyn = lambda names: {k: {0: "batch"} for k in names}  # noqa: E731
         torch.onnx.export(
-            wrapper, dummy, tmp, input_names=INPUT_NAMES, output_names=OUTPUT_NAMES, opset_version=opset,
-            dynamic_axes=dyn(INPUT_NAMES + OUTPUT_NAMES), dynamo=False, do_constant_folding=True,
+            wrapper, dummy, tmp, input_names=inputs_main, output_names=OUTPUT_NAMES, opset_version=opset,
+            dynamic_axes=dyn(inputs_main + OUTPUT_NAMES), dynamo=False, do_constant_folding=True,
         )
         if split:
+            enc_args = (dummy[0], dummy[2]) if supplied else (dummy[0],)
+            enc_inputs = ["points", "descriptors"] if supplied else ["points"]
             with torch.no_grad():
-                h_dummy = net.encoder(dummy[0]).H
+                enc = net.encoder(*enc_args)
             torch.onnx.export(
-                OnnxEncoderWrapper(net).eval(), (dummy[0],), tmps["encoder"], input_names=ENCODER_INPUTS,
-                output_names=ENCODER_OUTPUTS, opset_version=opset, dynamic_axes=dyn(ENCODER_INPUTS + ENCODER_OUTPUTS),
+                OnnxEncoderWrapper(net).eval(), enc_args, tmps["encoder"], input_names=enc_inputs,
+                output_names=ENCODER_OUTPUTS, opset_version=opset, dynamic_axes=dyn(enc_inputs + ENCODER_OUTPUTS),
                 dynamo=False, do_constant_folding=True,
             )
+            head = OnnxHeadWrapper(net).eval()
+            head_args = ((dummy[0], dummy[1], enc.features, enc.features) if cfg.pose_head == "procrustes"
+                         else (enc.H, enc.H))
             torch.onnx.export(
-                OnnxHeadWrapper(net).eval(), (h_dummy, h_dummy), tmps["head"], input_names=HEAD_INPUTS,
-                output_names=HEAD_OUTPUTS, opset_version=opset, dynamic_axes=dyn(HEAD_INPUTS + HEAD_OUTPUTS),
-                dynamo=False, do_constant_folding=True,
+                head, head_args, tmps["head"], input_names=list(head.input_names), output_names=HEAD_OUTPUTS,
+                opset_version=opset, dynamic_axes=dyn(list(head.input_names) + HEAD_OUTPUTS), dynamo=False,
+                do_constant_folding=True,
             )
         meta = {
             "model_name": MODEL_NAME,
@@ -263,6 +303,9 @@ def export_network(
             "graph": cfg.graph,
             "radius": str(cfg.radius),
             "feature_dim": str(cfg.feature_dim),
+            "descriptor": "keypoint-v1" if supplied else "none",
+            "descriptor_dim": str(cfg.supplied_dim if supplied else 0),
+            "pose_head": cfg.pose_head,
             "opset": str(opset),
             "git_commit": "unknown",
             "training_data": "none",

@@ -198,35 +198,38 @@ class OnnxWrapper(nn.Module):
 
 
 class OnnxEncoderWrapper(nn.Module):
-    """Export view of the encoder of one cloud: forward(points (B, N, 3)) ->
-    (features (B, N, C), H (B, N, C + 3)), the per-cloud half of :class:`OnnxWrapper`.
+    """Export view of the encoder of one cloud: forward(points (B, N, 3)[, descriptors
+    (B, N, D)]) -> (features (B, N, C), H (B, N, C + 3)), the per-cloud half of
+    :class:`OnnxWrapper` (descriptors for a model with supplied descriptors).
 
     With :class:`OnnxHeadWrapper` it splits the exported network in two, so that the
     source and target encoders (97 % of the work) can run as two concurrent
-    onnxruntime calls on two cores (``service.engine.OnnxEngine``). onnxruntime's own
-    ORT_PARALLEL mode does not do this on CPU: measured (onnxruntime 1.31), every node
-    of two independent branches ran on one thread, also with an explicit two-stream
-    node partition. Encoding each cloud separately is the same function as the
-    siamese batch of :class:`EquiGSPR` (every encoder op is per cloud).
+    onnxruntime calls on two cores. onnxruntime's own ORT_PARALLEL mode does not do
+    this on CPU: every node of two independent branches ran on one thread. Encoding
+    each cloud separately is the same function as the siamese batch of
+    :class:`EquiGSPR` (every encoder op is per cloud).
     """
 
     output_names = ("features", "H")
 
     def __init__(self, model: EquiGSPR) -> None:
         super().__init__()
-        if model.config.descriptor != "pointnet":
-            raise ValueError("the split export supports the pointnet descriptor only")
         self.model = model
 
-    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        enc = self.model.encoder(points)
+    def forward(self, points: Tensor, descriptors: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        enc = self.model.encoder(points, descriptors)
         return enc.features, enc.H
 
 
 class OnnxHeadWrapper(nn.Module):
-    """Export view of the rest of the network: forward(source_H (B, N, C + 3),
-    target_H (B, N, C + 3)) -> (quaternion (B, 4), translation (B, 3)): LRFT of each
-    cloud, similarity, determinant check and pose decoder (see :class:`OnnxEncoderWrapper`)."""
+    """Export view of the rest of the network, by ``config.pose_head``:
+
+    - regression: forward(source_H (B, N, C + 3), target_H (B, N, C + 3)) ->
+      (quaternion (B, 4), translation (B, 3)): LRFT of each cloud, similarity,
+      determinant check and pose decoder;
+    - procrustes: forward(source_points, target_points (B, N, 3), source_features,
+      target_features (B, N, C)) -> (quaternion, translation): the Procrustes head.
+    """
 
     output_names = ("quaternion", "translation")
 
@@ -234,8 +237,17 @@ class OnnxHeadWrapper(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, source_H: Tensor, target_H: Tensor) -> tuple[Tensor, Tensor]:
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        if self.model.config.pose_head == "procrustes":
+            return ("source_points", "target_points", "source_features", "target_features")
+        return ("source_H", "target_H")
+
+    def forward(self, *inputs: Tensor) -> tuple[Tensor, Tensor]:
         m = self.model
+        if m.config.pose_head == "procrustes":
+            return m.procrustes(*inputs)
+        source_H, target_H = inputs
         hs, ht = m.lrft(source_H), m.lrft(target_H)  # (B, N', C + 3) each
         sim = m.matcher(hs, ht)
         return m.decoder(sim.s_checked, hs, ht)

@@ -223,10 +223,25 @@ def test_split_export_views_compose_to_the_network(rng, graph):
         torch.testing.assert_close(g, r, atol=1e-10, rtol=1e-10)
 
 
-def test_split_export_needs_pointnet_descriptor():
-    model = EquiGSPR(small_config(descriptor="supplied", supplied_dim=5))
-    with pytest.raises(ValueError, match="pointnet"):
-        OnnxEncoderWrapper(model)
+@pytest.mark.parametrize("head", ["regression", "procrustes"])
+def test_split_views_compose_with_supplied_descriptors_and_either_head(rng, head):
+    """A supplied-descriptor model splits too: the encoder takes each cloud's
+    descriptors, the head takes H (regression) or points and features (procrustes)."""
+    torch.manual_seed(0)
+    model = EquiGSPR(small_config(descriptor="supplied", supplied_dim=5, pose_head=head, head_candidates=32,
+                                  head_seeds=8)).double().eval()
+    src, tgt = pair(rng, batch=2)
+    ds, dt = (torch.from_numpy(rng.random((2, src.shape[1], 5))) for _ in range(2))
+    with torch.no_grad():
+        ref = OnnxWrapper(model)(src, tgt, ds, dt)
+        enc = OnnxEncoderWrapper(model)
+        fs, hs = enc(src, ds)
+        ft, ht = enc(tgt, dt)
+        wrapper = OnnxHeadWrapper(model)
+        q, t = wrapper(src, tgt, fs, ft) if head == "procrustes" else wrapper(hs, ht)
+    assert len(wrapper.input_names) == (4 if head == "procrustes" else 2)
+    for g, r in zip((q, t, fs, ft), ref):
+        torch.testing.assert_close(g, r, atol=1e-10, rtol=1e-10)
 
 
 def test_export_frames_and_scalars_match_eager_formulas():
