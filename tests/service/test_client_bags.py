@@ -15,10 +15,19 @@ from model.geometry.transforms import make_transform, quaternion_to_matrix, yaw_
 from service import client_cli
 from service.client_bags import BagRef, bag_pointcloud_topics, extract_messages, is_bag, pointcloud2_xyz, read_bag_scans, write_bag
 from service.client_trajectory import read_tum_poses
-from tests.service.test_client import centroid_transform
-from tests.service.test_client_cli import lines, stub, stub_server  # noqa: F401 - fixtures
+from tests.service.test_client import LoopbackServer, StubState, centroid_transform, make_stub_app
+from tests.service.test_client_cli import lines
 
 T0 = 1_700_000_000.25  # a stamp in 2023, as a recording would carry
+
+
+@pytest.fixture(scope="module")
+def stub():
+    """The stub service of test_client.py (answers the centroid transform), on loopback."""
+    state = StubState()
+    server = LoopbackServer(make_stub_app(state)).start()
+    yield server, state
+    server.stop()
 
 
 def world_and_scans(n_scans: int = 5, seed: int = 21) -> tuple[list[np.ndarray], np.ndarray]:
@@ -114,6 +123,7 @@ def test_bag_references_parse_and_extract(tmp_path: Path) -> None:
 
 def test_odometry_reads_a_bag_and_writes_tum_with_the_message_stamps(stub, tmp_path: Path, capsys) -> None:
     server, state = stub
+    state.reset()
     scans, t = world_and_scans(6)
     stamps = [T0 + 0.1 * k for k in range(6)]
     bag = write_bag(tmp_path / "drive", scans, stamps, topic="/lidar")
@@ -147,6 +157,7 @@ def test_odometry_tum_rotation_matches_kitti(tmp_path: Path) -> None:
 
 def test_batch_reads_bag_messages_named_in_the_manifest(stub, tmp_path: Path, capsys) -> None:
     server, state = stub
+    state.reset()
     scans, _ = world_and_scans(4)
     write_bag(tmp_path / "bags" / "run1", scans, [T0 + k for k in range(4)], topic="/points")
     manifest = tmp_path / "loops.jsonl"
