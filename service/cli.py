@@ -52,6 +52,7 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.app import create_app
+    from service.http_protocol import server_options
     from service.settings import Settings
 
     from pydantic import ValidationError
@@ -66,9 +67,8 @@ def _serve(args: argparse.Namespace) -> int:
         return 2
     # one process, concurrency inside (event loop + micro-batching + worker threads): scale
     # out with replicas, not workers, so each process keeps one model copy per profile
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, workers=1,
-                log_config=None, access_log=False, log_level=settings.log_level.lower(),
-                timeout_graceful_shutdown=10)
+    # the protocol's header deadline and limits, the shutdown grace: service/http_protocol.py
+    uvicorn.run(create_app(settings), workers=1, **server_options(settings))
     return 0
 
 

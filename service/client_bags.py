@@ -253,7 +253,7 @@ def _selected(scans: Iterable[BagScan], wanted: list[BagRef]) -> Iterator[tuple[
 def write_bag(path: str | Path, clouds: Sequence[np.ndarray], stamps: Sequence[float], topic: str = "/points",
               *, storage: str = "mcap", frame_id: str = "lidar") -> Path:
     """A rosbag2 (``storage`` "mcap" or "sqlite3") of PointCloud2 messages with float32 x, y,
-    z, stamped ``stamps`` (s) and recorded at those times."""
+    z, stamped ``stamps`` (s, rounded to the microsecond) and recorded at those times."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -267,7 +267,7 @@ def write_bag(path: str | Path, clouds: Sequence[np.ndarray], stamps: Sequence[f
         fields = [T["sensor_msgs/msg/PointField"](name=n, offset=4 * k, datatype=7, count=1) for k, n in enumerate("xyz")]
         for pts, stamp in zip(clouds, stamps):
             pts = np.ascontiguousarray(pts, dtype="<f4")
-            ns = int(round(stamp * _NS))
+            ns = int(round(stamp * 1e6)) * 1000
             header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // _NS, nanosec=ns % _NS),
                                               frame_id=frame_id)
             msg = T[msgtype](header=header, height=1, width=len(pts), fields=fields, is_bigendian=False,

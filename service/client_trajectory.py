@@ -42,7 +42,8 @@ def write_tum_poses(path: str | Path, stamps: Sequence[float], poses: np.ndarray
     with open(path, "w", encoding="ascii") as fh:
         for t, P in zip(stamps, poses):
             w, x, y, z = matrix_to_quaternion(P[:3, :3])
-            fh.write(f"{float(t):.9f} " + " ".join(f"{v:.9e}" for v in (*P[:3, 3], x, y, z, w)) + "\n")
+            # microseconds: what a float64 second count holds at today's epoch (about 2e-7 s)
+            fh.write(f"{float(t):.6f} " + " ".join(f"{v:.9e}" for v in (*P[:3, 3], x, y, z, w)) + "\n")
 
 
 def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

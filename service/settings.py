@@ -100,12 +100,48 @@ class Settings(BaseSettings):
     max_points: int = Field(2_000_000, ge=1, description="Most points per cloud (before voxelisation); more -> 422.")
     max_batch_pairs: int = Field(16, ge=1, description="Most pairs in one `POST /register/batch`; more -> 422.")
     max_in_flight: int = Field(
-        32, ge=1, description="Most registration requests (single or batch) being served at once; more -> 503 with "
-        "Retry-After. Health, readiness and metrics are not counted and never refused.")
+        32, ge=1, description="Most registration requests (single or batch) registering at once. A request takes its "
+        "slot once its body is in and waits for one in arrival order; when as many again are already waiting, a new "
+        "request gets 503 with Retry-After before its body is read. Health, readiness and metrics are not counted "
+        "and never refused.")
     max_abs_coordinate: float = Field(
         1.0e6, gt=0, description="Largest accepted |x|, |y|, |z| in metres (float32 keeps about 6 cm of resolution "
         "at 1e6 m); re-centre map coordinates before sending. Larger -> 422.")
     retry_after_s: int = Field(1, ge=0, description="Seconds sent in Retry-After with a 503 (overloaded or warming up).")
+    request_timeout_s: float = Field(
+        60.0, gt=0, description="Deadline of a registration request once its body is in: waiting for a slot, decoding "
+        "and the pipeline; past it the work stops at the next stage and the request gets 504 `deadline_exceeded` "
+        "(a batch: each unfinished pair).")
+
+    # -- memory --------------------------------------------------------------------
+    memory_limit_bytes: int | None = Field(
+        None, gt=0, description="Memory the process may use in bytes. Unset: the container's limit (cgroup "
+        "`memory.max`), else the machine's memory. Only used to derive `memory_budget_bytes`.")
+    memory_budget_bytes: int | None = Field(
+        None, gt=0, description="Bytes that registration requests in flight may hold in all (bodies, decoded clouds, "
+        "the pipeline's arrays; `service/budget.py` prices each request). A request that does not fit is refused "
+        "with 503 before its body is read, or once its point counts are known. Unset: derived from "
+        "`memory_limit_bytes` (`docs/deploy.md`).")
+
+    # -- connections ---------------------------------------------------------------
+    max_connections: int = Field(
+        1024, ge=1, description="Most open client connections; a request on a connection past it gets 503 and the "
+        "connection is closed.")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="Longest a client may take to send a request's headers, counted from the connection "
+        "or from the request's first byte; then 408 and the connection is closed.")
+    max_header_bytes: int = Field(
+        65536, ge=1024, description="Largest request line and headers in bytes; larger -> 431 and the connection is closed.")
+    body_timeout_s: float = Field(
+        60.0, gt=0, description="Longest a request body may take to arrive; then 408 and the connection is closed. "
+        "The body is read before the request takes a registration slot, so a slow client holds no slot.")
+    body_min_rate_bytes_s: int = Field(
+        65536, ge=0, description="Slowest average rate a request body may arrive at, in bytes per second, after a "
+        "2 s start; slower -> 408 and the connection is closed. 0 disables the check.")
+    shutdown_grace_s: float = Field(
+        10.0, ge=0, description="On SIGTERM, how long requests in flight may finish; those still running then "
+        "get 503 `shutting_down`.")
+
 
     # -- security ------------------------------------------------------------------
     api_key: SecretStr | None = Field(
@@ -165,6 +201,15 @@ class Settings(BaseSettings):
 
     def model_paths(self) -> dict[str, Path]:
         return {"indoor": self.indoor_model, "outdoor": self.outdoor_model}
+
+    def memory_budget(self) -> int:
+        """``memory_budget_bytes``, else the budget derived from the memory limit (``service.budget``)."""
+        from .budget import container_memory_limit, derive_budget, physical_memory
+
+        if self.memory_budget_bytes is not None:
+            return self.memory_budget_bytes
+        limit = self.memory_limit_bytes or container_memory_limit() or physical_memory() or 2**31
+        return derive_budget(limit, self.max_points, self.cpu_threads)
 
 
 def get_default_settings() -> Settings:

@@ -1,0 +1,171 @@
+"""The memory budget: bytes that requests in flight may hold, and what each one costs.
+
+Why: a request's memory is set by its size, not by how many requests there are (a
+pair of two 2M-point clouds holds sixteen times what a pair of KITTI scans holds), so a
+count of requests in flight cannot keep a pod under its memory limit. Every
+registration request instead holds a ``Reservation`` on one ``MemoryBudget``:
+
+1. admission, before its body is read: ``body_cost(Content-Length)``; a request the
+   budget cannot take is refused (503) without reading a byte of its body. A body
+   without Content-Length is charged chunk by chunk as it arrives;
+2. once the point counts are known (the JSON ``count`` fields, a file's header), before
+   anything of that size is decoded: a second reservation of ``points_cost(points)``
+   (plus a file reader's decode buffers); a request that does not fit is refused (503)
+   then. The body's reservation goes as soon as its clouds are decoded;
+3. the rest is released when the answer is ready.
+
+The prices are measured upper bounds (the commands are in ``docs/deploy.md``):
+``POINT_BYTES`` per input point covers the pipeline's peak (both clouds preprocessed at
+once), ``BODY_BYTES_PER_BYTE`` a body until its clouds are decoded. ``derive_budget``
+turns the container's memory limit into the budget: the limit less the server's own
+baseline (models, onnxruntime arenas, the interpreter) and less the decode buffers that
+worker threads may hold outside any reservation.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+__all__ = [
+    "MemoryBudget",
+    "Reservation",
+    "BODY_BYTES_PER_BYTE",
+    "POINT_BYTES",
+    "DECODE_BYTES_PER_POINT",
+    "BASELINE_BYTES",
+    "body_cost",
+    "points_cost",
+    "container_memory_limit",
+    "physical_memory",
+    "derive_budget",
+]
+
+#: bytes a request holds per byte of its body until its clouds are decoded (the body, its
+#: chunks while they are joined, and the parsed strings)
+BODY_BYTES_PER_BYTE = 4
+#: bytes the pipeline holds per input point at its peak (both clouds preprocessed at once)
+POINT_BYTES = 128
+#: largest decoded intermediate a file reader may build per point of the point limit
+#: (an LZF block, an ascii table): the readers refuse a file that needs more
+DECODE_BYTES_PER_POINT = 48
+#: the server itself: both models, onnxruntime's arenas, the interpreter and its modules
+BASELINE_BYTES = 512 * 2**20
+
+
+def body_cost(nbytes: int) -> int:
+    """Bytes to reserve for a body of ``nbytes`` before it is read."""
+    return int(nbytes) * BODY_BYTES_PER_BYTE
+
+
+def points_cost(points: int) -> int:
+    """Bytes to reserve for registering a pair of ``points`` input points in all."""
+    return int(points) * POINT_BYTES
+
+
+class MemoryBudget:
+    """A byte count shared by the requests in flight; never waits, never blocks.
+
+    ``try_reserve`` and ``Reservation.grow`` either take the bytes at once or say no
+    (the caller answers 503): a request that waited for memory while holding some would
+    let a crowd of them deadlock. Thread-safe (worker threads grow reservations while
+    reading files).
+    """
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"a memory budget needs at least one byte, not {capacity}")
+        self.capacity = int(capacity)
+        self.used = 0
+        self.peak = 0
+        self._lock = threading.Lock()
+
+    @property
+    def available(self) -> int:
+        return self.capacity - self.used
+
+    def try_reserve(self, nbytes: int) -> "Reservation | None":
+        """A reservation of ``nbytes``, or None when the budget cannot take it now."""
+        res = Reservation(self)
+        return res if res.grow_to(nbytes) else None
+
+    def _take(self, nbytes: int) -> bool:
+        with self._lock:
+            if nbytes > 0 and self.used + nbytes > self.capacity:
+                return False
+            self.used += nbytes
+            self.peak = max(self.peak, self.used)
+            return True
+
+
+class Reservation:
+    """Bytes one request holds on a ``MemoryBudget`` (``nbytes``), until ``release``."""
+
+    def __init__(self, budget: MemoryBudget):
+        self.budget = budget
+        self.nbytes = 0
+
+    def grow_to(self, nbytes: int) -> bool:
+        """Hold at least ``nbytes`` in all; False (nothing changed) when the budget is short."""
+        extra = int(nbytes) - self.nbytes
+        if extra <= 0:
+            return True
+        if not self.budget._take(extra):
+            return False
+        self.nbytes += extra
+        return True
+
+    def release(self) -> None:
+        """Give every byte back (idempotent)."""
+        if self.nbytes:
+            self.budget._take(-self.nbytes)
+            self.nbytes = 0
+
+
+CGROUP_LIMIT_FILES = (Path("/sys/fs/cgroup/memory.max"), Path("/sys/fs/cgroup/memory/memory.limit_in_bytes"))
+
+
+def container_memory_limit(files: tuple[Path, ...] = CGROUP_LIMIT_FILES) -> int | None:
+    """The memory limit of this process's container in bytes (cgroup v2 ``memory.max``, else
+    cgroup v1 ``memory.limit_in_bytes``), or None when there is none (unlimited)."""
+    for path in files:
+        try:
+            text = path.read_text().strip()
+        except OSError:
+            continue
+        if text == "max":
+            return None
+        try:
+            value = int(text)
+        except ValueError:
+            continue
+        # cgroup v1 writes "unlimited" as a huge page-aligned number
+        return value if 0 < value < 2**60 else None
+    return None
+
+
+def physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def derive_budget(memory_limit: int, max_points: int, cpu_threads: int) -> int:
+    """The bytes requests may hold in a process limited to ``memory_limit`` bytes:
+    the limit less ``BASELINE_BYTES``, less the decode buffers ``cpu_threads`` readers may
+    hold at once (``DECODE_BYTES_PER_POINT`` x ``max_points`` each), less a tenth for the
+    allocator's fragmentation; at least 64 MiB.
+
+    Raises ValueError when the limit leaves nothing for requests.
+    """
+    transient = cpu_threads * DECODE_BYTES_PER_POINT * max_points
+    budget = int((memory_limit - BASELINE_BYTES - transient) * 0.9)
+    if budget < 64 * 2**20:
+        raise ValueError(
+            f"a memory limit of {memory_limit / 2**20:.0f} MiB leaves {max(budget, 0) / 2**20:.0f} MiB for requests "
+            f"(the server needs {BASELINE_BYTES / 2**20:.0f} MiB, and {transient / 2**20:.0f} MiB of decode buffers for "
+            f"{cpu_threads} worker threads at max_points {max_points}); raise the limit, or lower EQUIGSPR_MAX_POINTS "
+            "or EQUIGSPR_CPU_THREADS, or set EQUIGSPR_MEMORY_BUDGET_BYTES")
+    return budget
