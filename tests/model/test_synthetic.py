@@ -24,8 +24,9 @@ from model.data.synthetic import (
 from model.geometry.transforms import invert_transform, is_rigid, rotation_angle_deg, transform_points
 
 PROFILES = ("indoor", "outdoor")
-#: the presets of the original generator: Kinect fragments, HDL-64E on a car
-LEGACY = {"indoor": {"sensor": "kinect"}, "outdoor": {"sensor": "hdl64", "mount": "car"}}
+#: the presets of the original generator: Kinect fragments of a room, HDL-64E on a car in a street
+LEGACY = {"indoor": {"sensor": "kinect", "scene": "room"},
+          "outdoor": {"sensor": "hdl64", "mount": "car", "scene": "street"}}
 NOISE_FREE = {
     "indoor": {"camera": DepthCamera(noise_a=0.0, noise_b=0.0)},
     "outdoor": {"lidar": SpinningLidar(range_noise=0.0)},
