@@ -95,37 +95,39 @@ def keypoint_descriptors(keypoints: np.ndarray, voxels: np.ndarray, voxel_size: 
     k = min(NEIGHBOURS, len(S))
     dist, nb = tree.query(Q, k=k, distance_upper_bound=radius)
     dist, nb = dist.reshape(m, k), nb.reshape(m, k)
-    ok = np.isfinite(dist) & (dist > 1e-9 * voxel_size)
+    ok = np.isfinite(dist) & (dist > 1e-9 * voxel_size)  # (m, k)
     nb = np.where(ok, nb, 0)
-    need, inv = np.unique(nb[ok], return_inverse=True)
+    dist = np.where(ok, dist, radius)
+    need = np.zeros(len(S), bool)
+    need[nb[ok]] = True
+    need = np.flatnonzero(need)
     n_support = np.zeros((len(S), 3))
     if len(need):
-        n_support[need] = _normals(S, tree, S[need])
+        n_support[need] = _normals(S, tree, np.take(S, need, axis=0))
     n_key = _normals(S, tree, Q)
+    okf = ok.astype(np.float64)
     count = ok.sum(axis=1)
-    centroid = np.where(ok[..., None], S[nb], 0.0).sum(axis=1) / np.maximum(count, 1)[:, None]
+    w = okf / np.maximum(count, 1)[:, None]  # (m, k): each keypoint's histograms sum to 1
+    nbS = np.take(S, nb, axis=0)  # (m, k, 3), dense: invalid slots carry weight 0
+    centroid = np.einsum("mk,mkd->md", okf, nbS) / np.maximum(count, 1)[:, None]
     flip = np.einsum("ij,ij->i", n_key, centroid - Q) < 0
     n_key[flip] *= -1.0
 
-    rows = np.nonzero(ok)[0]
-    q = S[nb[ok]]
-    d = q - Q[rows]
-    dn = dist[ok]
-    np_ = n_key[rows]
-    nq = n_support[nb[ok]]
-    c = np.einsum("ed,ed->e", np_, nq)
-    nq = nq * np.where(c < 0, -1.0, 1.0)[:, None]
+    d = nbS - Q[:, None, :]
+    nq = np.take(n_support, nb, axis=0)
+    c = np.einsum("md,mkd->mk", n_key, nq)
+    sign = np.where(c < 0, -1.0, 1.0)
     c = np.abs(c)
-    h = np.einsum("ed,ed->e", np_, d) / radius
-    r = dn / radius
+    h = np.einsum("md,mkd->mk", n_key, d) / radius
+    r = dist / radius
     radial = np.sqrt(np.maximum(r * r - h * h, 0.0))
-    facing = np.einsum("ed,ed->e", nq, d) / dn
-    w = (1.0 / np.maximum(count, 1))[rows]
+    facing = np.einsum("mkd,mkd->mk", nq, d) * sign / np.maximum(dist, 1e-12)
+    rows = np.broadcast_to(np.arange(m)[:, None], ok.shape)
     rb = np.clip((radial * _RADIAL_BINS).astype(np.int64), 0, _RADIAL_BINS - 1)
     hb = np.clip(((h + 1.0) * (_HEIGHT_BINS / 2)).astype(np.int64), 0, _HEIGHT_BINS - 1)
-    spin = np.bincount(rows * (_RADIAL_BINS * _HEIGHT_BINS) + rb * _HEIGHT_BINS + hb, weights=w,
+    spin = np.bincount((rows * (_RADIAL_BINS * _HEIGHT_BINS) + rb * _HEIGHT_BINS + hb).ravel(), weights=w.ravel(),
                        minlength=m * _RADIAL_BINS * _HEIGHT_BINS).reshape(m, -1)
-    bend = _histogram(rows, c, _ANGLE_BINS, 0.0, 1.0, w, m)
-    face = _histogram(rows, facing, _ANGLE_BINS, -1.0, 1.0, w, m)
+    bend = _histogram(rows.ravel(), c.ravel(), _ANGLE_BINS, 0.0, 1.0, w.ravel(), m)
+    face = _histogram(rows.ravel(), facing.ravel(), _ANGLE_BINS, -1.0, 1.0, w.ravel(), m)
     out[:] = np.sqrt(np.concatenate([spin, bend, face], axis=1))
     return out
