@@ -17,7 +17,7 @@ version. ``grow_pool`` writes shards one at a time
 (a killed run keeps what it finished) and can run beside training, which rereads the
 directory (``load_pool``) every so often. Command line::
 
-    python -m model.training.pool --profile indoor --first 0 --count 4000 --shard 200 --dir runs/pool
+    python -m model.training.pool --profile indoor outdoor --first 100000 --count 4000 --shard 100 --dir runs/pool
 """
 
 from __future__ import annotations
@@ -245,17 +245,21 @@ def load_pool(directory: Path, profile: str, tag: str = "train") -> PairPool | N
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description="Grow the synthetic training pool (shards on disk).")
-    ap.add_argument("--profile", choices=["indoor", "outdoor"], required=True, help="sensor profile")
+    ap = argparse.ArgumentParser(description="Grow the synthetic training pool (shards on disk). With several "
+                                             "profiles, shards are written alternately, one of each in turn.")
+    ap.add_argument("--profile", nargs="+", choices=["indoor", "outdoor"], required=True, help="sensor profile(s)")
     ap.add_argument("--first", type=int, default=0, help="first generator seed")
-    ap.add_argument("--count", type=int, required=True, help="number of seeds (pairs) to generate")
+    ap.add_argument("--count", type=int, required=True, help="number of seeds (pairs) per profile")
     ap.add_argument("--shard", type=int, default=200, help="seeds per shard file")
     ap.add_argument("--samples", type=int, default=2, help="sampling seeds per pair (pool entries per pair)")
     ap.add_argument("--workers", type=int, default=1, help="generator processes")
     ap.add_argument("--dir", type=Path, default=Path("runs/pool"), help="shard directory")
     args = ap.parse_args(argv)
-    grow_pool(args.dir, args.profile, args.first, args.count, args.shard, args.samples, workers=args.workers,
-              log=lambda m: print(m, flush=True))
+    for start in range(args.first, args.first + args.count, args.shard):
+        n = min(args.shard, args.first + args.count - start)
+        for profile in args.profile:
+            grow_pool(args.dir, profile, start, n, n, args.samples, workers=args.workers,
+                      log=lambda m: print(m, flush=True))
 
 
 if __name__ == "__main__":
