@@ -23,7 +23,7 @@ from typing import AsyncIterator
 
 from starlette.requests import Request
 
-from .budget import MemoryBudget, Reservation, body_cost
+from .budget import MemoryBudget, Reservation, admission_cost
 from .errors import ApiError
 from .metrics import Metrics
 
@@ -122,8 +122,9 @@ def admit(request: Request, budget: MemoryBudget, slots: RegistrationSlots, metr
           retry_after_s: int) -> Reservation:
     """Admit a registration request before reading its body, or raise a 503.
 
-    Returns the request's memory reservation (the price of its declared body; empty for
-    a chunked body, which ``body_reader`` charges as it arrives). The caller releases it.
+    Returns the request's memory reservation (``admission_cost`` of its declared body;
+    empty for a chunked body, which ``body_reader`` charges as it arrives). The caller
+    releases it.
 
     Raises:
         ApiError: 503 ``overloaded`` (registration queue full) or ``over_capacity``
@@ -134,7 +135,7 @@ def admit(request: Request, budget: MemoryBudget, slots: RegistrationSlots, metr
         raise ApiError(503, "overloaded", f"too many requests in flight (limit {slots.limit}, and as many "
                        "waiting); retry later", None, {"Retry-After": str(retry_after_s)})
     length = declared_length(request)
-    reservation = budget.try_reserve(body_cost(length or 0))
+    reservation = budget.try_reserve(admission_cost(length or 0))
     if reservation is None:
         metrics.rejected.labels("over_capacity").inc()
         raise over_capacity(f"a body of {length} bytes", retry_after_s)

@@ -30,7 +30,8 @@ from pydantic import TypeAdapter
 from model.geometry.preprocess import MIN_POINTS
 
 from .api import health, models, registration
-from .deps import InFlightLimiter
+from .admission import RegistrationSlots
+from .budget import MemoryBudget
 from .errors import install_error_handlers
 from .logs import configure_logging
 from .metrics import Metrics
@@ -132,7 +133,10 @@ def create_app(settings: Settings | None = None, engines: Mapping[str, Callable]
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.registrar = registrar
-    app.state.in_flight = InFlightLimiter(settings.max_in_flight)
+    # admission (service/admission.py): memory by declared size, slots for the registration itself
+    app.state.budget = MemoryBudget(settings.memory_budget())
+    app.state.slots = RegistrationSlots(settings.max_in_flight)
+    metrics.watch_admission(app.state.budget, app.state.slots)
     install_error_handlers(app)
     app.add_middleware(RequestContextMiddleware, metrics=metrics, max_body_bytes=settings.max_body_bytes)
     app.include_router(registration.router)

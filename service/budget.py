@@ -5,14 +5,16 @@ pair of two 2M-point clouds holds sixteen times what a pair of KITTI scans holds
 count of requests in flight cannot keep a pod under its memory limit. Every
 registration request instead holds a ``Reservation`` on one ``MemoryBudget``:
 
-1. admission, before its body is read: ``body_cost(Content-Length)``; a request the
-   budget cannot take is refused (503) without reading a byte of its body. A body
-   without Content-Length is charged chunk by chunk as it arrives;
+1. admission, before its body is read: ``admission_cost(Content-Length)``, the body and
+   the points such a body holds as uncompressed float32 (the densest common encoding);
+   a request the budget cannot take is refused (503) without reading a byte of its body.
+   A body without Content-Length is charged chunk by chunk as it arrives;
 2. once the point counts are known (the JSON ``count`` fields, a file's header), before
-   anything of that size is decoded: a second reservation of ``points_cost(points)``
-   (plus a file reader's decode buffers); a request that does not fit is refused (503)
-   then. The body's reservation goes as soon as its clouds are decoded;
-3. the rest is released when the answer is ready.
+   anything of that size is decoded: grown to the body plus ``points_cost(points)`` (plus
+   a file reader's decode buffers) when that is more; a request that no longer fits
+   (a compressed body, float16) is refused (503) then;
+3. shrunk to ``points_cost(points)`` once the clouds are decoded (the body is gone),
+   released when the answer is ready.
 
 The prices are measured upper bounds (the commands are in ``docs/deploy.md``):
 ``POINT_BYTES`` per input point covers the pipeline's peak (both clouds preprocessed at
@@ -35,6 +37,8 @@ __all__ = [
     "POINT_BYTES",
     "DECODE_BYTES_PER_POINT",
     "BASELINE_BYTES",
+    "BODY_BYTES_PER_POINT",
+    "admission_cost",
     "body_cost",
     "points_cost",
     "container_memory_limit",
@@ -47,6 +51,8 @@ __all__ = [
 BODY_BYTES_PER_BYTE = 4
 #: bytes the pipeline holds per input point at its peak (both clouds preprocessed at once)
 POINT_BYTES = 128
+#: body bytes per point of the densest common encoding (base64 of float32 x, y, z)
+BODY_BYTES_PER_POINT = 16
 #: largest decoded intermediate a file reader may build per point of the point limit
 #: (an LZF block, an ascii table): the readers refuse a file that needs more
 DECODE_BYTES_PER_POINT = 48
@@ -57,6 +63,12 @@ BASELINE_BYTES = 512 * 2**20
 def body_cost(nbytes: int) -> int:
     """Bytes to reserve for a body of ``nbytes`` before it is read."""
     return int(nbytes) * BODY_BYTES_PER_BYTE
+
+
+def admission_cost(nbytes: int) -> int:
+    """Bytes to reserve before reading a body of ``nbytes``: the body, and the points it
+    holds if it is uncompressed float32 (``BODY_BYTES_PER_POINT``)."""
+    return body_cost(nbytes) + points_cost(int(nbytes) // BODY_BYTES_PER_POINT)
 
 
 def points_cost(points: int) -> int:
@@ -115,6 +127,13 @@ class Reservation:
             return False
         self.nbytes += extra
         return True
+
+    def shrink_to(self, nbytes: int) -> None:
+        """Hold at most ``nbytes`` (what a request no longer needs goes back at once)."""
+        extra = self.nbytes - max(int(nbytes), 0)
+        if extra > 0:
+            self.budget._take(-extra)
+            self.nbytes -= extra
 
     def release(self) -> None:
         """Give every byte back (idempotent)."""

@@ -34,11 +34,26 @@ class Metrics:
                                    ["profile"], buckets=_LATENCY, registry=r)
         self.pairs = Counter("equigspr_pairs", "Registered pairs by profile, solver and outcome",
                              ["profile", "solver", "outcome"], registry=r)
-        self.rejected = Counter("equigspr_rejected", "Requests refused before any work (overloaded, not ready)",
+        self.rejected = Counter("equigspr_rejected", "Requests refused before any work (overloaded, over_capacity, not ready)",
                                 ["reason"], registry=r)
         self.ready = Gauge("equigspr_ready", "1 when the models are loaded and warmed", registry=r)
+        # admission (service/admission.py, service/budget.py): read when scraped
+        self.memory_budget = Gauge("equigspr_memory_budget_bytes", "Bytes requests in flight may hold in all",
+                                   registry=r)
+        self.memory_reserved = Gauge("equigspr_memory_reserved_bytes", "Bytes reserved by requests in flight now",
+                                     registry=r)
+        self.slots_busy = Gauge("equigspr_registration_slots_busy", "Registration slots held now", registry=r)
+        self.slots_waiting = Gauge("equigspr_registration_slots_waiting", "Requests waiting for a registration slot",
+                                   registry=r)
         self.model = Gauge("equigspr_model_info", "Loaded models (value 1)",
                            ["profile", "name", "version", "execution_provider"], registry=r)
+
+    def watch_admission(self, budget, slots) -> None:
+        """Report a ``MemoryBudget`` and ``RegistrationSlots`` through the gauges above."""
+        self.memory_budget.set(budget.capacity)
+        self.memory_reserved.set_function(lambda: budget.used)
+        self.slots_busy.set_function(lambda: slots.busy)
+        self.slots_waiting.set_function(lambda: slots.waiting)
 
     def observe_stages(self, profile: str, timings_ms: dict[str, float]) -> None:
         for stage in STAGES:

@@ -3,7 +3,9 @@
 Field names, units and frames are the contract's: metres, ``T_target_source`` maps
 source points into the target frame (y = R x + t), quaternions Hamilton (w, x, y, z)
 with w >= 0. Unknown fields in a request are refused (422), so a misspelt option is an
-error rather than silently ignored.
+error rather than silently ignored. Request models are strict: ``"count": true``,
+``"count": "10"`` or ``"refine": "yes"`` are 422, not coerced (the multipart form's text
+fields are converted by its reader before they get here).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ __all__ = [
     "BatchResponse",
 ]
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 ProfileName = Literal["indoor", "outdoor"]
 SolverName = Literal["regression", "correspondence", "auto", "fpfh", "hybrid"]  # = registration.SOLVERS
 
@@ -35,7 +37,7 @@ SolverName = Literal["regression", "correspondence", "auto", "fpfh", "hybrid"]  
 class PointArray(BaseModel):
     """An (n, 3) cloud: base64 of the little-endian row-major array, compressed as named."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     data: str = Field(description="base64 (standard alphabet, padded) of the (count, 3) little-endian "
                       "row-major array, compressed as `compression` says",
@@ -46,13 +48,13 @@ class PointArray(BaseModel):
         "none", description="compression of the raw bytes before base64 (lz4 = lz4 frame format)")
     origin: Optional[list[FiniteFloat]] = Field(
         None, min_length=3, max_length=3, description="sensor origin [x, y, z] in m, in the cloud's frame; points are ordered by "
-        "distance from it (default [0, 0, 0])")
+        "distance from it (default [0, 0, 0]); each |value| at most the server's `max_abs_coordinate`")
 
 
 class RegisterOptions(BaseModel):
     """The options of a registration, shared by the JSON and the multipart forms."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     profile: Optional[ProfileName] = Field(
         None, description="sensor profile (voxel size, thresholds); default: the server's `default_profile`")

@@ -138,10 +138,11 @@ async def test_malformed_requests() -> None:
         check_error(await client.get("/nowhere"), 404, "not_found", None)
         check_error(await client.get("/register"), 405, "method_not_allowed", None)
         check_error(await client.delete("/v1/models"), 405, "method_not_allowed", None)
-        # python-multipart reads a broken body as an empty form: the files are missing
-        check_error(await client.post("/register", content=b"--x\r\nbroken",
-                                      headers={"content-type": "multipart/form-data; boundary=x"}),
-                    422, "missing_field", "source")
+        # a multipart body that ends before its closing boundary was cut short: 400, not a missing file
+        err = check_error(await client.post("/register", content=b"--x\r\nbroken",
+                                            headers={"content-type": "multipart/form-data; boundary=x"}),
+                          400, "invalid_multipart", None)
+        assert "closing boundary" in err["message"]
         check_error(await client.post("/register", content=b"--x\r\nbroken",
                                       headers={"content-type": "multipart/form-data"}), 400, "invalid_multipart", None)
 
@@ -170,7 +171,8 @@ async def test_multipart_bad_inputs(tmp_path: Path) -> None:
         check_error(await post({**good, "source": ("a.bin", b"\0" * 15, "x")}), 400, "invalid_file", "source")
         check_error(await post({**good, "source": ("a.npy", b"\x93NUMPY\x01\x00garbage", "x")}), 400, "invalid_file", "source")
         check_error(await post({"source": good["source"]}), 422, "missing_field", "target")
-        check_error(await post({"target": good["target"]}, {"source": "inline text"}), 422, None, "source")
+        # a part named source is the file, with or without a filename: here not a point cloud
+        check_error(await post({"target": good["target"]}, {"source": "inline text"}), 415, "unknown_format", "source")
         check_error(await post(good, {"profile": "moon"}), 422, "invalid_choice", "profile")
         check_error(await post(good, {"solver": "magic"}), 422, "invalid_choice", "solver")
         check_error(await post(good, {"refine": "perhaps"}), 422, None, "refine")
@@ -246,14 +248,22 @@ async def test_api_key() -> None:
 
 
 async def test_overload_gives_503_with_retry_after() -> None:
+    """One slot (max_in_flight=1): a second request queues for it, a third finds the queue
+    full and gets 503 with Retry-After at once; the queued one runs when the slot frees."""
     gate = GateEngine("indoor")
-    async with running_app(make_settings(max_in_flight=1, retry_after_s=3), {"indoor": gate}) as (client, _):
+    async with running_app(make_settings(max_in_flight=1, retry_after_s=3), {"indoor": gate}) as (client, app):
         held = asyncio.create_task(client.post("/register", json=GOOD))
         for _ in range(500):
             if gate.entered.is_set():
                 break
             await asyncio.sleep(0.01)
         assert gate.entered.is_set()
+        queued = asyncio.create_task(client.post("/register", json=GOOD))
+        for _ in range(500):
+            if app.state.slots.waiting:
+                break
+            await asyncio.sleep(0.01)
+        assert app.state.slots.waiting == 1
         r = await client.post("/register", json=GOOD)
         check_error(r, 503, "overloaded", None)
         assert r.headers["retry-after"] == "3"
@@ -264,7 +274,9 @@ async def test_overload_gives_503_with_retry_after() -> None:
         assert 'equigspr_rejected_total{reason="overloaded"} 2.0' in (await client.get("/metrics")).text
         gate.release()
         assert (await held).status_code == 200
+        assert (await queued).status_code == 200
         assert (await client.post("/register", json=GOOD)).status_code == 200  # the slot was released
+        assert (app.state.slots.busy, app.state.slots.waiting, app.state.budget.used) == (0, 0, 0)
 
 
 async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.CaptureFixture) -> None:

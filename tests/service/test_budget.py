@@ -12,6 +12,7 @@ from service.budget import (
     BASELINE_BYTES,
     DECODE_BYTES_PER_POINT,
     MemoryBudget,
+    admission_cost,
     body_cost,
     container_memory_limit,
     derive_budget,
@@ -61,9 +62,18 @@ def test_reservations_from_many_threads_never_pass_the_capacity() -> None:
     assert not over and budget.used == 0 and budget.peak <= budget.capacity
 
 
-def test_prices() -> None:
+def test_prices_and_shrinking() -> None:
     assert body_cost(1000) == 4000
     assert points_cost(2) == 256
+    assert admission_cost(1600) == body_cost(1600) + points_cost(100)  # 16 body bytes a float32 point
+    budget = MemoryBudget(10_000)
+    r = budget.try_reserve(8000)
+    r.shrink_to(3000)
+    assert r.nbytes == budget.used == 3000
+    r.shrink_to(5000)  # "at most": never grows
+    assert r.nbytes == 3000
+    r.release()
+    assert budget.used == 0
 
 
 def test_container_limit_from_cgroup_files(tmp_path: Path) -> None:
