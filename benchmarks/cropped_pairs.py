@@ -1,7 +1,7 @@
 """Partial scans: how often is a wrong pose returned, and can its fitness tell? (a table)
 
 Every real pair of ../shared/data is registered in-process with the shipped models
-(``model.geometry.registration.register``: default solver, ICP) after cutting the
+(``model.registration.register``: default solver, ICP) after cutting the
 source down, as a scan of only part of the shared scene would be:
 
 - ``none``: the whole source;
@@ -13,7 +13,7 @@ Each cut is registered under ``--motions`` random rigid motions of the source (t
 first is the identity). A pose counts as right within the profile's RE / TE
 thresholds. ``refused`` counts pairs answered with no pose: ``hybrid`` found two
 distinct poses that fit alike (``AmbiguousPoseError``), or the fitness is under the
-service's ``EQUIGSPR_MIN_FITNESS`` default (``MIN_FITNESS``). ``returned wrong`` counts
+service's default acceptance floor (``AcceptanceConfig.min_fitness``). ``returned wrong`` counts
 wrong poses that pass both: those would be answered with 200.
 ``fitness at GT`` is the share of the cut source within tau at the ground-truth pose
 (how much of it overlaps the target at all).
@@ -36,8 +36,7 @@ from model.geometry.metrics import fitness_and_rmse, rotation_error_deg, transla
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_cloud
 from model.geometry.profiles import PROFILES
-import model.geometry.registration as registration
-from model.geometry.registration import MIN_FITNESS, AmbiguousPoseError, register
+from model.registration import AcceptanceConfig, AmbiguousPoseError, RegistrationConfig, register
 from model.geometry.transforms import random_transform, transform_points
 from model.engine.onnx_engine import OnnxEngine
 
@@ -61,11 +60,13 @@ def main() -> None:
     ap.add_argument("--motions", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--accept-fitness", type=float, default=None,
-                    help=f"hybrid's acceptance threshold (default {registration.HYBRID_ACCEPT_FITNESS:g})")
+                    help=f"hybrid's acceptance threshold (default {AcceptanceConfig().hybrid_accept_fitness:g})")
     args = ap.parse_args()
-    if args.accept_fitness is not None:
-        registration.HYBRID_ACCEPT_FITNESS = args.accept_fitness
-    print(f"hybrid acceptance threshold: {registration.HYBRID_ACCEPT_FITNESS:g}\n")
+    acceptance = AcceptanceConfig() if args.accept_fitness is None else AcceptanceConfig(
+        hybrid_accept_fitness=args.accept_fitness)
+    config = RegistrationConfig(acceptance=acceptance)
+    floor = acceptance.min_fitness
+    print(f"hybrid acceptance threshold: {acceptance.hybrid_accept_fitness:g}\n")
     engines = {p: OnnxEngine(REPO / "service" / "models" / f"{p}.onnx", providers=["CPUExecutionProvider"])
                for p in ("indoor", "outdoor")}
     rng = np.random.default_rng(args.seed)
@@ -82,21 +83,23 @@ def main() -> None:
                 M = np.eye(4) if m == 0 else random_transform(rng, 5.0 if prof.name == "outdoor" else 1.0)
                 T_true = T_gt @ np.linalg.inv(M)
                 try:
-                    r = register(transform_points(M, src), tgt, engines[prof.name], prof.name)
+                    # no floor here: the table applies it, to show what it lets through
+                    r = register(transform_points(M, src), tgt, engines[prof.name], prof.name, config=config,
+                                 min_fitness=0.0)
                 except AmbiguousPoseError:
                     rows.setdefault((prof.name, how), []).append((None, float("nan"), gt_fit))
                     continue
                 right = (rotation_error_deg(r.T_target_source, T_true) < prof.max_re_deg
                          and translation_error_m(r.T_target_source, T_true) < prof.max_te_m)
                 rows.setdefault((prof.name, how), []).append((right, r.fitness, gt_fit))
-    print(f"Wrong poses that pass the fitness floor ({MIN_FITNESS:g}) would be returned by the service.\n")
+    print(f"Wrong poses that pass the fitness floor ({floor:g}) would be returned by the service.\n")
     print("| profile | cut | cases | right | refused | returned wrong | min fitness, right | max fitness, wrong | "
           "fitness at GT (range) |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---|")
     for (profile, how), v in rows.items():
-        right = [f for ok, f, _ in v if ok and f >= MIN_FITNESS]
-        wrong = [f for ok, f, _ in v if ok is False and f >= MIN_FITNESS]
-        refused = sum(ok is None or f < MIN_FITNESS for ok, f, _ in v)
+        right = [f for ok, f, _ in v if ok and f >= floor]
+        wrong = [f for ok, f, _ in v if ok is False and f >= floor]
+        refused = sum(ok is None or f < floor for ok, f, _ in v)
         gts = [g for *_, g in v]
         print(f"| {profile} | {how} | {len(v)} | {len(right)} | {refused} | {len(wrong)} | "
               f"{min(right) if right else float('nan'):.2f} | {max(wrong) if wrong else float('nan'):.2f} | "

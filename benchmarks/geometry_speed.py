@@ -4,7 +4,7 @@ For each pair of ../shared/data/pairs.json: preprocess, the network once (the sh
 ONNX model, onnxruntime on CPU), then each solver with and without ICP, each stage timed
 separately (median of ``--repeats`` runs, with a fresh target KD-tree/normal cache per
 run so nothing is reused across runs). ``--blas-threads`` sets numpy's BLAS threads (the
-service uses 1: ``model.geometry.threads``); run it with 0 and 1 to compare.
+service uses 1: ``model.runtime.blas``); run it with 0 and 1 to compare.
 
     .venv/bin/python benchmarks/geometry_speed.py [--repeats 5] [--blas-threads 1]
 """
@@ -23,9 +23,15 @@ from scipy.spatial import cKDTree
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.registration import geometry_pool, refined_pose, score, solve, solver_cache
-from model.geometry.allocator import keep_freed_memory
-from model.geometry.threads import blas_threads, limit_blas_threads
+from model.registration import RegistrationConfig
+from model.registration.acceptance import score
+from model.registration.candidate import Candidate
+from model.registration.pair_cache import PairCache
+from model.registration.refinement import refine
+from model.registration.solvers import get_solver
+from model.registration.worker_pool import geometry_pool, submitter
+from model.runtime.malloc import keep_freed_memory
+from model.runtime.blas import blas_threads, limit_blas_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -63,22 +69,26 @@ def main() -> None:
         src, tgt = read_points(DATA / p["source"]), read_points(DATA / p["target"])
         pair, t_pre = timed(lambda: prepare_pair(src, tgt, prof), args.repeats)
         out, t_net = timed(lambda: engines[prof.name](pair.source.points[None], pair.target.points[None]), args.repeats)
+        config = RegistrationConfig()
         for solver in args.solvers:
-            def run_solve():
+            def run_solve() -> tuple[Candidate, PairCache]:
                 # as the service runs it: the target's KD-tree beside the solver, FPFH's
                 # two clouds at once (geometry_pool)
-                cache = solver_cache(pair, geometry_pool().submit)
-                return solve(pair, out, 0, solver, cache), cache
-            ((T, info), cache), t_solve = timed(run_solve, args.repeats)
-            if "ambiguous" in info:  # hybrid refused: no pose to refine or score
+                cache = PairCache(pair, submitter(geometry_pool()))
+                return get_solver(solver).solve(pair, out, cache, config), cache
+            (c, cache), t_solve = timed(run_solve, args.repeats)
+            if not c.has_pose:  # hybrid refused: no pose to refine or score
                 print(f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
                       f"{solver} (ambiguous: no pose) | {t_solve:.1f} | - | - |")
                 continue
-            # ICP from a fresh cache (a tree is given, the normals are not)
-            _, t_icp = timed(lambda: refined_pose(pair, T, info, {"tree": cache["tree"]} if "tree" in cache else {}),
-                             args.repeats)
-            scored = {"tree": cKDTree(pair.target.voxels)}  # the service's score: <= 5000 source voxels
-            _, t_score = timed(lambda: score(pair, T, scored), args.repeats)
+            tree = cache.target_index.tree
+
+            def run_icp():  # from a fresh cache (a tree is given, the normals are not)
+                return c.T_refined if c.T_refined is not None else refine(pair, c.T, PairCache(pair, tree=tree),
+                                                                            config.icp).T
+            T, t_icp = timed(run_icp, args.repeats)
+            scored = PairCache(pair, tree=cKDTree(pair.target.voxels))  # the service's score: <= 5000 source voxels
+            _, t_score = timed(lambda: score(pair, T, scored, config.acceptance), args.repeats)
             print(f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
                   f"{solver} | {t_solve:.1f} | {t_icp:.1f} | {t_score:.1f} |")
 

@@ -21,14 +21,15 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from model.geometry.allocator import keep_freed_memory
+from model.runtime.malloc import keep_freed_memory
 from model.geometry.icp import TargetIndex, point_to_plane_icp
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import COARSE_RADIUS_VOXELS, sample_spacing
-from model.geometry.threads import limit_blas_threads
+from model.geometry.correspondence import sample_spacing
+from model.registration import IcpConfig
+from model.runtime.blas import limit_blas_threads
 from model.geometry.transforms import make_transform
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -74,7 +75,7 @@ def main() -> None:
                                                  1.5 * prof.voxel_size, max_source_points=n, tolerance=tol,
                                                  shrink_iterations=shrink, robust_scale=rs,
                                                  coarse_points=args.coarse_points,
-                                                 coarse_radius=(cv or COARSE_RADIUS_VOXELS) * prof.voxel_size)
+                                                 coarse_radius=(cv or IcpConfig().coarse_radius_voxels) * prof.voxel_size)
                         ms = (time.perf_counter() - t0) * 1e3
                         rows.setdefault((prof.name, n, tol, shrink, rs, cv), []).append(
                             (rotation_error_deg(res.T, T_gt), translation_error_m(res.T, T_gt), ms, res.iterations))
@@ -83,7 +84,7 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for (profile, n, tol, shrink, rs, cv), v in sorted(rows.items()):
         a = np.asarray(v)
-        print(f"| {profile} | {n} | {tol:g} | {shrink} | {rs:.2f} | {cv or COARSE_RADIUS_VOXELS:g} | {len(a)} | {np.median(a[:, 0]):.3f} | {a[:, 0].max():.3f} | "
+        print(f"| {profile} | {n} | {tol:g} | {shrink} | {rs:.2f} | {cv or IcpConfig().coarse_radius_voxels:g} | {len(a)} | {np.median(a[:, 0]):.3f} | {a[:, 0].max():.3f} | "
               f"{100 * np.median(a[:, 1]):.2f} | {100 * a[:, 1].max():.2f} | {np.median(a[:, 2]):.1f} | {a[:, 3].mean():.1f} |")
 
 

@@ -58,7 +58,7 @@ Method.
   Runtime's CPU kernels for the network's ops are float32).
 - Accuracy of each variant against fp32 (ONNX Runtime, one thread) on every real pair:
   max |dq|, max |dt|, relative feature error, and the correspondence solver
-  (``model.geometry.registration.correspondence_pose``, no ICP) run on each variant's
+  (``model.geometry.correspondence.correspondence_pose``, no ICP) run on each variant's
   features: its pose against fp32's pose (dR, dt) and success against the ground truth
   (profile thresholds). A variant is kept only if accuracy on the real pairs is
   unchanged: the same success on every pair and, on the pairs that fp32 registers, a
@@ -330,7 +330,7 @@ def eager_outputs(net, pairs) -> list[list[np.ndarray]]:
 
 
 def solver_poses(pairs, outs) -> list[np.ndarray]:
-    from model.geometry.registration import correspondence_pose
+    from model.geometry.correspondence import correspondence_pose
 
     return [correspondence_pose(p.source.caller_points, p.target.caller_points, o[2][0], o[3][0], p.profile.voxel_size)[0]
             for (_, p, _), o in zip(pairs, outs)]

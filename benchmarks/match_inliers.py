@@ -3,8 +3,8 @@ the network features and of FPFH, per real pair (a table).
 
 For each pair of ../shared/data/pairs.json (each under ``--motions`` random motions of
 the source, as ``equigspr evaluate``): the network's mutual feature matches on the
-1024 points, and the FPFH mutual matches on the voxels (``model.geometry.registration``'s
-FPFH settings). A match is an inlier when the ground truth puts its source point within
+1024 points, and the FPFH mutual matches on the voxels (``model.registration.fpfh_solver`` with
+the default ``FpfhConfig``). A match is an inlier when the ground truth puts its source point within
 the solver's inlier threshold of its target point.
 
     .venv/bin/python benchmarks/match_inliers.py [--motions 3]
@@ -17,11 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
-import model.geometry.registration as reg
+from model.geometry.correspondence import sample_spacing
+from model.registration import FpfhConfig
+from model.registration.fpfh_solver import describe, description_grid
 from model.data.cases import real_cases
 from model.geometry.correspondence import mutual_matches
 from model.geometry.preprocess import prepare_pair
-from model.geometry.threads import limit_blas_threads
+from model.runtime.blas import limit_blas_threads
 from model.geometry.transforms import transform_points
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,12 +52,12 @@ def main() -> None:
         out = engines[case.profile](pair.source.points[None], pair.target.points[None])
         sp, tp = pair.source.caller_points, pair.target.caller_points
         i, j, _ = mutual_matches(out.source_features[0], out.target_features[0])
-        thr = 1.5 * max(reg.sample_spacing(sp), pair.profile.voxel_size)  # as correspondence_pose
+        thr = 1.5 * max(sample_spacing(sp), pair.profile.voxel_size)  # as correspondence_pose
         net = inlier_share(sp[i], tp[j], case.T_target_source, thr)
         vs = pair.profile.voxel_size
-        grid = reg._fpfh_grid(vs, len(pair.source.voxels), len(pair.target.voxels))
-        S, fs = reg._fpfh_cloud(pair.source.voxels, vs, grid)
-        Tv, ft = reg._fpfh_cloud(pair.target.voxels, vs, grid)
+        config = FpfhConfig()
+        grid, (S, Tv) = description_grid((pair.source.voxels, pair.target.voxels), vs, config)
+        fs, ft = describe(S, grid, config), describe(Tv, grid, config)
         a, b, _ = mutual_matches(fs, ft)
         fp = inlier_share(S[a], Tv[b], case.T_target_source, 2.25 * grid)  # as fpfh_pose
         print(f"| {case.id} | {len(i)} | {100 * net:.1f} | {len(a)} | {100 * fp:.1f} |")

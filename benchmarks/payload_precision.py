@@ -1,7 +1,7 @@
 """Does a float16 payload change the pose? (a table; not a test)
 
 Every real pair of ../shared/data is registered in-process with the shipped models
-(``model.geometry.registration.register``, default solver, ICP) twice: from the clouds
+(``model.registration.register``, default solver, ICP) twice: from the clouds
 as float32, and from the same clouds rounded to float16 as a client sending
 ``dtype=float16`` would (1 / 2048 relative precision: 2 - 4 cm at 40 - 80 m). RE / TE
 are against the ground truth.
@@ -18,7 +18,7 @@ import numpy as np
 
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
-from model.geometry.registration import AmbiguousPoseError, register
+from model.registration import NoPoseError, register
 from model.engine.onnx_engine import OnnxEngine
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,9 +37,9 @@ def main() -> None:
         for dtype in (np.float32, np.float16):
             try:
                 r = register(src.astype(dtype).astype(np.float32), tgt.astype(dtype).astype(np.float32),
-                             engines[p["profile"]], p["profile"])
-            except AmbiguousPoseError:
-                cells.append("no pose (ambiguous)")
+                             engines[p["profile"]], p["profile"], min_fitness=0.0)
+            except NoPoseError as exc:
+                cells.append(f"no pose ({exc.message.split(':')[0]})")
                 continue
             cells.append(f"{rotation_error_deg(r.T_target_source, T_gt):.3f} / "
                          f"{100 * translation_error_m(r.T_target_source, T_gt):.2f} / {r.fitness:.3f}")

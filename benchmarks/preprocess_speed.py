@@ -2,7 +2,7 @@
 
 Run on an idle machine: `.venv/bin/python benchmarks/preprocess_speed.py [--repeats 20]
 [--malloc default|tuned]`. ``tuned`` applies the service's glibc settings
-(``model.geometry.allocator.keep_freed_memory``, on by default in the service); compare
+(``model.runtime.malloc.keep_freed_memory``, on by default in the service); compare
 the two in separate runs (the setting is process-wide and cannot be undone).
 """
 
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.geometry.allocator import keep_freed_memory
+from model.runtime.malloc import keep_freed_memory
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import clean_points, prepare_cloud, voxel_downsample
 

@@ -1,7 +1,9 @@
 """Micro-batching of network calls across concurrent requests.
 
 One ``MicroBatcher`` per profile. ``await batcher.submit(src, tgt)`` queues one pair of
-preprocessed (N, 3) clouds and returns that pair's slice of the network outputs. A
+preprocessed (N, 3) clouds (with their (N, D) descriptors, for a model that takes them:
+``submit(src, tgt, src_desc, tgt_desc)``) and returns that pair's slice of the network
+outputs; a batch stacks all its pairs' inputs (``model.engine.contract.NetworkInputs``). A
 collector task takes the first queued pair, then more until ``max_size`` pairs or until
 ``max_wait_ms`` after the *first pair's arrival* (so pairs that queued while the
 session was busy go at once, without waiting again), and runs the batch in the
@@ -32,7 +34,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from model.engine.contract import EngineOutput
+from model.engine.contract import Engine, EngineOutput, NetworkInputs, run_engine
 
 __all__ = ["MicroBatcher", "BatchedOutput", "BatcherClosed"]
 
@@ -55,20 +57,15 @@ class BatchedOutput:
 
 @dataclass
 class _Item:
-    source: np.ndarray
-    target: np.ndarray
+    inputs: NetworkInputs  # one pair, unbatched: (N, 3) points, (N, D) descriptors or None
     future: asyncio.Future
     arrived: float = field(default_factory=time.perf_counter)
-
-
-def _split(out: EngineOutput, i: int) -> EngineOutput:
-    return EngineOutput(*(np.asarray(a)[i:i + 1] for a in out))
 
 
 class MicroBatcher:
     def __init__(
         self,
-        engine: Callable[[np.ndarray, np.ndarray], EngineOutput],
+        engine: Engine,
         executor: concurrent.futures.Executor,
         max_size: int = 8,
         max_wait_ms: float = 5.0,
@@ -126,15 +123,23 @@ class MicroBatcher:
     def announced(self) -> int:
         return self._announced
 
-    async def submit(self, source: np.ndarray, target: np.ndarray) -> BatchedOutput:
-        """Queue one pair of (N, 3) float32 clouds; its outputs when its batch has run."""
+    async def submit(
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        source_descriptors: np.ndarray | None = None,
+        target_descriptors: np.ndarray | None = None,
+    ) -> BatchedOutput:
+        """Queue one pair of (N, 3) float32 clouds (and their (N, D) descriptors, both or
+        neither); its outputs when its batch has run."""
+        inputs = NetworkInputs(source, target, source_descriptors, target_descriptors)
         if self._closed:
             raise BatcherClosed("the server is shutting down")
         if self._task is None or self._task.done():
             self.start()
         assert self._queue is not None
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
-        await self._queue.put(_Item(source, target, fut))
+        await self._queue.put(_Item(inputs, fut))
         return await fut
 
     # -- collector -------------------------------------------------------------------
@@ -193,15 +198,13 @@ class MicroBatcher:
             self.on_batch(len(items), run_s)
         for i, it in enumerate(items):
             if not it.future.done():
-                it.future.set_result(BatchedOutput(_split(out, i), len(items), (start - it.arrived) * 1e3, run_s * 1e3))
+                it.future.set_result(BatchedOutput(out.pair(i), len(items), (start - it.arrived) * 1e3, run_s * 1e3))
 
     def _call(self, items: list[_Item]) -> tuple[EngineOutput, float]:
-        src = np.stack([it.source for it in items]).astype(np.float32, copy=False)
-        tgt = np.stack([it.target for it in items]).astype(np.float32, copy=False)
+        batch = NetworkInputs.stack([it.inputs for it in items])
         t0 = time.perf_counter()
-        out = self.engine(src, tgt)
+        out = run_engine(self.engine, batch)
         run_s = time.perf_counter() - t0
-        out = EngineOutput(*(np.asarray(a) for a in out))
         for name, a in zip(EngineOutput._fields, out):
             if a.shape[0] != len(items):
                 raise RuntimeError(f"engine returned {name} with batch {a.shape[0]} for {len(items)} pairs")

@@ -47,11 +47,11 @@ def add_local_args(p: argparse.ArgumentParser) -> None:
 
 def add_pipeline_args(p: argparse.ArgumentParser, profile_default: str, profile_help: str) -> None:
     # the defaults named in the help are the pipeline's own, so the help cannot drift from them
-    from model.geometry.registration import SOLVERS, default_solver
+    from model.registration.solvers import SOLVER_NAMES, default_solver
 
     defaults = sorted({default_solver(name) for name in PROFILE_NAMES})
     p.add_argument("--profile", choices=PROFILE_NAMES, default=profile_default, help=profile_help)
-    p.add_argument("--solver", choices=list(SOLVERS), default=None,
+    p.add_argument("--solver", choices=list(SOLVER_NAMES), default=None,
                    help=f"pose solver (default: the service's, else the profile's: {' / '.join(defaults)})")
     p.add_argument("--no-refine", action="store_true", help="skip the ICP refinement")
 

@@ -1,6 +1,7 @@
 """One error shape everywhere: ``{"error": {"code", "message", "field"}}``.
 
-``ApiError`` is raised by the service's own code; the handlers installed by
+``ApiError`` is raised by the service's own code (``from_registration_error`` makes one
+from a pipeline error, with the status of ``service.error_table``); the handlers installed by
 ``install_error_handlers`` turn it, FastAPI's validation errors and Starlette's HTTP
 errors (404, 405, ...) into that shape. Unexpected exceptions are caught one level out,
 by ``middleware.RequestContextMiddleware``, which answers 500 in the same shape and logs
@@ -18,9 +19,20 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from model.registration.errors import RegistrationError
+
+from .error_table import status_of
 from .schemas import error_payload
 
-__all__ = ["ApiError", "BodyTooLarge", "field_path", "from_validation_error", "install_error_handlers", "error_response"]
+__all__ = [
+    "ApiError",
+    "BodyTooLarge",
+    "field_path",
+    "from_registration_error",
+    "from_validation_error",
+    "install_error_handlers",
+    "error_response",
+]
 
 log = logging.getLogger("equigspr.errors")
 
@@ -50,6 +62,11 @@ class ApiError(Exception):
         """The same error with ``field`` under ``prefix`` (``pairs[3]`` + ``source.data``)."""
         field = prefix if not self.field else (f"{prefix}.{self.field}" if prefix else self.field)
         return ApiError(self.status, self.code, self.message, field, self.headers)
+
+
+def from_registration_error(exc: RegistrationError) -> ApiError:
+    """The answer to a pipeline error: its table status, code, message and field."""
+    return ApiError(status_of(exc), exc.code, exc.message, exc.field)
 
 
 class BodyTooLarge(StarletteHTTPException):

@@ -1,15 +1,17 @@
 """The service's registration pipeline, in-process (no HTTP, no torch).
 
 ``LocalRegistrar`` opens the shipped ONNX models (``service/models/<profile>.onnx``)
-with ``OnnxEngine`` and runs ``model.geometry.registration.register`` on them: the
-same preprocessing, network, solver and refinement as the service, so for the same
-model and the same float32 input it gives the same transform. It has the ``Client``
-methods (``register``, ``register_batch``, ``health``, ``models``) and returns the same
+with ``OnnxEngine`` and runs ``model.registration.register`` on them: the same
+pipeline (preprocessing, descriptors where the model takes them, network, solver,
+verification, refinement) as the service, so for the same model and the same float32
+input it gives the same transform, or the same refusal. It has the ``Client`` methods
+(``register``, ``register_batch``, ``health``, ``models``) and returns the same
 ``RegistrationResponse``, so code written against one runs with the other; the
 command-line tools use it when no ``--url`` is given.
 
-Input errors come out as the client's ``RequestError`` (code ``too_few_points``,
-``invalid_points``, ``bad_file``), as the service would answer them with a 4xx.
+Errors come out as the client's: the pipeline's typed errors with the service's status
+(``service.error_table``) and code, as ``RequestError`` (4xx) or ``ServerError`` (5xx);
+unreadable files as ``invalid_file`` (400), as the service answers them.
 """
 
 from __future__ import annotations
@@ -23,29 +25,39 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from model.geometry.pointio import PointCloudFormatError
-from model.geometry.preprocess import TooFewPointsError
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import MIN_FITNESS, SOLVERS, AmbiguousPoseError, default_solver, register
-from model.geometry.threads import limit_blas_threads
+from model.registration import Deadline, RegistrationConfig, RegistrationError, default_solver, register
+from model.runtime.blas import limit_blas_threads
 
 from .client import PointsLike, RegistrationResponse, load_points
-from .client_errors import EquiGSPRError, RequestError
+from .client_errors import EquiGSPRError, RequestError, ServerError
+from .error_table import status_of
 
-__all__ = ["LocalRegistrar", "DEFAULT_MODELS_DIR"]
+__all__ = ["LocalRegistrar", "DEFAULT_MODELS_DIR", "client_error"]
 
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "models"
+
+
+def client_error(exc: RegistrationError) -> EquiGSPRError:
+    """The client's error for a pipeline error: the status and code the service answers."""
+    status = status_of(exc)
+    cls = RequestError if status < 500 else ServerError
+    return cls(exc.message, status=status, code=exc.code, field=exc.field)
 
 
 class LocalRegistrar:
     """Registration in this process on the ONNX model of each profile.
 
-    ``models_dir`` holds ``indoor.onnx`` and ``outdoor.onnx``; a profile's model is
-    opened on first use (so an indoor-only run never loads the outdoor model).
-    ``providers`` / ``threads`` go to ``OnnxEngine`` (default: CUDA when it works, else
-    CPU; onnxruntime's own thread count). ``blas_threads`` limits numpy's BLAS threads in
-    this process (as the service does, see ``model.geometry.threads``; ``None``: leave it).
-    ``min_fitness``: below it no pose is returned (``RequestError`` registration_failed),
-    as the service's ``EQUIGSPR_MIN_FITNESS``.
+    Args:
+        models_dir: holds ``indoor.onnx`` and ``outdoor.onnx``; a profile's model is
+            opened on first use (an indoor-only run never loads the outdoor model).
+        providers, threads: for ``OnnxEngine`` (default: CUDA when it works, else CPU;
+            onnxruntime's own thread count).
+        blas_threads: numpy's BLAS threads in this process (as the service does,
+            ``model.runtime.blas``; None: leave it).
+        min_fitness: the acceptance floor (None: the config's, as the service's default).
+        config: the pipeline's tunables (default: ``RegistrationConfig()``).
+        deadline_s: time budget of each registration (None: none).
     """
 
     def __init__(
@@ -55,12 +67,16 @@ class LocalRegistrar:
         providers: list[str] | None = None,
         threads: int | None = None,
         blas_threads: int | None = 1,
-        min_fitness: float = MIN_FITNESS,
+        min_fitness: float | None = None,
+        config: RegistrationConfig | None = None,
+        deadline_s: float | None = None,
     ) -> None:
         self.models_dir = Path(models_dir)
         self.providers = providers
         self.threads = threads
         self.min_fitness = min_fitness
+        self.config = config or RegistrationConfig()
+        self.deadline_s = deadline_s
         limit_blas_threads(blas_threads)
         self._engines: dict[str, Any] = {}
         self._lock = threading.Lock()  # one engine per profile even when called from threads
@@ -75,10 +91,14 @@ class LocalRegistrar:
         self._engines.clear()
 
     def engine(self, profile: str):
-        """The ``OnnxEngine`` of ``profile`` (opened on first use)."""
+        """The ``OnnxEngine`` of ``profile`` (opened on first use).
+
+        Raises:
+            RequestError: an unknown profile (``invalid_choice``, as the service).
+        """
         if profile not in PROFILES:
-            raise RequestError(f"unknown profile {profile!r}; expected one of {sorted(PROFILES)}",
-                               code="invalid_profile", field="profile")
+            raise RequestError(f"profile: unknown profile {profile!r}; expected one of {sorted(PROFILES)}",
+                               status=422, code="invalid_choice", field="profile")
         with self._lock:
             if profile not in self._engines:
                 import onnxruntime as ort  # only when a model is really needed
@@ -106,10 +126,6 @@ class LocalRegistrar:
         target_origin: Sequence[float] | np.ndarray | None = None,
     ) -> RegistrationResponse:
         """See ``service.client.Client.register``."""
-        solver = solver or default_solver(profile)
-        if solver not in SOLVERS:
-            raise RequestError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}",
-                               code="invalid_solver", field="solver")
         t0 = time.perf_counter()
         src = self._load(source, "source")
         tgt = self._load(target, "target")
@@ -117,19 +133,13 @@ class LocalRegistrar:
         engine = self.engine(profile)
         try:
             res = register(
-                src, tgt, engine, profile=profile, solver=solver, refine_pose=refine,
-                source_origin=None if source_origin is None else np.asarray(source_origin, np.float64),
-                target_origin=None if target_origin is None else np.asarray(target_origin, np.float64),
+                src, tgt, engine, profile, solver or default_solver(profile), refine,
+                None if source_origin is None else np.asarray(source_origin, np.float64),
+                None if target_origin is None else np.asarray(target_origin, np.float64),
+                config=self.config, min_fitness=self.min_fitness, deadline=Deadline(self.deadline_s),
             )
-        except TooFewPointsError as exc:
-            raise RequestError(str(exc), code="too_few_points") from None
-        except AmbiguousPoseError as exc:  # as the service: no pose rather than a wrong one
-            raise RequestError(str(exc), code="registration_failed") from None
-        if res.fitness < self.min_fitness:  # as the service: no pose rather than a wrong one
-            raise RequestError(
-                f"no reliable pose: only {100 * res.fitness:.1f} % of the source lies within tau of the target "
-                f"after the best alignment found (min_fitness {self.min_fitness:g}); the scans may not overlap",
-                code="registration_failed")
+        except RegistrationError as exc:  # as the service answers it
+            raise client_error(exc) from None
         timings = {"decode": decode_ms, **res.timings_ms}
         timings["total"] = decode_ms + res.timings_ms.get("total", 0.0)
         info = engine.info
@@ -140,7 +150,8 @@ class LocalRegistrar:
             model={"name": info.name, "version": info.version, "execution_provider": info.provider,
                    "profile": info.profile},
             timings_ms=timings, request_id=uuid.uuid4().hex, profile=res.profile,
-            extra={"n_correspondences": res.n_correspondences, "inlier_ratio": res.inlier_ratio},
+            extra={"n_correspondences": res.n_correspondences, "inlier_ratio": res.inlier_ratio,
+                   "candidate": res.candidate},
         )
 
     def register_batch(
@@ -162,7 +173,7 @@ class LocalRegistrar:
                 (src, tgt), kw = item, dict(profile=profile, refine=refine, solver=solver)
             try:
                 out.append(self.register(src, tgt, **kw))
-            except RequestError as exc:
+            except EquiGSPRError as exc:
                 out.append(exc)
         return out
 
@@ -184,9 +195,9 @@ class LocalRegistrar:
         try:
             arr = load_points(points)
         except PointCloudFormatError as exc:
-            raise RequestError(str(exc), code="bad_file", field=name) from None
+            raise RequestError(f"{name}: {exc}", status=400, code="invalid_file", field=name) from None
         except ValueError as exc:
-            raise RequestError(str(exc), code="invalid_points", field=name) from None
+            raise RequestError(f"{name}: {exc}", status=422, code="invalid_points", field=name) from None
         return arr
 
     def __repr__(self) -> str:

@@ -1,21 +1,20 @@
-"""The registration pipeline of the service: preprocess -> micro-batched network -> solve
--> optional refine -> score, for decoded clouds.
+"""The service's driver of the registration pipeline (``model.registration``).
 
-It runs the same torch-free stages as ``model.geometry.registration.register`` (the
-shared ``prepare_cloud``, ``solve``, ``refine``, ``fitness_and_rmse``), split so that the
-network call can be micro-batched across requests. CPU stages run in worker threads
-(``anyio.to_thread`` with a bounded limiter); the network runs in one dedicated thread.
+For each decoded pair it runs the pipeline's stages: ``prepare_cloud`` for the two
+clouds at once (two worker threads), ``infer`` through the profile's micro-batcher (one
+dedicated inference thread for every profile), then ``finish`` in a worker thread.
+Everything but the batching is the pipeline's, the same code as the in-process
+drivers; its typed errors become HTTP answers by ``service.error_table``. CPU stages run
+in worker threads (``anyio.to_thread`` with a bounded limiter).
 
-Preprocessing settings come from the model's metadata (voxel size, N), not from a
-second copy: a model whose metadata disagrees with the profile table is served with
-its own voxel size (and a warning), a model exported for another profile is refused.
+Preprocessing settings come from the model's metadata (``Pipeline.for_model``: voxel
+size, N, descriptors), not from a second copy.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import dataclasses
 import logging
 import math
 import time
@@ -27,33 +26,35 @@ import anyio
 import anyio.to_thread
 import numpy as np
 
-from model.geometry.allocator import keep_freed_memory
-from model.geometry.preprocess import N_POINTS, PreparedPair, TooFewPointsError, prepare_cloud
-from model.geometry.profiles import PROFILES, Profile
-from model.geometry.registration import SOLVERS, EngineOutput, ambiguity_message, refined_pose, score, solve, solver_cache
-from model.geometry.threads import limit_blas_threads
-from model.geometry.transforms import make_transform, matrix_to_quaternion
+from model.engine.contract import Engine, ModelInfo, NetworkInputs, run_engine
+from model.engine.onnx_engine import OnnxEngine, ProviderError
+from model.geometry.descriptors import keypoint_descriptors
+from model.geometry.preprocess import N_POINTS
+from model.geometry.profiles import PROFILES
+from model.registration import Deadline, NoPoseError, Options, Pipeline, RegistrationError, RegistrationResult
+from model.registration.pipeline import CloudInputs
+from model.registration.solvers import get_solver
+from model.registration.worker_pool import Submit, submitter
+from model.runtime.blas import limit_blas_threads
+from model.runtime.malloc import keep_freed_memory
 
 from .batching import BatcherClosed, MicroBatcher
-from model.engine.onnx_engine import ModelInfo, OnnxEngine, ProviderError
-from .errors import ApiError
+from .errors import ApiError, from_registration_error
 from .metrics import Metrics
 from .settings import CUDA, Settings
 
-__all__ = ["Registrar", "RegistrationFailed", "load_engines", "fake_model_info"]
+__all__ = ["Registrar", "PairInput", "load_engines", "fake_model_info"]
 
 log = logging.getLogger("equigspr.registrar")
 
 
-class RegistrationFailed(RuntimeError):
-    pass
-
-
-def fake_model_info(profile: str, name: str = "injected", providers: tuple[str, ...] = ("injected",)) -> ModelInfo:
+def fake_model_info(profile: str, name: str = "injected", providers: tuple[str, ...] = ("injected",),
+                    needs_descriptors: bool = False) -> ModelInfo:
     """A ModelInfo for an injected engine that has none (tests, alternative backends)."""
     prof = PROFILES[profile]
     return ModelInfo(path="", name=name, version="0", profile=profile, voxel_size=prof.voxel_size,
-                     n_points=N_POINTS, k=16, opset=0, metadata={}, providers=providers)
+                     n_points=N_POINTS, k=16, opset=0, metadata={}, providers=providers,
+                     needs_descriptors=needs_descriptors)
 
 
 def load_engines(settings: Settings) -> dict[str, OnnxEngine]:
@@ -95,17 +96,16 @@ class Registrar:
         self.settings = settings
         self.metrics = metrics or Metrics()
         self._injected = dict(engines) if engines is not None else None
-        self.engines: dict[str, Callable[[np.ndarray, np.ndarray], EngineOutput]] = {}
+        self.engines: dict[str, Engine] = {}
         self.infos: dict[str, ModelInfo] = {}
-        self.profiles: dict[str, Profile] = {}
+        self.pipelines: dict[str, Pipeline] = {}
         self.batchers: dict[str, MicroBatcher] = {}
         self.state = "starting"  # starting -> warming -> ready | failed; stopped
         self.error: str | None = None
         self._ready = asyncio.Event()
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
-        # the independent halves of a pair's solver (the target's KD-tree beside the
-        # correspondence solver, FPFH's two clouds): GIL released there, so CPU time is
-        # not added, only moved next to the single-threaded solver; made in start()
+        # the independent halves of a pair's solver (model.registration.worker_pool);
+        # made in start()
         self._solver_pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._limiter = anyio.CapacityLimiter(settings.cpu_threads)
         self._warm_task: asyncio.Task | None = None
@@ -130,12 +130,11 @@ class Registrar:
             if profile not in PROFILES:
                 raise ValueError(f"no profile {profile!r}; expected one of {sorted(PROFILES)}")
             info = getattr(engine, "info", None)
-            info = info if isinstance(info, ModelInfo) else fake_model_info(profile, type(engine).__name__)
-            if info.profile not in (profile, "unknown"):
-                raise ValueError(f"the model for profile {profile!r} ({info.path}) was exported for "
-                                 f"profile {info.profile!r}; check EQUIGSPR_{profile.upper()}_MODEL")
+            if not isinstance(info, ModelInfo):
+                info = fake_model_info(profile, type(engine).__name__,
+                                       needs_descriptors=bool(getattr(engine, "needs_descriptors", False)))
+            self.pipelines[profile] = Pipeline.for_model(profile, info, self.settings.registration)
             self.infos[profile] = info
-            self.profiles[profile] = self._profile_for(profile, info)
             log.info("model ready to serve", extra={
                 "profile": profile, "model": info.name, "version": info.version,
                 "execution_provider": info.provider, "providers": list(info.providers),
@@ -193,12 +192,15 @@ class Registrar:
         loop = asyncio.get_running_loop()
         try:
             for profile, engine in self.engines.items():
-                n = self.infos[profile].n_points
+                pipe = self.pipelines[profile]
                 rng = np.random.default_rng(0)
                 # a blob of the profile's scale: realistic neighbourhoods, no degenerate edges
-                pts = (rng.standard_normal((1, n, 3)) * 20 * self.profiles[profile].voxel_size).astype(np.float32)
+                blob = rng.standard_normal((pipe.n_points, 3)) * 20 * pipe.profile.voxel_size
+                pts = blob.astype(np.float32)[None]
+                desc = keypoint_descriptors(blob, blob, pipe.profile.voxel_size)[None] if pipe.descriptors else None
+                inputs = NetworkInputs(pts, pts.copy(), desc, None if desc is None else desc.copy())
                 t0 = time.perf_counter()
-                out = await loop.run_in_executor(self._executor, engine, pts, pts.copy())
+                out = await loop.run_in_executor(self._executor, run_engine, engine, inputs)
                 if not all(np.isfinite(np.asarray(a)).all() for a in out):
                     raise RuntimeError(f"warm-up of the {profile} model gave non-finite outputs")
                 log.info("warm-up done", extra={"profile": profile, "ms": round((time.perf_counter() - t0) * 1e3, 1)})
@@ -216,14 +218,6 @@ class Registrar:
             self.metrics.batch_size.labels(profile).observe(size)
             self.metrics.batch_run.labels(profile).observe(run_s)
         return record
-
-    def _profile_for(self, name: str, info: ModelInfo) -> Profile:
-        prof = PROFILES[name]
-        if math.isfinite(info.voxel_size) and info.voxel_size > 0 and not math.isclose(info.voxel_size, prof.voxel_size):
-            log.warning("model voxel size differs from the profile table; using the model's",
-                        extra={"profile": name, "model_voxel_size": info.voxel_size, "profile_voxel_size": prof.voxel_size})
-            prof = dataclasses.replace(prof, voxel_size=info.voxel_size)
-        return prof
 
     def models(self) -> dict[str, dict[str, Any]]:
         out = {}
@@ -256,157 +250,95 @@ class Registrar:
 
     _cpu = run_cpu
 
-    async def register(self, pair: PairInput, profile: str, solver: str, refine_pose: bool) -> dict[str, Any]:
+    async def register(self, pair: PairInput, profile: str, solver: str, refine_pose: bool,
+                       deadline: Deadline | None = None) -> dict[str, Any]:
         """Register one decoded pair; returns the response fields (less request_id,
-        decode and total timings, which the route adds)."""
-        self.check_available(profile)
-        if solver not in SOLVERS:
-            raise ApiError(422, "invalid_choice", f"unknown solver {solver!r}; expected one of {list(SOLVERS)}", "solver")
-        prof = self.profiles[profile]
-        info = self.infos[profile]
-        timings: dict[str, float] = {}
+        decode and total timings, which the route adds).
 
-        # preprocess both clouds at once (two worker threads)
+        Raises:
+            ApiError: the pipeline's refusals (``service.error_table``), 503 when the
+                service is not ready or shuts down.
+        """
+        self.check_available(profile)
+        pipe = self.pipelines[profile]
+        info = self.infos[profile]
+        deadline = deadline if deadline is not None else Deadline()
+        try:
+            get_solver(solver)
+            return await self._register(pair, pipe, info, Options(solver, refine_pose, deadline=deadline))
+        except NoPoseError as exc:
+            self.metrics.pairs.labels(profile, solver, "failed").inc()
+            log.warning("registration failed", extra={"profile": profile, "solver": solver, "reason": str(exc)})
+            raise from_registration_error(exc) from None
+        except RegistrationError as exc:
+            raise from_registration_error(exc) from None
+        except BaseException:  # the caller went away (cancelled): the worker stops at its next check
+            deadline.cancel()
+            raise
+
+    async def _register(self, pair: PairInput, pipe: Pipeline, info: ModelInfo, options: Options) -> dict[str, Any]:
+        timings: dict[str, float] = {}
+        # prepare both clouds at once (two worker threads), each with its descriptors
         t0 = time.perf_counter()
-        prepared: dict[str, Any] = {}
+        prepared: dict[str, CloudInputs] = {}
 
         async def prep(key: str, pts: np.ndarray, origin: np.ndarray | None, field: str) -> None:
-            try:
-                prepared[key] = await self._cpu(prepare_cloud, pts, prof, info.n_points, origin)
-            except TooFewPointsError as exc:
-                raise ApiError(422, "too_few_points", f"{field.split('.')[0]}: {exc}", field) from None
+            prepared[key] = await self.run_cpu(pipe.prepare_cloud, pts, origin, field, options.deadline)
 
         try:
-            with self.batchers[profile].incoming():  # this pair will join a micro-batch soon
+            with self.batchers[pipe.profile.name].incoming():  # this pair will join a micro-batch soon
                 async with anyio.create_task_group() as tg:
                     tg.start_soon(prep, "source", pair.source, pair.source_origin, pair.source_field)
                     tg.start_soon(prep, "target", pair.target, pair.target_origin, pair.target_field)
-        except BaseExceptionGroup as eg:  # surface the first real error (ApiError) as itself
+        except BaseExceptionGroup as eg:  # surface the first real error as itself
             raise _first(eg) from None
-        prepared_pair = PreparedPair(source=prepared["source"], target=prepared["target"], profile=prof)
+        both = pipe.pair(prepared["source"], prepared["target"])
         # the raw clouds are not needed past preprocessing (the voxels are): let them go
         # while the pair waits for the network and the solver
         pair.source = pair.target = None  # type: ignore[assignment]
         t1 = time.perf_counter()
         timings["preprocess"] = (t1 - t0) * 1e3
 
+        x = both.inputs
         try:
-            batched = await self.batchers[profile].submit(prepared_pair.source.points, prepared_pair.target.points)
+            batched = await self.batchers[pipe.profile.name].submit(
+                x.source_points[0], x.target_points[0],
+                None if x.source_descriptors is None else x.source_descriptors[0],
+                None if x.target_descriptors is None else x.target_descriptors[0])
         except BatcherClosed as exc:
             raise ApiError(503, "shutting_down", str(exc), None, {"Retry-After": str(self.settings.retry_after_s)}) from None
+        options.deadline.check("inference")
         t2 = time.perf_counter()
         timings["inference"] = (t2 - t1) * 1e3
 
-        try:
-            result = await self._cpu(self._finish, prepared_pair, batched.output, solver, refine_pose,
-                                     self.settings.min_fitness, self._solver_submit())
-        except RegistrationFailed as exc:
-            self.metrics.pairs.labels(profile, solver, "failed").inc()
-            log.warning("registration failed", extra={"profile": profile, "solver": solver, "reason": str(exc)})
-            raise ApiError(422, "registration_failed", str(exc), None) from None
-        timings["solve"] = result.pop("solve_ms")
-        timings["refine"] = result.pop("refine_ms")
-        result["timings_ms"] = timings
-        result["model"] = {"name": info.name, "version": info.version, "execution_provider": info.provider}
-        result["batch_size"] = batched.batch_size
-        self.metrics.pairs.labels(profile, solver, "ok").inc()
-        return result
-
-    def _solver_submit(self) -> Callable | None:
-        pool = self._solver_pool
-        if pool is None:
-            return None
-
-        def submit(fn: Callable, *args: Any, **kwargs: Any) -> concurrent.futures.Future:
-            try:
-                return pool.submit(fn, *args, **kwargs)
-            except RuntimeError:  # shut down meanwhile: run it here, in the caller's thread
-                done: concurrent.futures.Future = concurrent.futures.Future()
-                try:
-                    done.set_result(fn(*args, **kwargs))
-                except BaseException as exc:  # delivered by .result(), as from the pool
-                    done.set_exception(exc)
-                return done
-        return submit
-
-    @staticmethod
-    def _finish(pair: PreparedPair, out: EngineOutput, solver: str, refine_pose: bool,
-                min_fitness: float = 0.0, submit: Callable | None = None) -> dict[str, Any]:
-        """solve -> refine -> score, in one worker thread (blocking). A pose whose fitness is
-        below ``min_fitness`` is withheld (``RegistrationFailed``): a wrong pose must not
-        pass silently. ``submit`` (an executor's): where the target's KD-tree is built
-        while the solver runs, and the source's FPFH while the target's is computed."""
-        t0 = time.perf_counter()
-        cache = solver_cache(pair, submit)
-        with np.errstate(all="ignore"):
-            needed = (out.quaternion, out.translation) if solver == "regression" else (out.source_features, out.target_features)
-            if solver != "fpfh" and not all(np.isfinite(a).all() for a in needed):
-                if solver != "hybrid":
-                    raise RegistrationFailed("the network gave non-finite outputs for this pair")
-                log.warning("non-finite network features: the hybrid solver falls back to its FPFH candidate")
-                solver_run = "fpfh"  # the network cannot help; the classical candidate can
-            else:
-                solver_run = solver
-            try:
-                T, info = solve(pair, out, 0, solver_run, cache)
-            except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:  # degenerate geometry
-                log.warning("solver failed numerically", exc_info=True)
-                raise RegistrationFailed(f"the {solver} solver failed on this pair ({exc})") from None
-        if "ambiguous" in info:
-            raise RegistrationFailed(ambiguity_message(info["ambiguous"]))
-        if not np.isfinite(T).all():
-            raise RegistrationFailed(f"the {solver} solver found no valid pose for this pair")
-        T = _nearest_rigid(T)
-        t1 = time.perf_counter()
-        refined = False
-        if refine_pose:
-            with np.errstate(all="ignore"):
-                try:
-                    T_ref = refined_pose(pair, T, info, cache)
-                except (ValueError, FloatingPointError, np.linalg.LinAlgError):
-                    log.warning("refinement failed numerically", exc_info=True)
-                    T_ref = np.full((4, 4), np.nan)
-            if np.isfinite(T_ref).all():
-                T, refined = _nearest_rigid(T_ref), True
-            else:
-                log.warning("refinement diverged; returning the solver's pose (refined=false)")
-        t2 = time.perf_counter()
-        if refined and "fitness_refined" in info:  # the hybrid solver scored this very pose
-            fitness, rmse = float(info["fitness_refined"]), float(info["rmse_refined"])
-        else:
-            fitness, rmse = score(pair, T, cache)
-        if fitness < min_fitness:
-            raise RegistrationFailed(
-                f"no reliable pose: only {100 * fitness:.1f} % of the source lies within {pair.profile.tau:g} m of the "
-                f"target after the best alignment found (EQUIGSPR_MIN_FITNESS is {min_fitness:g}); the scans may "
-                "not overlap, or overlap too little to register")
+        result: RegistrationResult = await self.run_cpu(pipe.finish, both, batched.output, options, self._solver_submit())
+        timings["solve"] = result.timings_ms["solve"]
+        timings["refine"] = result.timings_ms["refine"]
+        self.metrics.pairs.labels(pipe.profile.name, result.solver, "ok").inc()
+        T = result.T_target_source
         return {
             "T_target_source": T.tolist(),
-            "rotation_wxyz": matrix_to_quaternion(T[:3, :3]).tolist(),
+            "rotation_wxyz": result.rotation_wxyz.tolist(),
             "translation": T[:3, 3].tolist(),
-            "fitness": float(fitness),
-            "inlier_rmse": float(rmse) if math.isfinite(rmse) else None,
-            "solver": solver,
-            "refined": refined,
-            # ICP inside the solver (hybrid) is booked as refinement
-            "solve_ms": (t1 - t0) * 1e3 - float(info.get("refine_ms", 0.0)),
-            "refine_ms": (t2 - t1) * 1e3 + float(info.get("refine_ms", 0.0)),
+            "fitness": result.fitness,
+            "inlier_rmse": result.inlier_rmse if math.isfinite(result.inlier_rmse) else None,
+            "solver": result.solver,
+            "refined": result.refined,
+            "timings_ms": timings,
+            "model": {"name": info.name, "version": info.version, "execution_provider": info.provider},
+            "batch_size": batched.batch_size,
         }
 
-
-def _nearest_rigid(T: np.ndarray) -> np.ndarray:
-    """Project the rotation block onto SO(3) (removes drift accumulated by ICP updates)."""
-    T = np.asarray(T, np.float64)
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return make_transform(U @ D @ Vt, T[:3, 3])
+    def _solver_submit(self) -> Submit | None:
+        """The submit of the solver pool (runs inline once the pool is shut down), or None."""
+        return None if self._solver_pool is None else submitter(self._solver_pool)
 
 
 def _first(eg: BaseExceptionGroup) -> BaseException:
     for e in eg.exceptions:
         if isinstance(e, BaseExceptionGroup):
             return _first(e)
-        if isinstance(e, ApiError):
+        if isinstance(e, (ApiError, RegistrationError)):
             return e
     inner = eg.exceptions[0]
     return _first(inner) if isinstance(inner, BaseExceptionGroup) else inner

@@ -14,6 +14,8 @@ from typing import Annotated, Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from model.registration.solvers import SOLVER_NAMES
+
 __all__ = [
     "FiniteFloat",
     "PointArray",
@@ -31,7 +33,7 @@ __all__ = [
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 ProfileName = Literal["indoor", "outdoor"]
-SolverName = Literal["regression", "correspondence", "auto", "fpfh", "hybrid"]  # = registration.SOLVERS
+SolverName = Literal[SOLVER_NAMES]  # type: ignore[valid-type]  # the solver registry's names
 
 
 class PointArray(BaseModel):

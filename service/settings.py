@@ -16,10 +16,11 @@ import os
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import BaseModel, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from model.geometry.registration import MIN_FITNESS
+from model.registration.config import RegistrationConfig
+from model.registration.solvers import DEFAULT_SOLVERS, SOLVER_NAMES
 
 
 __all__ = ["Settings", "get_default_settings", "settings_table", "PROVIDER_ALIASES", "MODELS_DIR"]
@@ -42,6 +43,14 @@ PROVIDER_ALIASES: dict[str, str] = {
 }
 
 
+#: settings that were renamed: an old name in the environment is an error, not silently ignored
+RENAMED = {"EQUIGSPR_MIN_FITNESS": "EQUIGSPR_REGISTRATION__ACCEPTANCE__MIN_FITNESS"}
+
+
+def _solver_defaults() -> str:
+    return ", ".join(f"`{s}` for {p}" for p, s in DEFAULT_SOLVERS.items())
+
+
 def _default_cpu_threads() -> int:
     return max(2, os.cpu_count() or 2)
 
@@ -49,7 +58,8 @@ def _default_cpu_threads() -> int:
 class Settings(BaseSettings):
     """Settings of the HTTP registration service (``equigspr serve``)."""
 
-    model_config = SettingsConfigDict(env_prefix="EQUIGSPR_", extra="ignore", validate_default=True)
+    model_config = SettingsConfigDict(env_prefix="EQUIGSPR_", env_nested_delimiter="__", extra="ignore",
+                                      validate_default=True)
 
     # -- network -------------------------------------------------------------------
     host: str = Field("127.0.0.1", description="Address `equigspr serve` binds (`--host` overrides; use 0.0.0.0 in a container).")
@@ -142,7 +152,6 @@ class Settings(BaseSettings):
         10.0, ge=0, description="On SIGTERM, how long requests in flight may finish; those still running then "
         "get 503 `shutting_down`.")
 
-
     # -- security ------------------------------------------------------------------
     api_key: SecretStr | None = Field(
         None, description="When set, the registration and model routes need `Authorization: Bearer <key>` (401 "
@@ -154,16 +163,17 @@ class Settings(BaseSettings):
 
     # -- registration defaults -----------------------------------------------------
     default_profile: Literal["indoor", "outdoor"] = Field("indoor", description="Profile used when a request names none (e.g. `curl -F source=@a.ply -F target=@b.ply`).")
-    default_solver: Literal["regression", "correspondence", "auto", "fpfh", "hybrid"] | None = Field(
+    default_solver: Literal[SOLVER_NAMES] | None = Field(  # type: ignore[valid-type]
         None, description="Solver used when a request names none, for every profile. Unset: each profile's "
-        "measured default (`model.geometry.registration.DEFAULT_SOLVERS`: `hybrid` for both; `docs/results.md`).")
-    min_fitness: float = Field(
-        MIN_FITNESS, ge=0.0, le=1.0, description="Fitness (share of source voxels within the profile's tau of the target) "
-        "below which no pose is returned: the request gets 422 `registration_failed` instead of a pose that is "
-        "probably wrong. On the real pairs, after ICP, correct poses scored >= 0.54 and wrong indoor ones <= 0.37 "
-        "(`docs/results.md`); 0.2 keeps correct poses of scans that overlap by about a third. 0 disables the check.")
+        f"measured default (`model.registration.solvers.DEFAULT_SOLVERS`: {_solver_defaults()}; "
+        "`docs/decisions.md`).")
     refine_default: bool = Field(True, description="Whether ICP refinement runs when a request does not say (`refine` omitted).")
     warmup: bool = Field(True, description="Run one dummy batch per model after loading; /readyz answers 503 until it is done.")
+
+    # -- the pipeline's tunables (EQUIGSPR_REGISTRATION__<SECTION>__<FIELD>) ----------
+    registration: RegistrationConfig = Field(
+        default_factory=RegistrationConfig, description="The registration pipeline's tunables, by section "
+        "(`model.registration.config`; the reasons for each value: `docs/decisions.md`).")
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -199,6 +209,14 @@ class Settings(BaseSettings):
             self.providers = [CUDA, *self.providers]
         return self
 
+    @model_validator(mode="before")
+    @classmethod
+    def _refuse_renamed(cls, data: Any) -> Any:
+        old = sorted(name for name in RENAMED if name in os.environ)
+        if old:
+            raise ValueError("; ".join(f"{name} was renamed {RENAMED[name]}" for name in old))
+        return data
+
     def model_paths(self) -> dict[str, Path]:
         return {"indoor": self.indoor_model, "outdoor": self.outdoor_model}
 
@@ -232,12 +250,24 @@ def _default_text(name: str, field) -> str:
     return f"`{value}`"
 
 
-def settings_table() -> str:
-    """The Markdown table of every setting: variable, default, description."""
-    lines = ["| variable | default | description |", "|---|---|---|"]
-    for name, field in Settings.model_fields.items():
+def _rows(model: type[BaseModel], prefix: str) -> list[str]:
+    """One table row per field; a section (a nested model) gives its fields' rows."""
+    rows = []
+    for name, field in model.model_fields.items():
+        env = f"{prefix}{name.upper()}"
+        kind = field.annotation
+        if isinstance(kind, type) and issubclass(kind, BaseModel):
+            rows += _rows(kind, f"{env}__")
+            continue
         desc = (field.description or "").replace("|", "\\|")
-        lines.append(f"| `EQUIGSPR_{name.upper()}` | {_default_text(name, field)} | {desc} |")
+        rows.append(f"| `{env}` | {_default_text(name, field)} | {desc} |")
+    return rows
+
+
+def settings_table() -> str:
+    """The Markdown table of every setting: variable, default, description (the
+    sections of ``registration`` one row per field)."""
+    lines = ["| variable | default | description |", "|---|---|---|", *_rows(Settings, "EQUIGSPR_")]
     return "\n".join(lines) + "\n"
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "OUTPUT_NAMES",
     "EngineOutput",
     "NetworkInputs",
+    "ModelInfo",
     "Engine",
     "needs_descriptors",
     "run_engine",
@@ -93,6 +94,48 @@ class NetworkInputs:
             cat([it.source_descriptors for it in items]) if desc else None,  # type: ignore[misc]
             cat([it.target_descriptors for it in items]) if desc else None,  # type: ignore[misc]
         )
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """A served model's identity and preprocessing settings (from its metadata).
+
+    ``providers``: the execution providers the session really got, best first.
+    ``needs_descriptors``: the model takes per-point descriptors as inputs.
+    """
+
+    path: str
+    name: str
+    version: str
+    profile: str
+    voxel_size: float
+    n_points: int
+    k: int
+    opset: int
+    metadata: dict
+    providers: tuple[str, ...]
+    needs_descriptors: bool = False
+
+    @property
+    def provider(self) -> str:
+        """The execution provider that runs the graph (the first the session got)."""
+        return self.providers[0] if self.providers else "none"
+
+    def as_dict(self) -> dict:
+        return {
+            "path": self.path,
+            "name": self.name,
+            "version": self.version,
+            "profile": self.profile,
+            "voxel_size": self.voxel_size,
+            "n_points": self.n_points,
+            "k": self.k,
+            "opset": self.opset,
+            "providers": list(self.providers),
+            "execution_provider": self.provider,
+            "needs_descriptors": self.needs_descriptors,
+            "metadata": self.metadata,
+        }
 
 
 class Engine(Protocol):

@@ -29,7 +29,6 @@ import json
 import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,7 +37,7 @@ import onnxruntime as ort
 
 from model.geometry.descriptors import DIM as DESCRIPTOR_DIM
 
-from .contract import DESCRIPTOR_INPUTS, OUTPUT_NAMES, POINT_INPUTS, EngineOutput
+from .contract import DESCRIPTOR_INPUTS, OUTPUT_NAMES, POINT_INPUTS, EngineOutput, ModelInfo
 
 __all__ = ["ModelInfo", "OnnxEngine", "ProviderError", "resolve_providers", "split_files", "DESCRIPTOR_DIM"]
 
@@ -58,48 +57,6 @@ def _cpu_count() -> int:
 
 class ProviderError(RuntimeError):
     """The execution providers required by the settings are not available."""
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """A served model's identity and preprocessing settings (from its metadata).
-
-    ``providers``: the execution providers the session really got, best first.
-    ``needs_descriptors``: the model takes per-point descriptors as inputs.
-    """
-
-    path: str
-    name: str
-    version: str
-    profile: str
-    voxel_size: float
-    n_points: int
-    k: int
-    opset: int
-    metadata: dict
-    providers: tuple[str, ...]
-    needs_descriptors: bool = False
-
-    @property
-    def provider(self) -> str:
-        """The execution provider that runs the graph (the first the session got)."""
-        return self.providers[0] if self.providers else "none"
-
-    def as_dict(self) -> dict:
-        return {
-            "path": self.path,
-            "name": self.name,
-            "version": self.version,
-            "profile": self.profile,
-            "voxel_size": self.voxel_size,
-            "n_points": self.n_points,
-            "k": self.k,
-            "opset": self.opset,
-            "providers": list(self.providers),
-            "execution_provider": self.provider,
-            "needs_descriptors": self.needs_descriptors,
-            "metadata": self.metadata,
-        }
 
 
 def resolve_providers(requested: list[str]) -> list[str]:

@@ -12,6 +12,8 @@ descriptors. This module turns them into a pose:
    and random minimal triplets (RANSAC). Each hypothesis is scored by its inlier count
    under ``inlier_threshold``; the best is refined by iteratively re-weighted Kabsch on
    its inliers. Everything is vectorised over hypotheses; the random part is seeded.
+3. ``correspondence_pose``: both steps on the network's per-point features, with the
+   inlier threshold set by the clouds' ``sample_spacing``.
 """
 
 from __future__ import annotations
@@ -21,11 +23,20 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from .transforms import make_transform
 
-__all__ = ["weighted_kabsch", "batched_kabsch", "mutual_matches", "consistent_pose", "PoseEstimate"]
+__all__ = [
+    "weighted_kabsch",
+    "batched_kabsch",
+    "mutual_matches",
+    "consistent_pose",
+    "PoseEstimate",
+    "sample_spacing",
+    "correspondence_pose",
+]
 
 
 def weighted_kabsch(src: np.ndarray, tgt: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
@@ -63,15 +74,20 @@ def _normalise(f: np.ndarray) -> np.ndarray:
     return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
 
 
-def _best_partner(a: np.ndarray, b: np.ndarray, block_elems: int = 1 << 21) -> tuple[np.ndarray, np.ndarray]:
+def _best_partner(
+    a: np.ndarray, b: np.ndarray, block_elems: int = 1 << 21, check: Callable[[], None] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """For each row of a (n, C): the row of b (m, C) with the largest dot product, and it.
 
-    Row blocks keep each piece of the (n, m) product small enough to stay in cache.
+    Row blocks keep each piece of the (n, m) product small enough to stay in cache;
+    ``check`` (if given) runs before each block and may raise to stop the work.
     """
     best = np.empty(len(a), np.int64)
     value = np.empty(len(a), np.float32)
     step = max(1, block_elems // max(len(b), 1))
     for r0 in range(0, len(a), step):
+        if check is not None:
+            check()
         S = a[r0:r0 + step] @ b.T  # (rows, m)
         jb = np.argmax(S, axis=1)
         best[r0:r0 + len(S)] = jb
@@ -106,7 +122,11 @@ def _mutual_in_one_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np
 
 
 def mutual_matches(
-    feat_src: np.ndarray, feat_tgt: np.ndarray, min_matches: int = 64, submit: Callable[..., Future] | None = None,
+    feat_src: np.ndarray,
+    feat_tgt: np.ndarray,
+    min_matches: int = 64,
+    submit: Callable[..., Future] | None = None,
+    check: Callable[[], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(i, j, score) of mutual nearest neighbours under cosine similarity.
 
@@ -114,15 +134,18 @@ def mutual_matches(
     are added so a pose can still be estimated; mutual ones always come first.
     ``submit`` (an executor's): the two directions run at once (matrix products and
     argmax release the GIL); worth it for thousands of rows, not for the network's 1024.
+    ``check``: called between blocks of the products; it may raise to stop the work.
+
+    Shapes: feat_src (n, C), feat_tgt (m, C) -> three (K,) arrays, best score first.
     """
     a, b = _normalise(feat_src), _normalise(feat_tgt)
     ns = len(a)
     mutual = _mutual_in_one_product(a, b) if submit is None and ns * len(b) <= _ONE_PRODUCT_ELEMS else None
     if mutual is None:
         # a second product beats an argmax down the columns
-        backward = submit(_best_partner, b, a) if submit is not None else None
-        j_of_i, score = _best_partner(a, b)
-        i_of_j, _ = backward.result() if backward is not None else _best_partner(b, a)
+        backward = submit(_best_partner, b, a, check=check) if submit is not None else None
+        j_of_i, score = _best_partner(a, b, check=check)
+        i_of_j, _ = backward.result() if backward is not None else _best_partner(b, a, check=check)
         mutual = i_of_j[j_of_i] == np.arange(ns)
     else:
         mutual, j_of_i, score = mutual
@@ -229,3 +252,44 @@ def consistent_pose(
             break
         T, mask = T_new, mask_new
     return PoseEstimate(T, mask, K)
+
+
+def sample_spacing(points: np.ndarray) -> float:
+    """Median nearest-neighbour distance of the points (m), coincident ones left out.
+
+    Shapes: points (n, 3) -> a scalar (0 when every point coincides).
+    """
+    d, _ = cKDTree(points).query(points, k=2)
+    pos = d[:, 1][d[:, 1] > 0]
+    return float(np.median(pos)) if len(pos) else 0.0
+
+
+def correspondence_pose(
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    source_features: np.ndarray,
+    target_features: np.ndarray,
+    voxel_size: float,
+    spacing: float | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Pose from per-point features of the N network points (any common frame pair).
+
+    Mutual matches of the features, then ``consistent_pose`` with inliers within 1.5
+    sample spacings: the two clouds are sampled independently, so true partners lie up
+    to about a spacing apart.
+
+    Args:
+        source_points, target_points: (N, 3) the points the features belong to.
+        source_features, target_features: (N, C) per-point invariant features.
+        voxel_size: the profile's voxel; the spacing used is at least this.
+        spacing: the source's sample spacing, if known (else computed here).
+
+    Returns:
+        (T_target_source (4, 4), {"n_correspondences", "inlier_ratio"}).
+    """
+    i, j, sim = mutual_matches(source_features, target_features)
+    spacing = max(sample_spacing(source_points) if spacing is None else spacing, voxel_size)
+    est = consistent_pose(
+        source_points[i], target_points[j], inlier_threshold=1.5 * spacing, weights=np.maximum(sim, 1e-3)
+    )
+    return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}

@@ -15,6 +15,7 @@ of a 20k-voxel LiDAR scan, and the normals were the largest cost of refinement.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -29,8 +30,8 @@ NORMAL_NEIGHBOURS = 12
 def smallest_eigenvectors(C: np.ndarray) -> np.ndarray:
     """Unit eigenvectors (q, 3) of the smallest eigenvalue of symmetric C (q, 3, 3).
 
-    Closed form on the six entries as (q,) arrays (about 3x faster than batched
-    ``np.linalg.eigh``, which calls LAPACK once per matrix): the smallest root of the
+    Closed form on the six entries as (q,) arrays (batched ``np.linalg.eigh`` calls
+    LAPACK once per matrix, which is slower): the smallest root of the
     characteristic polynomial by the trigonometric method, then the largest cross
     product of two rows of C - lambda I (its null space). Where that cross product is
     tiny (a (nearly) repeated smallest root: a line or a blob, the direction is
@@ -62,8 +63,7 @@ def smallest_eigenvectors(C: np.ndarray) -> np.ndarray:
         n = np.maximum(n, n12)
         # relative to the scaled entries (<= 1): below this the smallest root is (nearly)
         # repeated and its eigenvector loses digits (error about 1e-16 / gap); 1e-8 keeps
-        # the closed form within about 1e-7 rad of eigh (0.005-0.06 % of real LiDAR rows
-        # fall back)
+        # the closed form within about 1e-7 rad of eigh (docs/decisions.md)
         ok = np.isfinite(n) & (n > 1e-8) & (p > 1e-9)
         v /= np.sqrt(np.where(ok, n, 1.0))[:, None]
         if not ok.all():
@@ -98,7 +98,7 @@ class TargetIndex:
 
     def __init__(self, points: np.ndarray, k: int = NORMAL_NEIGHBOURS, tree: cKDTree | None = None):
         self.points = np.asarray(points, np.float64)  # (m, 3)
-        # unbalanced (sliding midpoint): 35-45 % faster to build, queries as fast
+        # unbalanced (sliding midpoint): faster to build, queries as fast (docs/decisions.md)
         self.tree = tree if tree is not None else cKDTree(self.points, balanced_tree=False)
         self.k = k
         self._normals = np.zeros((len(self.points), 3))
@@ -169,6 +169,7 @@ def point_to_plane_icp(
     final_robust_scale: float = 1.0 / 3.0,
     coarse_points: int = 500,
     coarse_radius: float = float("inf"),
+    check: Callable[[], None] | None = None,
 ) -> IcpResult:
     """Refine ``T_init`` so that ``source`` (n, 3) aligns with ``target`` (m, 3).
 
@@ -185,17 +186,14 @@ def point_to_plane_icp(
     apart are coarse anyway, and the iterations at small radii (all points) set the
     final pose. Their normals are reused later, as the subset is part of the full set.
 
-    Defaults, from ``benchmarks/icp_points.py`` on the real pairs (start: ground truth
-    disturbed by 3 deg outdoors, 6 deg indoors, 0.7 sample spacings) and the evaluation
-    (``docs/results.md``):
-    - robust scale 1 while the radius shrinks, 1/3 after: with 1/3 throughout, the first
-      iterations weighted the residuals almost to nothing, so indoor ICP crept for all
-      30 iterations and stopped up to 7.4 deg off (now RE max 1.5 deg, TE max 4 instead
-      of 15 cm, 21 instead of 28 iterations). Keeping 1/3 for the final iterations keeps
-      the fixed point: 1 throughout gave a slightly worse mean RE / TE in the evaluation;
-    - 1000 source points: against 2000, 40 % less time, the same RE / TE p50;
-    - tolerance 1e-3 (was 1e-4; 0.06 deg, 0.45 mm at the outdoor radius): the same
-      RE / TE, 11 instead of 17 outdoor iterations.
+    ``check`` (if given) runs before each iteration and may raise to stop the work
+    (a request's deadline).
+
+    The defaults (robust scale 1 while the radius shrinks and 1/3 after, 1000 source
+    points, tolerance 1e-3) and the measurements behind them are in
+    ``docs/decisions.md``.
+
+    Shapes: source (n, 3), target (m, 3) -> ``IcpResult`` with T (4, 4).
     """
     src = np.asarray(source, np.float64)
     if len(src) > max_source_points:
@@ -214,6 +212,8 @@ def point_to_plane_icp(
     converged = False
     it = 0
     for it in range(1, iterations + 1):
+        if check is not None:
+            check()
         final = it > shrink  # the phase by count: rounding must not add a shrinking step
         use_coarse = dist > coarse_radius and not final and coarse is not src
         scale = dist * (final_robust_scale if final else robust_scale)

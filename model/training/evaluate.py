@@ -24,16 +24,17 @@ from scipy.spatial import cKDTree
 
 from model.data.cases import Case, real_cases
 from model.geometry.metrics import PairMetrics, evaluate_pair
-from model.geometry.preprocess import prepare_pair
-from model.geometry.profiles import get_profile
-from model.engine.contract import EngineOutput
-from model.geometry.registration import geometry_pool, refined_pose, score, solve
-from model.geometry.threads import limit_blas_threads
+from model.engine.contract import EngineOutput, ModelInfo, needs_descriptors
+from model.registration import NoPoseError, Options, Pipeline
+from model.registration.pair_cache import PairCache
+from model.registration.solvers import SOLVER_NAMES
+from model.registration.worker_pool import geometry_pool, submitter
+from model.runtime.blas import limit_blas_threads
 
 __all__ = ["TorchEngine", "evaluate_cases", "summarise", "markdown_table", "main"]
 
-METHODS = ("regression", "regression+icp", "correspondence", "correspondence+icp", "auto", "auto+icp",
-           "fpfh", "fpfh+icp", "hybrid", "hybrid+icp")
+#: every solver, without and with ICP
+METHODS = tuple(m for name in SOLVER_NAMES for m in (name, f"{name}+icp"))
 NOTES_MARKER = "<!-- notes: kept when the tables above are regenerated -->"
 DEFAULT_PAIRS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "pairs.json"
 
@@ -64,8 +65,21 @@ class TorchEngine:
                             o.source_features.numpy(), o.target_features.numpy())
 
 
+def pipeline_for(profile: str, engine) -> Pipeline:
+    """The pipeline an engine is served with: its model's metadata where it has some."""
+    info = getattr(engine, "info", None)
+    if isinstance(info, ModelInfo):
+        return Pipeline.for_model(profile, info)
+    return Pipeline(profile, descriptors=needs_descriptors(engine))
+
+
 def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: bool = True) -> list[dict]:
-    """One row per (case, method): metrics and time. ``engines`` maps profile -> Engine."""
+    """One row per (case, method): metrics and time. ``engines`` maps profile -> Engine.
+
+    Every method runs the service's pipeline (``Pipeline.finish``) on one shared
+    preparation and network pass, without the fitness floor (the metrics say whether the
+    pose is right); a refusal (no pose) counts as a failure.
+    """
     rows = []
     try:
         from tqdm import tqdm
@@ -73,37 +87,39 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
         it = tqdm(cases, desc="evaluate", disable=not progress)
     except ImportError:  # pragma: no cover
         it = cases
+    pipes = {p: pipeline_for(p, e) for p, e in engines.items()}
+    submit = submitter(geometry_pool())  # the pool as in the service
     for case in it:
-        prof = get_profile(case.profile)
+        pipe = pipes[case.profile]
+        prof = pipe.profile
         src, tgt, origin = case.load()
         t0 = time.perf_counter()
-        pair = prepare_pair(src, tgt, prof, source_origin=origin)
+        prepared = pipe.prepare(src, tgt, origin, submit=submit)
         t1 = time.perf_counter()
-        out = engines[case.profile](pair.source.points[None], pair.target.points[None])
+        out = pipe.infer(engines[case.profile], prepared)
         t2 = time.perf_counter()
+        pair = prepared.pair
         tree = cKDTree(pair.target.voxels)
         for method in methods:
-            # each method computes its own target normals (timed); the pool as in the service
-            cache = {"tree": tree, "submit": geometry_pool().submit}
             solver, _, icp = method.partition("+")
+            # each method computes its own target normals (timed); the tree is shared
+            cache = PairCache(pair, submit, tree=tree)
             t3 = time.perf_counter()
-            T, info = solve(pair, out, 0, solver, cache)
-            t4 = time.perf_counter()
-            if icp:
-                T = refined_pose(pair, T, info, cache)
-            t5 = time.perf_counter()
-            if np.isfinite(T).all():
-                m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
-                fit, _ = score(pair, T, {"tree": tree})  # the service's fitness (<= 5000 source voxels)
-            else:  # no pose (hybrid's ambiguity refusal): a failure, as the service answers 422
-                m = _refused(case.T_target_source, pair, prof, tree)
-                fit = float("nan")
+            try:
+                res = pipe.finish(prepared, out, Options(solver, bool(icp), min_fitness=0.0), cache=cache)
+            except NoPoseError:  # no pose (e.g. hybrid's ambiguity refusal): a failure, as the service answers 422
+                m, fit = _refused(case.T_target_source, pair, prof, tree), float("nan")
+                solve_ms, icp_ms = (time.perf_counter() - t3) * 1e3, 0.0
+            else:
+                m = evaluate_pair(res.T_target_source, case.T_target_source, pair.source.voxels, pair.target.voxels,
+                                  prof, tree)
+                fit = res.fitness  # the service's fitness (<= 5000 source voxels)
+                # ICP inside a solver (hybrid) counts as ICP, not as solving
+                solve_ms, icp_ms = res.timings_ms["solve"], res.timings_ms["refine"]
             rows.append({
                 "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
-                "time_ms": (t1 - t0 + t2 - t1 + t4 - t3 + t5 - t4) * 1e3,
-                # ICP inside a solver (hybrid) counts as ICP, not as solving
-                "network_ms": (t2 - t1) * 1e3, "solve_ms": (t4 - t3) * 1e3 - info.get("refine_ms", 0.0),
-                "icp_ms": (t5 - t4) * 1e3 + info.get("refine_ms", 0.0),
+                "time_ms": (t2 - t0) * 1e3 + solve_ms + icp_ms,
+                "network_ms": (t2 - t1) * 1e3, "solve_ms": solve_ms, "icp_ms": icp_ms,
             })
     return rows
 

@@ -174,20 +174,16 @@ def test_evaluate_plumbing(tiny_run):
 
 
 def test_evaluate_counts_an_ambiguous_case_as_refused(tiny_run, monkeypatch):
-    """A hybrid refusal (NaN pose, info["ambiguous"]) is a failure with F1 0 and no
+    """A hybrid refusal (no pose: two candidates fit alike) is a failure with F1 0 and no
     fitness, listed as refused in the fitness table; the evaluation goes on."""
-    import model.training.evaluate as ev
+    from model.registration.acceptance import Ambiguity
+    from model.registration.candidate import no_pose
+    from model.registration.solvers import SOLVERS, SolverSpec
 
-    real_solve = ev.solve
-
-    def solve(pair, out, index, solver, cache):
-        if solver == "hybrid":
-            nan = np.full((4, 4), np.nan)
-            return nan, {"T_refined": nan, "ambiguous": {"fitness": [0.6, 0.55], "solvers": ["fpfh", "correspondence"],
-                                                         "rotation_apart_deg": 90.0, "translation_apart_m": 2.0}}
-        return real_solve(pair, out, index, solver, cache)
-
-    monkeypatch.setattr(ev, "solve", solve)
+    amb = Ambiguity((0.6, 0.55), ("fpfh", "correspondence"), 90.0, 2.0)
+    real = SOLVERS["hybrid"]
+    monkeypatch.setitem(SOLVERS, "hybrid", SolverSpec("hybrid", lambda *a: no_pose("hybrid", ambiguity=amb), real.uses,
+                                                      real.fallback))
     net, _ = load_checkpoint(tiny_run[1])
     cases = real_cases(SHARED_DATA / "pairs.json", motions=1, profiles=["indoor"])[:1]
     rows = evaluate_cases(cases, {"indoor": TorchEngine(net)}, progress=False, methods=("fpfh+icp", "hybrid+icp"))

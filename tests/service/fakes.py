@@ -23,7 +23,8 @@ import numpy as np
 
 from model.geometry.preprocess import N_POINTS, PreparedPair, prepare_cloud
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import EngineOutput
+from model.engine.contract import EngineOutput
+from model.registration import AcceptanceConfig, RegistrationConfig
 from model.geometry.transforms import make_transform, matrix_to_quaternion, random_rotation
 from service.app import create_app
 from service.registrar import fake_model_info
@@ -125,6 +126,10 @@ class PoisonEngine(OracleEngine):
 
 def oracle_engines(delay_s: float = 0.0) -> dict[str, OracleEngine]:
     return {"indoor": OracleEngine("indoor", delay_s, seed=1), "outdoor": OracleEngine("outdoor", delay_s, seed=2)}
+
+
+#: the pipeline without its fitness floor (for scenes that do not overlap on purpose)
+NO_FITNESS_FLOOR = RegistrationConfig(acceptance=AcceptanceConfig(min_fitness=0.0))
 
 
 def make_settings(**kw) -> Settings:

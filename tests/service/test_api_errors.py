@@ -16,7 +16,7 @@ import zstandard
 from model.geometry import pointio
 from service.codecs import encode_point_array
 
-from .fakes import GateEngine, PoisonEngine, apply, box_scene, make_settings, random_motion, running_app
+from .fakes import NO_FITNESS_FLOOR, GateEngine, PoisonEngine, apply, box_scene, make_settings, random_motion, running_app
 
 pytestmark = pytest.mark.anyio
 
@@ -287,7 +287,8 @@ async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.Capt
     clouds = [(box_scene(rng, 2500), box_scene(rng, 2500)) for _ in range(6)]
     engine.poison_pair(*clouds[2])
     # a long window: the six requests form one batch as soon as all six have arrived
-    settings = make_settings(batch_max_wait_ms=1000, batch_max_size=6, log_level="INFO", min_fitness=0.0)  # unrelated scenes
+    settings = make_settings(batch_max_wait_ms=1000, batch_max_size=6, log_level="INFO",
+                             registration=NO_FITNESS_FLOOR)  # unrelated scenes
     async with running_app(settings, {"indoor": engine}) as (client, _):
         capsys.readouterr()
         rs = await asyncio.gather(*(client.post("/register", json={"source": encode_point_array(s),
@@ -307,7 +308,7 @@ async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.Capt
 async def test_scans_that_do_not_overlap_get_no_pose() -> None:
     """Two unrelated scenes 50 m apart: whatever the solver finds has fitness ~0, so the
     service answers 422 registration_failed (never a silent wrong pose); with
-    EQUIGSPR_MIN_FITNESS=0 the same request gets its (meaningless) pose and fitness."""
+    EQUIGSPR_REGISTRATION__ACCEPTANCE__MIN_FITNESS=0 the same request gets its (meaningless) pose and fitness."""
     rng = np.random.default_rng(11)
     far = box_scene(rng, 3000) + np.array([50.0, 0.0, 0.0], np.float32)
     body = {"source": encode_point_array(box_scene(rng, 3000)), "target": encode_point_array(far),
@@ -318,7 +319,7 @@ async def test_scans_that_do_not_overlap_get_no_pose() -> None:
         assert "fitness" in err["message"].lower() or "overlap" in err["message"]
         m = await client.get("/metrics")
         assert 'equigspr_pairs_total{outcome="failed",profile="indoor",solver="correspondence"}' in m.text
-    async with running_app(make_settings(min_fitness=0.0)) as (client, _app):
+    async with running_app(make_settings(registration=NO_FITNESS_FLOOR)) as (client, _app):
         r = await client.post("/register", json=body)
         assert r.status_code == 200 and r.json()["fitness"] < 0.2
 
@@ -331,7 +332,7 @@ class NanFeatureEngine:
         self.calls = 0
 
     def __call__(self, src, tgt):
-        from model.geometry.registration import EngineOutput
+        from model.engine.contract import EngineOutput
 
         self.calls += 1
         B, N = src.shape[:2]
@@ -358,15 +359,28 @@ async def test_non_finite_network_features_fail_alone_or_fall_back() -> None:
         assert np.abs(got[:3, 3] - T[:3, 3]).max() < 0.1, got
 
 
+def _fake_hybrid(monkeypatch, refuse) -> None:
+    """Replace hybrid in the solver registry: pairs for which ``refuse(pair)`` holds get an
+    ambiguity refusal, the others the real solver's pose."""
+    from model.registration.acceptance import Ambiguity
+    from model.registration.candidate import no_pose
+    from model.registration.solvers import SOLVERS, SolverSpec
+
+    real = SOLVERS["hybrid"]
+
+    def solve(pair, out, cache, config):
+        amb = refuse(pair)
+        return no_pose("hybrid", ambiguity=amb) if amb is not None else real.solve(pair, out, cache, config)
+
+    monkeypatch.setitem(SOLVERS, "hybrid", SolverSpec("hybrid", solve, real.uses, real.fallback))
+
+
 async def test_an_ambiguous_pair_gets_no_pose(monkeypatch) -> None:
     """``hybrid`` finding two distinct poses that fit alike: 422 registration_failed
     whose message says so, counted as a failed pair; never a pose."""
-    import service.registrar as registrar_module
+    from model.registration.acceptance import Ambiguity
 
-    details = {"fitness": [0.58, 0.53], "solvers": ["fpfh", "correspondence"],
-               "rotation_apart_deg": 147.0, "translation_apart_m": 1.7}
-    monkeypatch.setattr(registrar_module, "solve",
-                        lambda *a, **k: (np.full((4, 4), np.nan), {"ambiguous": details, "T_refined": np.full((4, 4), np.nan)}))
+    _fake_hybrid(monkeypatch, lambda pair: Ambiguity((0.58, 0.53), ("fpfh", "correspondence"), 147.0, 1.7))
     rng = np.random.default_rng(5)
     scene = box_scene(rng, 3000)
     async with running_app(make_settings()) as (client, _app):
@@ -381,24 +395,15 @@ async def test_an_ambiguous_pair_gets_no_pose(monkeypatch) -> None:
 async def test_an_ambiguous_pair_in_a_batch_fails_alone(monkeypatch) -> None:
     """In /register/batch the ambiguous pair (refine on or off) gets its own 422 under
     pairs[i]; the pairs beside it are registered."""
-    import service.registrar as registrar_module
+    from model.geometry.preprocess import prepare_cloud
+    from model.registration.acceptance import Ambiguity
 
     rng = np.random.default_rng(6)
     good, odd = box_scene(rng, 3000), box_scene(rng, 2000) * 1.5  # told apart by their voxel counts
-    real_solve = registrar_module.solve
-    n_odd = None
-
-    def solve(pair, out, index, solver, cache):
-        if len(pair.source.voxels) == n_odd:
-            nan = np.full((4, 4), np.nan)
-            return nan, {"T_refined": nan, "ambiguous": {"fitness": [0.45, 0.4], "solvers": ["fpfh", "correspondence"],
-                                                         "rotation_apart_deg": 30.0, "translation_apart_m": 1.0}}
-        return real_solve(pair, out, index, solver, cache)
-
-    from model.geometry.preprocess import prepare_cloud
     n_odd = len(prepare_cloud(odd, "indoor").voxels)
     assert n_odd != len(prepare_cloud(good, "indoor").voxels)
-    monkeypatch.setattr(registrar_module, "solve", solve)
+    amb = Ambiguity((0.45, 0.4), ("fpfh", "correspondence"), 30.0, 1.0)
+    _fake_hybrid(monkeypatch, lambda pair: amb if len(pair.source.voxels) == n_odd else None)
     pair = lambda src, **kw: {"source": encode_point_array(src), "target": encode_point_array(src), **kw}  # noqa: E731
     async with running_app(make_settings()) as (client, _app):
         r = await client.post("/register/batch", json={"pairs": [pair(good), pair(odd), pair(odd, refine=False), pair(good)]})

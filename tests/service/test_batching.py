@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from model.geometry.registration import EngineOutput
+from model.engine.contract import EngineOutput
 from service.batching import MicroBatcher
 
 

@@ -6,7 +6,7 @@ import argparse
 
 import pytest
 
-from model.geometry.registration import default_solver
+from model.registration import default_solver
 from service.cli import build_parser
 
 

@@ -715,20 +715,18 @@ def test_local_registrar_returns_the_client_type() -> None:
 def test_local_registrar_reports_an_ambiguous_pair_as_registration_failed(monkeypatch) -> None:
     """As the service: hybrid's refusal is a RequestError registration_failed, not a pose."""
     import service.local as local
-    from model.geometry.registration import AmbiguousPoseError
-
-    details = {"fitness": [0.45, 0.41], "solvers": ["fpfh", "correspondence"], "rotation_apart_deg": 40.0,
-               "translation_apart_m": 1.2}
+    from model.registration import AmbiguousPoseError
+    from model.registration.acceptance import Ambiguity
 
     def refuse(*a, **k):
-        raise AmbiguousPoseError(details)
+        raise AmbiguousPoseError(Ambiguity((0.45, 0.41), ("fpfh", "correspondence"), 40.0, 1.2))
 
     monkeypatch.setattr(local, "register", refuse)
     src, tgt = _small_pair()
     with local.LocalRegistrar(threads=1) as reg:
         with pytest.raises(RequestError) as exc:
             reg.register(src, tgt, profile="indoor")
-        assert exc.value.code == "registration_failed"
+        assert exc.value.code == "registration_failed" and exc.value.status == 422
         assert str(exc.value).startswith("ambiguous: two poses 40 deg and 1.20 m apart")
         out = reg.register_batch([(src, tgt)])
         assert isinstance(out[0], RequestError) and out[0].code == "registration_failed"

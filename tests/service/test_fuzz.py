@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from service.codecs import encode_point_array
 
-from .fakes import make_settings, running_app
+from .fakes import NO_FITNESS_FLOOR, make_settings, running_app
 
 OPERATIONS = [("/register", "POST"), ("/v1/register", "POST"), ("/register/batch", "POST"), ("/v1/models", "GET"),
               ("/healthz", "GET"), ("/readyz", "GET")]
@@ -92,7 +92,7 @@ def clouds(draw) -> np.ndarray:
 
 @pytest.mark.anyio
 async def test_awkward_geometry_never_5xx() -> None:
-    async with running_app(make_settings(batch_max_wait_ms=0.0, min_fitness=0.0)) as (client, _):
+    async with running_app(make_settings(batch_max_wait_ms=0.0, registration=NO_FITNESS_FLOOR)) as (client, _):
         loop = asyncio.get_running_loop()
         answers: list[tuple[int, object, str]] = []
 

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from model.geometry.registration import default_solver
+from model.registration import default_solver
 from model.geometry import pointio
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.profiles import PROFILES

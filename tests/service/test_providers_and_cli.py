@@ -20,7 +20,7 @@ from service.app import create_app
 from model.engine.onnx_engine import ProviderError
 
 from .conftest import free_port
-from .fakes import box_scene, make_settings, running_app
+from .fakes import NO_FITNESS_FLOOR, box_scene, make_settings, running_app
 from .test_api_contract import check_result
 
 REPO = Path(__file__).resolve().parents[2]
@@ -30,7 +30,7 @@ HAS_CUDA = "CUDAExecutionProvider" in ort.get_available_providers()
 @pytest.mark.anyio
 @pytest.mark.skipif(HAS_CUDA, reason="checks the CPU fallback; this machine has CUDA")
 async def test_cuda_requested_falls_back_to_cpu_and_says_so() -> None:
-    settings = make_settings(providers=["cuda", "cpu"], min_fitness=0.0)  # unrelated scenes below
+    settings = make_settings(providers=["cuda", "cpu"], registration=NO_FITNESS_FLOOR)  # unrelated scenes below
     async with running_app(settings, engines=None) as (client, _):  # the shipped ONNX models
         r = await client.get("/v1/models")
         assert r.status_code == 200

@@ -1,16 +1,18 @@
 """The registrar's solver pool: its lifecycle, and pairs that reach their solver while
-the service shuts down (the work then runs inline instead of failing)."""
+the service shuts down (the work then runs inline instead of failing); models that
+take descriptors are prepared and batched with them."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from model.geometry.pointio import read_points
-from model.geometry.preprocess import PreparedPair, prepare_cloud
+from model.engine.contract import EngineOutput
 from model.geometry.profiles import PROFILES
-from model.geometry.registration import EngineOutput
+from model.registration import Options
+from model.registration.solvers import SOLVER_NAMES
 from service.registrar import Registrar
+from service.settings import Settings
 
 from .fakes import make_settings, oracle_engines
 
@@ -33,17 +35,37 @@ async def test_solver_pool_follows_start_and_stop():
 
 
 async def test_a_pair_whose_pool_shut_down_still_gets_its_pose(real_pairs):
+    from model.geometry.pointio import read_points
+
     pair = next(p for p in real_pairs if p["id"].startswith("lidar"))
     prof = PROFILES[pair["profile"]]
-    prepared = PreparedPair(prepare_cloud(read_points(pair["source_path"]), prof),
-                            prepare_cloud(read_points(pair["target_path"]), prof), prof)
     reg = Registrar(make_settings(warmup=False), oracle_engines())
     await reg.start()
     submit = reg._solver_submit()
+    pipe = reg.pipelines[prof.name]
     await reg.stop()
-    n = len(prepared.source.points)
+    prepared = pipe.prepare(read_points(pair["source_path"]), read_points(pair["target_path"]))
+    n = pipe.n_points
     no_network = EngineOutput(np.zeros((1, 4)), np.zeros((1, 3)), np.zeros((1, n, 32)), np.zeros((1, n, 32)))
     # fpfh uses the pool for the target's KD-tree and the source's descriptors
-    res = Registrar._finish(prepared, no_network, "fpfh", True, 0.2, submit)
-    T = np.asarray(res["T_target_source"])
-    assert np.linalg.norm(T[:3, 3] - pair["T"][:3, 3]) < prof.max_te_m and res["refined"]
+    res = pipe.finish(prepared, no_network, Options("fpfh"), submit)
+    assert np.linalg.norm(res.T_target_source[:3, 3] - pair["T"][:3, 3]) < prof.max_te_m and res.refined
+
+
+async def test_the_registrar_serves_each_model_with_its_metadata(tmp_path):
+    from tests.tiny_onnx import write_model
+
+    settings = make_settings(indoor_model=write_model(tmp_path / "d.onnx", "indoor", descriptors=True),
+                             outdoor_model=write_model(tmp_path / "p.onnx", "outdoor", descriptors=False))
+    reg = Registrar(settings)
+    await reg.start()
+    try:
+        await reg.wait_ready(60)
+        assert reg.pipelines["indoor"].descriptors and not reg.pipelines["outdoor"].descriptors
+        assert reg.models()["indoor"]["needs_descriptors"] is True
+    finally:
+        await reg.stop()
+
+
+def test_the_solver_settings_are_the_registry():
+    assert set(Settings.model_fields["default_solver"].annotation.__args__[0].__args__) == set(SOLVER_NAMES)

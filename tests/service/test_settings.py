@@ -69,4 +69,4 @@ def test_docs_table_matches_fields() -> None:
     doc = (REPO / "docs" / "settings.md").read_text()
     assert settings_table() in doc, "docs/settings.md is stale: regenerate with `python -m service.settings`"
     for name in Settings.model_fields:
-        assert f"`EQUIGSPR_{name.upper()}`" in doc
+        assert f"`EQUIGSPR_{name.upper()}" in doc  # a section: its fields, EQUIGSPR_<NAME>__...

@@ -1,14 +1,10 @@
 """Thread count of numpy's BLAS for the geometric stages (process-wide).
 
 Why: numpy's OpenBLAS starts a thread per core for every matrix product, and the
-products here are small (1024 x 32 feature similarities, 3 x 3 Kabsch problems). On
-their own they are faster with two threads (``benchmarks/blas_threads.py``: 0.6 vs
-1.0 ms, also next to busy Python loops). In the service, however, they run beside
-onnxruntime's threads and the other requests' worker threads, and there the extra
-BLAS threads contend. A/B of the whole service (``EQUIGSPR_BLAS_THREADS=0`` vs ``1``
-with ``benchmarks/service_bench.py --profile outdoor``, ``docs/service-benchmark.md``):
-one thread gives p50 90 vs 113 ms at concurrency 1 and 14.7 vs 10.6 pairs/s at
-concurrency 32.
+products here are small (1024 x 32 feature similarities, 3 x 3 Kabsch problems). Alone
+they are faster with two threads, but in the service they run beside onnxruntime's
+threads and the other requests' worker threads, where extra BLAS threads contend; the
+service uses one (``EQUIGSPR_BLAS_THREADS``; the A/B is in ``docs/decisions.md``).
 """
 
 from __future__ import annotations

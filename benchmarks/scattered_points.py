@@ -1,0 +1,91 @@
+"""Work of the pipeline on scattered points: bounded by counted sizes (a table).
+
+Hostile clouds whose points do not shrink under voxelisation (uniform in a cube of
++-1e5 m, issue 15's finding 3) go through the in-process pipeline with the shipped model
+of the profile and the default solver (``hybrid``: random-looking network matches, so
+its FPFH candidate runs). Per size: the FPFH description grid and the points described,
+and each stage's time. ``--predicted-grid`` reruns with the grid the pipeline chose
+before it counted (a surface's shrink of 1 / 2.25 per 1.5x step assumed, not measured),
+to show what counting bounds; ``--deadline`` gives each registration a time budget.
+
+    .venv/bin/python benchmarks/scattered_points.py [--sizes 50000 250000] [--predicted-grid] [--deadline 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import model.registration.fpfh_solver as fpfh_solver  # noqa: E402
+from model.engine.onnx_engine import OnnxEngine  # noqa: E402
+from model.registration import Deadline, RegistrationError, register  # noqa: E402
+from model.runtime.blas import limit_blas_threads  # noqa: E402
+
+
+def predicted_grid(voxels, voxel_size, config, check=None):
+    """The grid as chosen before counting: 1.5x steps until the *predicted* size, a
+    surface's 1 / 2.25 per step, fits; the clouds are then voxelised once on it."""
+    grid, n = voxel_size, max(len(v) for v in voxels)
+    while n > config.max_described:
+        grid *= config.grid_step
+        n /= config.grid_step**2
+    if grid == voxel_size:
+        return grid, [np.asarray(v, np.float64) for v in voxels]
+    return grid, [fpfh_solver.voxel_downsample(v, grid)[0].astype(np.float64) for v in voxels]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[50_000, 250_000])
+    ap.add_argument("--profile", default="indoor", choices=["indoor", "outdoor"])
+    ap.add_argument("--predicted-grid", action="store_true", help="the grid as predicted before counting")
+    ap.add_argument("--deadline", type=float, default=None, help="seconds per registration (default: none)")
+    args = ap.parse_args()
+    limit_blas_threads(1)  # as the service runs the geometric stages
+    engine = OnnxEngine(REPO / "service" / "models" / f"{args.profile}.onnx", providers=["CPUExecutionProvider"])
+    seen: dict[str, object] = {}
+    chooser = predicted_grid if args.predicted_grid else fpfh_solver.description_grid
+
+    def spy(voxels, voxel_size, config, check=None):
+        grid, clouds = chooser(voxels, voxel_size, config, check)
+        seen.update(voxels=[len(v) for v in voxels], grid=grid, described=[len(c) for c in clouds])
+        return grid, clouds
+
+    fpfh_solver.description_grid = spy
+    print(f"{'predicted' if args.predicted_grid else 'counted'} FPFH grid, profile {args.profile}, deadline "
+          f"{args.deadline or 'none'}; {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}\n")
+    print("| points per cloud | voxels src / tgt | FPFH grid (m) | described src / tgt | preprocess s | network s "
+          "| solve s | refine s | total s | outcome |")
+    print("|---:|---|---:|---|---:|---:|---:|---:|---:|---|")
+    rng = np.random.default_rng(0)
+    for n in args.sizes:
+        src = rng.uniform(-1e5, 1e5, (n, 3)).astype(np.float32)
+        tgt = rng.uniform(-1e5, 1e5, (n, 3)).astype(np.float32)
+        seen.clear()
+        t0 = time.perf_counter()
+        try:
+            r = register(src, tgt, engine, args.profile, deadline=Deadline(args.deadline), min_fitness=0.0)
+            t = r.timings_ms
+            times = [t["preprocess"] / 1e3, t["inference"] / 1e3, t["solve"] / 1e3, t["refine"] / 1e3]
+            outcome = f"pose, fitness {r.fitness:.2f}"
+        except RegistrationError as exc:
+            times = [float("nan")] * 4
+            outcome = f"{exc.code}: {exc.message[:60]}"
+        total = time.perf_counter() - t0
+        vox = "/".join(str(v) for v in seen.get("voxels", ["-"]))
+        desc = "/".join(str(v) for v in seen.get("described", ["-"]))
+        grid = f"{seen['grid']:.1f}" if "grid" in seen else "-"
+        print(f"| {n} | {vox} | {grid} | {desc} | " + " | ".join(f"{x:.2f}" for x in times)
+              + f" | {total:.2f} | {outcome} |")
+
+
+if __name__ == "__main__":
+    main()

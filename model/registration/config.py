@@ -1,0 +1,58 @@
+"""Tunables of the registration pipeline, by section (one line of description each).
+
+``RegistrationConfig`` (sections ``fpfh``, ``icp``, ``acceptance``) is a frozen pydantic
+model: the in-process call takes it as an argument and the service reads it from its
+settings (``EQUIGSPR_REGISTRATION__<SECTION>__<FIELD>``). Why each default has its value,
+and the command that measured it, is in ``docs/decisions.md``.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["FpfhConfig", "IcpConfig", "AcceptanceConfig", "RegistrationConfig"]
+
+_FROZEN = ConfigDict(frozen=True, extra="forbid")
+
+
+class FpfhConfig(BaseModel):
+    """The classical candidate: FPFH descriptors of the voxelised clouds."""
+
+    model_config = _FROZEN
+
+    radius_voxels: float = Field(7.5, gt=0, description="FPFH feature radius, in grid cells (profile voxels unless coarsened).")
+    max_points: int = Field(6000, ge=3, description="Most source points matched (an even stride), each against every described target point.")
+    max_described: int = Field(60000, ge=100, description="Most points described per cloud; larger clouds are described on a coarser common grid, counted.")
+    grid_step: float = Field(1.5, gt=1, description="Factor by which the description grid grows per coarsening step.")
+    max_matches: int = Field(3000, ge=3, description="Most mutual matches given to the robust solver (its work grows as their square).")
+
+
+class IcpConfig(BaseModel):
+    """Refinement: point-to-plane ICP of the voxelised source onto the voxelised target."""
+
+    model_config = _FROZEN
+
+    start_spacings: float = Field(3.0, gt=0, description="First match radius, in sample spacings of the network points (the solver's accuracy).")
+    end_voxels: float = Field(1.5, gt=0, description="Last match radius, in profile voxels.")
+    coarse_radius_voxels: float = Field(3.0, ge=0, description="While the match radius is over this many voxels, only 500 source points are matched.")
+
+
+class AcceptanceConfig(BaseModel):
+    """When a pose is returned, and which of two candidates wins."""
+
+    model_config = _FROZEN
+
+    min_fitness: float = Field(0.2, ge=0.0, le=1.0, description="Fitness below which no pose is returned (422 registration_failed); 0 disables the check.")
+    hybrid_accept_fitness: float = Field(0.5, ge=0.0, le=1.0, description="hybrid: a network pose with this fitness after ICP is kept without computing the FPFH candidate.")
+    ambiguity_margin: float = Field(0.1, ge=0.0, le=1.0, description="hybrid: two refined candidates that lie apart and whose fitness differs by less than this give no pose.")
+    fitness_max_points: int = Field(5000, ge=100, description="Fitness is scored on at most this many source voxels, an even stride over them.")
+
+
+class RegistrationConfig(BaseModel):
+    """Every tunable of the pipeline: ``fpfh``, ``icp`` and ``acceptance`` sections."""
+
+    model_config = _FROZEN
+
+    fpfh: FpfhConfig = Field(default_factory=FpfhConfig, description="The classical FPFH candidate.")
+    icp: IcpConfig = Field(default_factory=IcpConfig, description="ICP refinement.")
+    acceptance: AcceptanceConfig = Field(default_factory=AcceptanceConfig, description="Acceptance and candidate choice.")

@@ -1,0 +1,124 @@
+"""The pipeline's typed errors: every refusal it raises on purpose.
+
+Each carries a stable ``code`` (the HTTP error body's) and the request ``field`` it is
+about (None when it is about the pair as a whole). Drivers map them, not messages:
+the service with one table (``service.error_table``) to HTTP statuses, the in-process
+registrar to the client's error types with the same codes.
+
+    RegistrationError
+    +-- InvalidOptionError     unknown solver or profile            (invalid_choice)
+    +-- InvalidPointsError     a cloud that is not an (n, 3) array  (invalid_points)
+    +-- NotEnoughPointsError   too few valid voxels in a cloud      (too_few_points)
+    +-- NoPoseError            no trustworthy pose                  (registration_failed)
+    |   +-- NonFiniteOutputError, SolverFailedError, AmbiguousPoseError, LowFitnessError
+    +-- DeadlineExceeded       the request's time budget ran out    (deadline_exceeded)
+    +-- RequestCancelled       the caller went away                 (client_closed)
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .acceptance import Ambiguity
+
+__all__ = [
+    "RegistrationError",
+    "InvalidOptionError",
+    "InvalidPointsError",
+    "NotEnoughPointsError",
+    "NoPoseError",
+    "NonFiniteOutputError",
+    "SolverFailedError",
+    "AmbiguousPoseError",
+    "LowFitnessError",
+    "DeadlineExceeded",
+    "RequestCancelled",
+]
+
+
+class RegistrationError(Exception):
+    """Base of the pipeline's refusals: ``code`` (stable), ``message``, ``field``."""
+
+    code = "registration_error"
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.message = message
+        self.field = field
+
+
+class InvalidOptionError(RegistrationError, ValueError):
+    """An option outside its choices (``field`` names it: ``solver``, ``profile``)."""
+
+    code = "invalid_choice"
+
+
+class InvalidPointsError(RegistrationError, ValueError):
+    """A cloud that is not a numeric (n, 3) array."""
+
+    code = "invalid_points"
+
+
+class NotEnoughPointsError(RegistrationError, ValueError):
+    """A cloud with fewer valid voxels than preprocessing needs."""
+
+    code = "too_few_points"
+
+
+class NoPoseError(RegistrationError):
+    """The pipeline found no pose it can return; the message says why."""
+
+    code = "registration_failed"
+
+
+class NonFiniteOutputError(NoPoseError):
+    """The network gave NaN or Inf where the solver needs its outputs."""
+
+
+class SolverFailedError(NoPoseError):
+    """The solver failed numerically or found no finite pose."""
+
+
+class AmbiguousPoseError(NoPoseError):
+    """Two distinct poses fit about equally well (``hybrid``); neither is returned.
+
+    ``ambiguity`` says how far apart they lie and how well each fits.
+    """
+
+    def __init__(self, ambiguity: Ambiguity):
+        super().__init__(ambiguity.message())
+        self.ambiguity = ambiguity
+
+
+class LowFitnessError(NoPoseError):
+    """The best pose's fitness is below the acceptance floor (``min_fitness``)."""
+
+    def __init__(self, message: str, fitness: float, min_fitness: float):
+        super().__init__(message)
+        self.fitness = fitness
+        self.min_fitness = min_fitness
+
+
+class DeadlineExceeded(RegistrationError):
+    """The request's deadline passed; ``stage`` is where the pipeline stopped."""
+
+    code = "deadline_exceeded"
+
+    def __init__(self, stage: str, budget_s: float):
+        super().__init__(
+            f"the registration did not finish within its deadline of {budget_s:g} s (stopped in {stage}); "
+            "the clouds may be far larger or more scattered than a scan"
+        )
+        self.stage = stage
+        self.budget_s = budget_s
+
+
+class RequestCancelled(RegistrationError):
+    """The caller went away; the pipeline stopped working for it."""
+
+    code = "client_closed"
+
+    def __init__(self, stage: str):
+        super().__init__(f"the request was cancelled (stopped in {stage})")
+        self.stage = stage

@@ -1,0 +1,429 @@
+"""The registration pipeline and its result: one definition, run by every driver.
+
+Stages, per pair (``Pipeline``):
+1. ``prepare_cloud`` (each cloud, independently: the drivers run the two in parallel):
+   preprocessing (``model.geometry.preprocess``), and the per-point descriptors
+   (``model.geometry.descriptors``) when the model takes them.
+2. ``infer``: the network (``model.engine``); the service micro-batches this stage
+   across requests instead.
+3. ``finish(prepared, outputs, options)``, in one worker thread:
+   - ``solve``: the named solver (``solvers``); where the network outputs it reads are
+     not finite, its fallback (``hybrid`` -> ``fpfh``) or no pose;
+   - ``verify``: no pose when the solver found two that fit alike or none that is
+     finite; the rotation projected onto SO(3) (``acceptance``);
+   - ``refine``: ICP (``refinement``), unless the solver already refined the pose; a
+     diverged ICP keeps the solver's pose (``refined`` false);
+   - ``accept``: fitness of the pose, and no pose below ``min_fitness``.
+   It returns a ``RegistrationResult`` or raises a ``RegistrationError`` (``errors``).
+
+``register(source, target, engine)`` is the one obvious call: all stages in this
+process. The deadline (``Options.deadline``) is checked between stages and inside the
+long ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from model.engine.contract import Engine, EngineOutput, NetworkInputs, needs_descriptors, run_engine
+from model.engine.contract import ModelInfo
+from model.geometry.descriptors import keypoint_descriptors
+from model.geometry.preprocess import N_POINTS, PreparedCloud, PreparedPair, TooFewPointsError, prepare_cloud
+from model.geometry.profiles import PROFILES, Profile
+from model.geometry.transforms import matrix_to_quaternion
+
+from .acceptance import check_fitness, nearest_rigid, score
+from .candidate import Candidate
+from .config import RegistrationConfig
+from .deadline import Deadline
+from .errors import (
+    AmbiguousPoseError,
+    InvalidOptionError,
+    InvalidPointsError,
+    NonFiniteOutputError,
+    NotEnoughPointsError,
+    RegistrationError,
+    SolverFailedError,
+)
+from .pair_cache import PairCache
+from .refinement import refine
+from .solvers import SolverSpec, default_solver, get_solver
+from .worker_pool import Submit, geometry_pool, submitter
+
+__all__ = ["Options", "CloudInputs", "Prepared", "RegistrationResult", "Pipeline", "register"]
+
+log = logging.getLogger("equigspr.pipeline")
+_NUMERICAL = (ValueError, FloatingPointError, np.linalg.LinAlgError)
+
+
+@dataclass(frozen=True)
+class Options:
+    """Per-request options of ``finish``.
+
+    ``solver``: a registered name (None: the profile's default); ``refine``: run ICP;
+    ``min_fitness``: the acceptance floor (None: the config's); ``deadline``: the
+    request's time budget (default: none).
+    """
+
+    solver: str | None = None
+    refine: bool = True
+    min_fitness: float | None = None
+    deadline: Deadline = field(default_factory=Deadline)
+
+
+@dataclass(frozen=True)
+class CloudInputs:
+    """One prepared cloud and its descriptors (N, D) float32, or None."""
+
+    cloud: PreparedCloud
+    descriptors: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A prepared pair and its network inputs (a batch of one)."""
+
+    pair: PreparedPair
+    inputs: NetworkInputs
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """What the pipeline returns (read-only)."""
+
+    T_target_source: np.ndarray  #: (4, 4) maps source points into the target frame
+    fitness: float  #: share of source voxels with a target voxel within tau after alignment
+    inlier_rmse: float  #: m, over those voxels (NaN without any)
+    solver: str  #: the solver asked for
+    candidate: str  #: the solver whose pose this is (``hybrid`` and ``auto`` choose one)
+    refined: bool  #: whether ICP refined the pose
+    profile: str  #: the profile's name
+    timings_ms: dict[str, float] = field(default_factory=dict)  #: per stage
+    n_correspondences: int = 0  #: matches the pose was estimated from
+    inlier_ratio: float = float("nan")  #: share of those that agree with it
+
+    @property
+    def rotation_wxyz(self) -> np.ndarray:
+        return matrix_to_quaternion(self.T_target_source[:3, :3])
+
+    @property
+    def translation(self) -> np.ndarray:
+        return self.T_target_source[:3, 3].copy()
+
+    def __repr__(self) -> str:
+        t = self.translation
+        angle = np.degrees(2 * np.arccos(np.clip(self.rotation_wxyz[0], -1, 1)))
+        return (
+            f"RegistrationResult(solver={self.solver}{'+icp' if self.refined else ''}, "
+            f"profile={self.profile}, fitness={self.fitness:.3f}, inlier_rmse={self.inlier_rmse:.4f} m, "
+            f"rotation={angle:.2f} deg, translation=[{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, "
+            f"total={self.timings_ms.get('total', float('nan')):.1f} ms)"
+        )
+
+
+def _profile(profile: Profile | str) -> Profile:
+    if isinstance(profile, Profile):
+        return profile
+    try:
+        return PROFILES[profile]
+    except KeyError:
+        raise InvalidOptionError(f"unknown profile {profile!r}; expected one of {sorted(PROFILES)}", "profile") from None
+
+
+class Pipeline:
+    """The stages of one profile (module docstring).
+
+    Args:
+        profile: the sensor profile (or its name).
+        config: the tunables (default: ``RegistrationConfig()``).
+        n_points: the network's N.
+        descriptors: compute per-point descriptors for the network.
+
+    Raises:
+        InvalidOptionError: an unknown profile name.
+    """
+
+    def __init__(
+        self,
+        profile: Profile | str,
+        config: RegistrationConfig | None = None,
+        n_points: int = N_POINTS,
+        descriptors: bool = False,
+    ):
+        self.profile = _profile(profile)
+        self.config = config or RegistrationConfig()
+        self.n_points = n_points
+        self.descriptors = descriptors
+
+    @classmethod
+    def for_model(cls, profile: str, info: ModelInfo, config: RegistrationConfig | None = None) -> Pipeline:
+        """The pipeline of ``profile`` as the model's metadata sets it (N, voxel size,
+        descriptors): a model whose voxel size differs from the profile table is run with
+        its own (and a warning).
+
+        Raises:
+            ValueError: the model was exported for another profile.
+        """
+        prof = _profile(profile)
+        if info.profile not in (prof.name, "unknown"):
+            raise ValueError(
+                f"the model for profile {prof.name!r} ({info.path}) was exported for profile {info.profile!r}; "
+                f"check EQUIGSPR_{prof.name.upper()}_MODEL"
+            )
+        vs = info.voxel_size
+        if math.isfinite(vs) and vs > 0 and not math.isclose(vs, prof.voxel_size):
+            log.warning(
+                "model voxel size differs from the profile table; using the model's",
+                extra={"profile": prof.name, "model_voxel_size": vs, "profile_voxel_size": prof.voxel_size},
+            )
+            prof = dataclasses.replace(prof, voxel_size=vs)
+        return cls(prof, config, info.n_points, info.needs_descriptors)
+
+    # -- prepare ------------------------------------------------------------------------
+    def prepare_cloud(
+        self, points: np.ndarray, origin: np.ndarray | None = None, field: str = "source",
+        deadline: Deadline | None = None,
+    ) -> CloudInputs:
+        """Preprocess one cloud (and describe its N points when the model takes descriptors).
+
+        Args:
+            points: (n, 3) the cloud in the caller's frame.
+            origin: (3,) its sensor origin (points are ordered by range from it).
+            field: the request field it came from, named in errors (``source.data``).
+            deadline: checked after each step.
+
+        Raises:
+            InvalidPointsError: not a numeric (n, 3) array.
+            NotEnoughPointsError: too few valid voxels.
+            DeadlineExceeded, RequestCancelled: from ``deadline``.
+        """
+        name = field.split(".")[0]
+        try:
+            cloud = prepare_cloud(points, self.profile, self.n_points, origin)
+        except TooFewPointsError as exc:
+            raise NotEnoughPointsError(f"{name}: {exc}", field) from None
+        except ValueError as exc:
+            raise InvalidPointsError(f"{name}: {exc}", field) from None
+        if deadline is not None:
+            deadline.check(f"prepare ({name})")
+        desc = None
+        if self.descriptors:
+            desc = keypoint_descriptors(cloud.caller_points, cloud.voxels, self.profile.voxel_size)
+            if deadline is not None:
+                deadline.check(f"prepare ({name} descriptors)")
+        return CloudInputs(cloud, desc)
+
+    def pair(self, source: CloudInputs, target: CloudInputs) -> Prepared:
+        """The prepared pair and its network inputs from its two prepared clouds."""
+        desc = self.descriptors
+        inputs = NetworkInputs(
+            source.cloud.points[None],
+            target.cloud.points[None],
+            source.descriptors[None] if desc else None,
+            target.descriptors[None] if desc else None,
+        )
+        return Prepared(PreparedPair(source.cloud, target.cloud, self.profile), inputs)
+
+    def prepare(
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        source_origin: np.ndarray | None = None,
+        target_origin: np.ndarray | None = None,
+        *,
+        fields: tuple[str, str] = ("source", "target"),
+        deadline: Deadline | None = None,
+        submit: Submit | None = None,
+    ) -> Prepared:
+        """Both clouds through ``prepare_cloud``: the source with ``submit`` (a worker),
+        the target meanwhile in this thread. A bad source is reported before a bad target."""
+        pending = submit(self.prepare_cloud, source, source_origin, fields[0], deadline) if submit else None
+        try:
+            tgt, tgt_error = self.prepare_cloud(target, target_origin, fields[1], deadline), None
+        except RegistrationError as exc:
+            tgt, tgt_error = None, exc
+        src = pending.result() if pending is not None else self.prepare_cloud(source, source_origin, fields[0], deadline)
+        if tgt_error is not None:
+            raise tgt_error
+        assert tgt is not None
+        return self.pair(src, tgt)
+
+    # -- infer --------------------------------------------------------------------------
+    def infer(self, engine: Engine, prepared: Prepared) -> EngineOutput:
+        """The network on one prepared pair (in this process; the service batches it)."""
+        return run_engine(engine, prepared.inputs)
+
+    # -- finish -------------------------------------------------------------------------
+    def finish(
+        self,
+        prepared: Prepared | PreparedPair,
+        outputs: EngineOutput,
+        options: Options,
+        submit: Submit | None = None,
+        cache: PairCache | None = None,
+    ) -> RegistrationResult:
+        """solve -> verify -> refine -> accept (module docstring), in this thread.
+
+        Args:
+            prepared: the pair (``Prepared`` or its ``PreparedPair``).
+            outputs: the network's outputs for this pair (batch of one).
+            options: solver, refine, acceptance floor, deadline.
+            submit: where the target's KD-tree and the FPFH halves run meanwhile.
+            cache: a ``PairCache`` to use (default: a new one with ``submit``).
+
+        Raises:
+            InvalidOptionError: unknown solver.
+            NoPoseError: no trustworthy pose (its subclass says why).
+            DeadlineExceeded, RequestCancelled: from the deadline.
+        """
+        pair = prepared.pair if isinstance(prepared, Prepared) else prepared
+        spec = get_solver(options.solver or default_solver(self.profile.name))
+        options.deadline.check("solve")
+        t0 = time.perf_counter()
+        cache = cache if cache is not None else PairCache(pair, submit, options.deadline)
+        candidate = self.solve(pair, outputs, spec, cache)
+        T = self.verify(candidate, spec.name)
+        t1 = time.perf_counter()
+        T, refined = self.refine(pair, T, candidate, cache) if options.refine else (T, False)
+        t2 = time.perf_counter()
+        cache.deadline.check("score")
+        if refined and candidate.fitness_refined is not None:  # the solver scored this very pose
+            fitness, rmse = candidate.fitness_refined, float(candidate.rmse_refined)  # type: ignore[arg-type]
+        else:
+            fitness, rmse = score(pair, T, cache, self.config.acceptance)
+        t3 = time.perf_counter()
+        min_fitness = self.config.acceptance.min_fitness if options.min_fitness is None else options.min_fitness
+        check_fitness(fitness, min_fitness, pair.profile.tau)
+        timings = {
+            # ICP inside the solver (hybrid) is booked as refinement
+            "solve": (t1 - t0) * 1e3 - candidate.refine_ms,
+            "refine": (t2 - t1) * 1e3 + candidate.refine_ms,
+            "score": (t3 - t2) * 1e3,
+        }
+        return RegistrationResult(
+            T_target_source=T,
+            fitness=float(fitness),
+            inlier_rmse=float(rmse),
+            solver=spec.name,
+            candidate=candidate.chosen,
+            refined=refined,
+            profile=self.profile.name,
+            timings_ms=timings,
+            n_correspondences=int(candidate.n_correspondences),
+            inlier_ratio=float(candidate.inlier_ratio),
+        )
+
+    def solve(self, pair: PreparedPair, outputs: EngineOutput, spec: SolverSpec, cache: PairCache) -> Candidate:
+        """The solver's candidate; its fallback where the network outputs it reads are not finite.
+
+        Raises:
+            NonFiniteOutputError: such outputs and no fallback.
+            SolverFailedError: the solver failed numerically (degenerate geometry).
+        """
+        with np.errstate(all="ignore"):
+            if not all(np.isfinite(a).all() for a in spec.needed_outputs(outputs)):
+                if spec.fallback is None:
+                    raise NonFiniteOutputError("the network gave non-finite outputs for this pair")
+                log.warning("non-finite network outputs: %s falls back to %s", spec.name, spec.fallback)
+                spec = get_solver(spec.fallback)  # the network cannot help; the fallback can
+            try:
+                return spec.solve(pair, outputs, cache, self.config)
+            except RegistrationError:
+                raise
+            except _NUMERICAL as exc:
+                log.warning("solver failed numerically", exc_info=True)
+                raise SolverFailedError(f"the {spec.name} solver failed on this pair ({exc})") from None
+
+    @staticmethod
+    def verify(candidate: Candidate, solver: str) -> np.ndarray:
+        """The candidate's pose, projected onto SO(3).
+
+        Raises:
+            AmbiguousPoseError: two poses fit alike.
+            SolverFailedError: no finite pose.
+        """
+        if candidate.ambiguity is not None:
+            raise AmbiguousPoseError(candidate.ambiguity)
+        if not candidate.has_pose:
+            raise SolverFailedError(f"the {solver} solver found no valid pose for this pair")
+        return nearest_rigid(candidate.T)
+
+    def refine(self, pair: PreparedPair, T: np.ndarray, candidate: Candidate, cache: PairCache) -> tuple[np.ndarray, bool]:
+        """(pose, refined): ICP from ``T``, or the solver's refined pose; ``T`` itself
+        (refined False) where ICP fails or diverges."""
+        cache.deadline.check("refine")
+        with np.errstate(all="ignore"):
+            if candidate.T_refined is not None:
+                T_ref = np.asarray(candidate.T_refined, np.float64)
+            else:
+                try:
+                    T_ref = refine(pair, T, cache, self.config.icp).T
+                except RegistrationError:
+                    raise
+                except _NUMERICAL:
+                    log.warning("refinement failed numerically", exc_info=True)
+                    T_ref = np.full((4, 4), np.nan)
+        if np.isfinite(T_ref).all():
+            return nearest_rigid(T_ref), True
+        log.warning("refinement diverged; returning the solver's pose (refined=false)")
+        return T, False
+
+
+def register(
+    source: np.ndarray,
+    target: np.ndarray,
+    engine: Engine,
+    profile: Profile | str = "indoor",
+    solver: str | None = None,
+    refine_pose: bool = True,
+    source_origin: np.ndarray | None = None,
+    target_origin: np.ndarray | None = None,
+    *,
+    config: RegistrationConfig | None = None,
+    min_fitness: float | None = None,
+    deadline: Deadline | None = None,
+    n_points: int | None = None,
+) -> RegistrationResult:
+    """Register ``source`` (n, 3) to ``target`` (m, 3) in this process: the one obvious call.
+
+    Args:
+        engine: the network (``model.engine``); an engine with ``info`` (``OnnxEngine``)
+            sets N, the voxel size and the descriptors from its model's metadata.
+        profile: ``indoor`` / ``outdoor`` (or a ``Profile``).
+        solver: a registered solver (None: the profile's default).
+        refine_pose: run ICP.
+        source_origin, target_origin: (3,) sensor origins.
+        config: the tunables (default: ``RegistrationConfig()``).
+        min_fitness: the acceptance floor (None: the config's).
+        deadline: the time budget (default: none).
+        n_points: the network's N (default: the model's, else 1024).
+
+    Raises:
+        RegistrationError: a refusal (its subclass and ``code`` say which).
+    """
+    prof = _profile(profile)
+    options = Options(solver or default_solver(prof.name), refine_pose, min_fitness, deadline or Deadline())
+    get_solver(options.solver)  # an unknown solver fails before any work
+    info = getattr(engine, "info", None)
+    if isinstance(info, ModelInfo) and n_points is None:
+        pipe = Pipeline.for_model(prof.name, info, config) if isinstance(profile, str) else Pipeline(
+            prof, config, info.n_points, info.needs_descriptors)
+    else:
+        pipe = Pipeline(prof, config, n_points or N_POINTS, needs_descriptors(engine))
+    submit = submitter(geometry_pool())
+    t0 = time.perf_counter()
+    prepared = pipe.prepare(source, target, source_origin, target_origin, deadline=options.deadline, submit=submit)
+    t1 = time.perf_counter()
+    outputs = pipe.infer(engine, prepared)
+    options.deadline.check("inference")
+    t2 = time.perf_counter()
+    res = pipe.finish(prepared, outputs, options, submit)
+    timings = {"preprocess": (t1 - t0) * 1e3, "inference": (t2 - t1) * 1e3, **res.timings_ms,
+               "total": (time.perf_counter() - t0) * 1e3}
+    return dataclasses.replace(res, timings_ms=timings)

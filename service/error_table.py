@@ -1,0 +1,47 @@
+"""The one table from the pipeline's typed errors to HTTP statuses (no web framework).
+
+The service answers a ``RegistrationError`` with ``STATUS[its class]`` (the nearest
+class in its MRO) and its own ``code``, ``message`` and ``field``; the in-process
+registrar raises the client error of that status, so both drivers report a failure
+the same way.
+
+| error | status | code |
+|---|---|---|
+| ``InvalidOptionError`` | 422 | ``invalid_choice`` |
+| ``InvalidPointsError`` | 422 | ``invalid_points`` |
+| ``NotEnoughPointsError`` | 422 | ``too_few_points`` |
+| ``NoPoseError`` (and its kinds) | 422 | ``registration_failed`` |
+| ``DeadlineExceeded`` | 504 | ``deadline_exceeded`` |
+| ``RequestCancelled`` | 499 | ``client_closed`` (the client is gone: for logs and metrics) |
+"""
+
+from __future__ import annotations
+
+from model.registration.errors import (
+    DeadlineExceeded,
+    InvalidOptionError,
+    InvalidPointsError,
+    NoPoseError,
+    NotEnoughPointsError,
+    RegistrationError,
+    RequestCancelled,
+)
+
+__all__ = ["STATUS", "status_of"]
+
+STATUS: dict[type[RegistrationError], int] = {
+    InvalidOptionError: 422,
+    InvalidPointsError: 422,
+    NotEnoughPointsError: 422,
+    NoPoseError: 422,
+    DeadlineExceeded: 504,
+    RequestCancelled: 499,
+}
+
+
+def status_of(exc: RegistrationError) -> int:
+    """The HTTP status of a pipeline error (500 for a class the table does not know)."""
+    for cls in type(exc).__mro__:
+        if cls in STATUS:
+            return STATUS[cls]
+    return 500
