@@ -39,6 +39,7 @@ from model.runtime.blas import limit_blas_threads
 from model.runtime.malloc import keep_freed_memory
 
 from .batching import BatcherClosed, MicroBatcher
+from .cpu_lanes import OverrunLimiter, inline_when_busy
 from .errors import ApiError, from_registration_error
 from .metrics import Metrics
 from .settings import CUDA, Settings
@@ -107,7 +108,10 @@ class Registrar:
         # the independent halves of a pair's solver (model.registration.worker_pool);
         # made in start()
         self._solver_pool: concurrent.futures.ThreadPoolExecutor | None = None
-        self._limiter = anyio.CapacityLimiter(settings.cpu_threads)
+        self._solver_submit_fn: Submit | None = None
+        # cpu_threads workers, and one more per stage that overruns (service/cpu_lanes.py):
+        # a few long stages cannot keep every other request's short stages waiting
+        self._lanes = OverrunLimiter(settings.cpu_threads)
         self._warm_task: asyncio.Task | None = None
 
     # -- lifecycle -------------------------------------------------------------------
@@ -145,6 +149,8 @@ class Registrar:
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="equigspr-infer")
         self._solver_pool = concurrent.futures.ThreadPoolExecutor(self.settings.cpu_threads,
                                                                  thread_name_prefix="equigspr-solve")
+        # one counter for every pair: while other pairs' halves take every thread, run inline
+        self._solver_submit_fn = inline_when_busy(submitter(self._solver_pool), self.settings.cpu_threads)
         for profile, engine in self.engines.items():
             b = MicroBatcher(engine, self._executor, self.settings.batch_max_size, self.settings.batch_max_wait_ms,
                              name=profile, on_batch=self._on_batch(profile), wait_for_announced=True)
@@ -245,8 +251,9 @@ class Registrar:
                            f"(served: {sorted(self.batchers)})", "profile")
 
     async def run_cpu(self, fn: Callable, *args: Any) -> Any:
-        """Run a blocking CPU stage in the worker pool (bounded by ``cpu_threads``)."""
-        return await anyio.to_thread.run_sync(fn, *args, limiter=self._limiter)
+        """Run a blocking CPU stage in the worker pool (``cpu_threads``, plus threads lent while
+        stages overrun: service/cpu_lanes.py)."""
+        return await self._lanes.run_sync(fn, *args)
 
     _cpu = run_cpu
 
@@ -330,8 +337,9 @@ class Registrar:
         }
 
     def _solver_submit(self) -> Submit | None:
-        """The submit of the solver pool (runs inline once the pool is shut down), or None."""
-        return None if self._solver_pool is None else submitter(self._solver_pool)
+        """The submit of the solver pool (runs inline once the pool is shut down, or while
+        other pairs' halves take every thread: service/cpu_lanes.py), or None."""
+        return None if self._solver_pool is None else self._solver_submit_fn
 
 
 def _first(eg: BaseExceptionGroup) -> BaseException:

@@ -134,10 +134,13 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
         order = _radix_order(rel, sum(bits)) if sum(bits) <= 32 else np.argsort(rel, kind="stable")
         sk = np.take(rel, order)
     else:
-        _, inv = np.unique(grid, axis=0, return_inverse=True)
-        sk = inv.reshape(-1).astype(np.int64)
-        order = np.argsort(sk, kind="stable")
-        sk = sk[order]
+        # rows in lexicographic (x, y, z) order, ties in input order; the voxel index of
+        # each sorted row as the key. lexsort releases the GIL, where np.unique(axis=0)
+        # sorts a structured view holding it (seconds for scattered clouds: issue 15)
+        order = np.lexsort((grid[:, 2], grid[:, 1], grid[:, 0]))
+        g = np.take(grid, order, axis=0)
+        sk = np.cumsum(np.r_[True, (g[1:] != g[:-1]).any(axis=1)]) - 1
+        del g
     # one sort, then segment sums: cheaper than np.unique(return_inverse) + bincounts
     starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
     counts = np.diff(np.r_[starts, len(sk)]).astype(np.float64)
