@@ -8,7 +8,9 @@
 - ``ambiguity``: two refined candidates that lie apart (``poses_apart``, at least the
   profile's success thresholds) and fit alike (within ``ambiguity_margin``): neither is
   returned, as the fitness cannot say which, if either, is right.
-- ``check_fitness``: the floor (``min_fitness``) below which no pose is returned.
+- ``check_fitness``: the floor (``min_fitness``) below which no pose is returned
+  (``no_overlap``); ``check_overlap``: an ambiguity of two candidates under the floor is
+  that, not an ambiguity.
 - ``nearest_rigid``: the returned rotation is a rotation (projected onto SO(3)).
 """
 
@@ -30,7 +32,8 @@ from .errors import LowFitnessError
 if TYPE_CHECKING:
     from .pair_cache import PairCache
 
-__all__ = ["Ambiguity", "score", "confirms", "poses_apart", "ambiguity", "check_fitness", "nearest_rigid"]
+__all__ = ["Ambiguity", "score", "confirms", "poses_apart", "ambiguity", "check_fitness", "check_overlap",
+           "nearest_rigid"]
 
 
 @dataclass(frozen=True)
@@ -99,16 +102,30 @@ def check_fitness(fitness: float, min_fitness: float, tau: float) -> None:
     """Raise unless ``fitness`` reaches the floor.
 
     Raises:
-        LowFitnessError: fitness below ``min_fitness``.
+        LowFitnessError: fitness below ``min_fitness``; its message starts with
+            ``no_overlap:``, the reason a caller acts on.
     """
     if fitness < min_fitness:
         raise LowFitnessError(
-            f"no reliable pose: only {100 * fitness:.1f} % of the source lies within {tau:g} m of the target after "
-            f"the best alignment found (minimum fitness {min_fitness:g}); the scans may not overlap, or overlap too "
+            f"no_overlap: only {100 * fitness:.1f} % of the source lies within {tau:g} m of the target after the "
+            f"best alignment found (minimum fitness {min_fitness:g}); the scans do not overlap, or overlap too "
             "little to register",
             fitness,
             min_fitness,
         )
+
+
+def check_overlap(amb: Ambiguity, min_fitness: float, tau: float) -> None:
+    """Two candidates that fit alike but both under the floor are scans that do not
+    overlap (e.g. LiDAR scans of two places: 0.09 vs 0.03), not an ambiguity between two
+    good poses: raise as ``check_fitness`` would for the better one.
+
+    Raises:
+        LowFitnessError: the better candidate's fitness is below ``min_fitness``.
+    """
+    best = max(amb.fitness)
+    if best < min_fitness:
+        check_fitness(best, min_fitness, tau)
 
 
 def nearest_rigid(T: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from model.geometry.preprocess import N_POINTS, PreparedCloud, PreparedPair, Too
 from model.geometry.profiles import PROFILES, Profile
 from model.geometry.transforms import matrix_to_quaternion
 
-from .acceptance import check_fitness, nearest_rigid, score
+from .acceptance import check_fitness, check_overlap, nearest_rigid, score
 from .candidate import Candidate
 from .config import RegistrationConfig
 from .deadline import Deadline
@@ -288,6 +288,9 @@ class Pipeline:
         t0 = time.perf_counter()
         cache = cache if cache is not None else PairCache(pair, submit, options.deadline)
         candidate = self.solve(pair, outputs, spec, cache)
+        min_fitness = self.config.acceptance.min_fitness if options.min_fitness is None else options.min_fitness
+        if candidate.ambiguity is not None:  # two candidates that both fit too little: no overlap, not ambiguity
+            check_overlap(candidate.ambiguity, min_fitness, pair.profile.tau)
         T = self.verify(candidate, spec.name)
         t1 = time.perf_counter()
         T, refined = self.refine(pair, T, candidate, cache) if options.refine else (T, False)
@@ -298,7 +301,6 @@ class Pipeline:
         else:
             fitness, rmse = score(pair, T, cache, self.config.acceptance)
         t3 = time.perf_counter()
-        min_fitness = self.config.acceptance.min_fitness if options.min_fitness is None else options.min_fitness
         check_fitness(fitness, min_fitness, pair.profile.tau)
         timings = {
             # ICP inside the solver (hybrid) is booked as refinement

@@ -121,7 +121,7 @@ def test_a_pose_below_the_fitness_floor_is_not_returned():
     a = rng.uniform(0, 1, (8000, 3)).astype(np.float32)  # a dense cube
     g = np.arange(16, dtype=np.float32)
     b = np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3) + np.float32(50)  # a sparse 1 m lattice: nothing fits
-    with pytest.raises(LowFitnessError, match="no reliable pose") as exc:
+    with pytest.raises(LowFitnessError, match="^no_overlap: only") as exc:
         register(a, b, NoNetwork(), "indoor", solver="correspondence")
     assert exc.value.fitness < 0.2 and exc.value.min_fitness == 0.2
     res = register(a, b, NoNetwork(), "indoor", solver="correspondence", min_fitness=0.0)
