@@ -362,7 +362,6 @@ async def test_non_finite_network_features_fail_alone_or_fall_back() -> None:
 def _fake_hybrid(monkeypatch, refuse) -> None:
     """Replace hybrid in the solver registry: pairs for which ``refuse(pair)`` holds get an
     ambiguity refusal, the others the real solver's pose."""
-    from model.registration.acceptance import Ambiguity
     from model.registration.candidate import no_pose
     from model.registration.solvers import SOLVERS, SolverSpec
 

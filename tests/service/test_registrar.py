@@ -69,3 +69,34 @@ async def test_the_registrar_serves_each_model_with_its_metadata(tmp_path):
 
 def test_the_solver_settings_are_the_registry():
     assert set(Settings.model_fields["default_solver"].annotation.__args__[0].__args__) == set(SOLVER_NAMES)
+
+
+async def test_a_request_whose_caller_goes_away_stops_at_its_next_check():
+    """A cancelled registration (the client went away) cancels its deadline, so the worker
+    thread that runs its stages stops at the next check instead of finishing the work."""
+    import asyncio
+
+    from model.registration import Deadline
+    from service.registrar import PairInput
+
+    from .fakes import GateEngine, box_scene
+
+    gate = GateEngine("indoor", block_warmup=True)
+    reg = Registrar(make_settings(warmup=False), {"indoor": gate})
+    await reg.start()
+    try:
+        scene = box_scene(np.random.default_rng(0), 3000)
+        deadline = Deadline(60.0)
+        task = asyncio.create_task(reg.register(PairInput(scene, scene.copy()), "indoor", "hybrid", True, deadline))
+        for _ in range(1000):  # until the pair is in the network
+            if gate.entered.is_set():
+                break
+            await asyncio.sleep(0.01)
+        assert gate.entered.is_set() and not deadline.cancelled
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert deadline.cancelled
+    finally:
+        gate.release()
+        await reg.stop()

@@ -3,7 +3,6 @@ request stops at the next check."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from model.registration import Deadline, DeadlineExceeded, Options, Pipeline, RequestCancelled
