@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import secrets
-from typing import AsyncIterator
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -14,7 +13,7 @@ from .metrics import Metrics
 from .registrar import Registrar
 from .settings import Settings
 
-__all__ = ["get_settings", "get_registrar", "get_metrics", "require_api_key", "in_flight_slot", "InFlightLimiter"]
+__all__ = ["get_settings", "get_registrar", "get_metrics", "require_api_key"]
 
 _bearer = HTTPBearer(auto_error=False, description="`Authorization: Bearer <EQUIGSPR_API_KEY>`, "
                      "needed only when the server has an API key configured")
@@ -45,34 +44,3 @@ async def require_api_key(
     if credentials is None or not secrets.compare_digest(given, expected):
         raise ApiError(401, "unauthorized", "missing API key" if credentials is None else "wrong API key",
                        None, {"WWW-Authenticate": "Bearer"})
-
-
-class InFlightLimiter:
-    """Counts registration requests being served; refuses past the limit (no queueing:
-    under overload a fast 503 lets the load balancer or client go elsewhere)."""
-
-    def __init__(self, limit: int):
-        self.limit = limit
-        self.current = 0
-
-    def try_acquire(self) -> bool:
-        # single-threaded event loop: no lock needed
-        if self.current >= self.limit:
-            return False
-        self.current += 1
-        return True
-
-    def release(self) -> None:
-        self.current -= 1
-
-
-async def in_flight_slot(request: Request, settings: Settings = Depends(get_settings)) -> AsyncIterator[None]:
-    limiter: InFlightLimiter = request.app.state.in_flight
-    if not limiter.try_acquire():
-        request.app.state.metrics.rejected.labels("overloaded").inc()
-        raise ApiError(503, "overloaded", f"too many requests in flight (limit {limiter.limit}); retry later",
-                       None, {"Retry-After": str(settings.retry_after_s)})
-    try:
-        yield
-    finally:
-        limiter.release()
