@@ -20,8 +20,7 @@ The prices are measured upper bounds (the commands are in ``docs/deploy.md``):
 ``POINT_BYTES`` per input point covers the pipeline's peak (both clouds preprocessed at
 once), ``BODY_BYTES_PER_BYTE`` a body until its clouds are decoded. ``derive_budget``
 turns the container's memory limit into the budget: the limit less the server's own
-baseline (models, onnxruntime arenas, the interpreter) and less the decode buffers that
-worker threads may hold outside any reservation.
+baseline (models, onnxruntime arenas, the interpreter) and a margin for the allocator.
 """
 
 from __future__ import annotations
@@ -35,7 +34,6 @@ __all__ = [
     "Reservation",
     "BODY_BYTES_PER_BYTE",
     "POINT_BYTES",
-    "DECODE_BYTES_PER_POINT",
     "BASELINE_BYTES",
     "BODY_BYTES_PER_POINT",
     "admission_cost",
@@ -50,12 +48,9 @@ __all__ = [
 #: chunks while they are joined, and the parsed strings)
 BODY_BYTES_PER_BYTE = 4
 #: bytes the pipeline holds per input point at its peak (both clouds preprocessed at once)
-POINT_BYTES = 128
+POINT_BYTES = 112
 #: body bytes per point of the densest common encoding (base64 of float32 x, y, z)
 BODY_BYTES_PER_POINT = 16
-#: largest decoded intermediate a file reader may build per point of the point limit
-#: (an LZF block, an ascii table): the readers refuse a file that needs more
-DECODE_BYTES_PER_POINT = 48
 #: the server itself: both models, onnxruntime's arenas, the interpreter and its modules
 BASELINE_BYTES = 512 * 2**20
 
@@ -171,20 +166,17 @@ def physical_memory() -> int | None:
         return None
 
 
-def derive_budget(memory_limit: int, max_points: int, cpu_threads: int) -> int:
-    """The bytes requests may hold in a process limited to ``memory_limit`` bytes:
-    the limit less ``BASELINE_BYTES``, less the decode buffers ``cpu_threads`` readers may
-    hold at once (``DECODE_BYTES_PER_POINT`` x ``max_points`` each), less a tenth for the
-    allocator's fragmentation; at least 64 MiB.
+def derive_budget(memory_limit: int) -> int:
+    """The bytes requests may hold in a process limited to ``memory_limit`` bytes: the
+    limit less ``BASELINE_BYTES``, less a tenth for the allocator's fragmentation (a file
+    reader's decode buffers are part of its request's reservation); at least 64 MiB.
 
-    Raises ValueError when the limit leaves nothing for requests.
+    Raises ValueError when the limit leaves less than that for requests.
     """
-    transient = cpu_threads * DECODE_BYTES_PER_POINT * max_points
-    budget = int((memory_limit - BASELINE_BYTES - transient) * 0.9)
+    budget = int((memory_limit - BASELINE_BYTES) * 0.9)
     if budget < 64 * 2**20:
         raise ValueError(
             f"a memory limit of {memory_limit / 2**20:.0f} MiB leaves {max(budget, 0) / 2**20:.0f} MiB for requests "
-            f"(the server needs {BASELINE_BYTES / 2**20:.0f} MiB, and {transient / 2**20:.0f} MiB of decode buffers for "
-            f"{cpu_threads} worker threads at max_points {max_points}); raise the limit, or lower EQUIGSPR_MAX_POINTS "
-            "or EQUIGSPR_CPU_THREADS, or set EQUIGSPR_MEMORY_BUDGET_BYTES")
+            f"(the server itself needs {BASELINE_BYTES / 2**20:.0f} MiB); raise the limit, or set "
+            "EQUIGSPR_MEMORY_BUDGET_BYTES")
     return budget

@@ -227,7 +227,7 @@ class Settings(BaseSettings):
         if self.memory_budget_bytes is not None:
             return self.memory_budget_bytes
         limit = self.memory_limit_bytes or container_memory_limit() or physical_memory() or 2**31
-        return derive_budget(limit, self.max_points, self.cpu_threads)
+        return derive_budget(limit)
 
 
 def get_default_settings() -> Settings:

@@ -23,6 +23,13 @@ data:
   EQUIGSPR_MAX_IN_FLIGHT: "32"
   EQUIGSPR_RETRY_AFTER_S: "1"
   EQUIGSPR_MAX_BODY_BYTES: "67108864"
+  # hostile or broken clients (docs/deploy.md, "Limits per request"): slow headers and bodies
+  # are cut, a registration has a deadline
+  EQUIGSPR_HEADER_TIMEOUT_S: "10"
+  EQUIGSPR_BODY_TIMEOUT_S: "60"
+  EQUIGSPR_BODY_MIN_RATE_BYTES_S: "65536"
+  EQUIGSPR_REQUEST_TIMEOUT_S: "60"
+  EQUIGSPR_MAX_CONNECTIONS: "1024"
   EQUIGSPR_MAX_BATCH_PAIRS: "16"
   EQUIGSPR_DEFAULT_PROFILE: "indoor"
   EQUIGSPR_REFINE_DEFAULT: "true"

@@ -98,6 +98,15 @@ spec:
                   containerName: equigspr
                   resource: requests.cpu
                   divisor: "1"
+            # the memory budget (bytes requests in flight may hold, docs/deploy.md) is derived
+            # from the container's own limit: past it requests get 503 before their bodies are
+            # read, so the pod stays under its limit instead of being OOM-killed
+            - name: EQUIGSPR_MEMORY_LIMIT_BYTES
+              valueFrom:
+                resourceFieldRef:
+                  containerName: equigspr
+                  resource: limits.memory
+                  divisor: "1"
             # the CUDA driver's JIT cache must be writable with a read-only root filesystem
             - name: CUDA_CACHE_PATH
               value: /tmp/cuda-cache

@@ -78,6 +78,15 @@ spec:
                   containerName: equigspr
                   resource: requests.cpu
                   divisor: "1"
+            # the memory budget (bytes requests in flight may hold, docs/deploy.md) is derived
+            # from the container's own limit: past it requests get 503 before their bodies are
+            # read, so the pod stays under its limit instead of being OOM-killed
+            - name: EQUIGSPR_MEMORY_LIMIT_BYTES
+              valueFrom:
+                resourceFieldRef:
+                  containerName: equigspr
+                  resource: limits.memory
+                  divisor: "1"
             # optional: create the Secret to require `Authorization: Bearer <key>`
             #   kubectl create secret generic equigspr-api-key --from-literal=api-key=...
             - name: EQUIGSPR_API_KEY
@@ -87,9 +96,10 @@ spec:
                   key: api-key
                   optional: true
           # requests = limits for CPU: a pod always has the cores its thread pools are sized for
-          # (Guaranteed QoS, no CFS throttling surprises). Memory: the two models and the
-          # onnxruntime arenas take a few hundred MB; the rest is headroom for request bodies in
-          # flight (up to EQUIGSPR_MAX_IN_FLIGHT x body size).
+          # (Guaranteed QoS, no CFS throttling surprises). Memory: the server itself (models,
+          # onnxruntime arenas) takes about 300 MB; the rest of the limit, less reserves, is the
+          # memory budget of the requests in flight (EQUIGSPR_MEMORY_LIMIT_BYTES above;
+          # measured peaks in docs/deploy.md).
           resources:
             requests:
               cpu: "2"

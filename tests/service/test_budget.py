@@ -10,7 +10,6 @@ import pytest
 
 from service.budget import (
     BASELINE_BYTES,
-    DECODE_BYTES_PER_POINT,
     MemoryBudget,
     admission_cost,
     body_cost,
@@ -64,7 +63,7 @@ def test_reservations_from_many_threads_never_pass_the_capacity() -> None:
 
 def test_prices_and_shrinking() -> None:
     assert body_cost(1000) == 4000
-    assert points_cost(2) == 256
+    assert points_cost(2) == 224
     assert admission_cost(1600) == body_cost(1600) + points_cost(100)  # 16 body bytes a float32 point
     budget = MemoryBudget(10_000)
     r = budget.try_reserve(8000)
@@ -90,10 +89,10 @@ def test_container_limit_from_cgroup_files(tmp_path: Path) -> None:
 
 
 def test_budget_derived_from_the_memory_limit() -> None:
-    limit, points, threads = 2 * 2**30, 2_000_000, 2
-    expected = int((limit - BASELINE_BYTES - threads * DECODE_BYTES_PER_POINT * points) * 0.9)
-    assert derive_budget(limit, points, threads) == expected
-    assert Settings(memory_limit_bytes=limit, max_points=points, cpu_threads=threads).memory_budget() == expected
+    limit = 2 * 2**30
+    expected = int((limit - BASELINE_BYTES) * 0.9)
+    assert derive_budget(limit) == expected
+    assert Settings(memory_limit_bytes=limit).memory_budget() == expected
     assert Settings(memory_budget_bytes=12345, memory_limit_bytes=limit).memory_budget() == 12345
-    with pytest.raises(ValueError, match="EQUIGSPR_MAX_POINTS or EQUIGSPR_CPU_THREADS"):
-        derive_budget(600 * 2**20, points, threads)
+    with pytest.raises(ValueError, match="EQUIGSPR_MEMORY_BUDGET_BYTES"):
+        derive_budget(560 * 2**20)
