@@ -142,7 +142,11 @@ class EquiGSPR(nn.Module):
         target: Tensor,
         source_descriptors: Tensor | None = None,
         target_descriptors: Tensor | None = None,
+        detach_head: bool = False,
     ) -> NetworkOutput:
+        """``detach_head``: the LRFT, similarity and decoder see the encoder's output
+        without a gradient path back into it (training: the pose regression then cannot
+        steer the per-point features)."""
         n = self.config.n_points
         if source.shape[1:] != (n, 3) or target.shape[1:] != (n, 3):
             raise ValueError(f"expected (B, {n}, 3) clouds, got {tuple(source.shape)} and {tuple(target.shape)}")
@@ -155,7 +159,7 @@ class EquiGSPR(nn.Module):
                 raise ValueError("config.descriptor='supplied' needs source_descriptors and target_descriptors")
             desc = torch.cat([source_descriptors, target_descriptors], dim=0)
         enc = self.encoder(torch.cat([source, target], dim=0), desc)  # siamese: one batch of 2B
-        hh = self.lrft(enc.H)  # (2B, N', C + 3)
+        hh = self.lrft(enc.H.detach() if detach_head else enc.H)  # (2B, N', C + 3)
         hs, ht = hh[:bsz], hh[bsz:]
         sim = self.matcher(hs, ht)
         quaternion, translation = self.decoder(sim.s_checked, hs, ht)

@@ -51,6 +51,9 @@ class TrainConfig(BaseSettings):
     beta: float = 0.05
     trans_weight: float = Field(1.0, description="weight of L_trans; outdoor uses 0.01, i.e. the squared error in units of 10 m, so metres-scale offsets do not drown the other terms")
     feature_weight: float = Field(1.0, ge=0, description="0 trains the paper's loss alone")
+    detach_regression: bool = Field(
+        False, description="train the paper's pose decoder on the encoder's output without letting its loss "
+                           "flow back into the encoder (the feature term alone shapes the features)")
     feature_temperature: float = 0.07
     match_radius_factor: float = Field(1.5, description="partners within factor * max(voxel, spacing)")
     objective: Literal["exact", "radius"] = Field(

@@ -71,12 +71,13 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[EquiGS
     return net, ckpt
 
 
-def forward(net: EquiGSPR, batch: Batch):
+def forward(net: EquiGSPR, batch: Batch, detach_head: bool = False):
     """The network on a batch (with its descriptors when the network takes them)."""
     src, tgt = torch.from_numpy(batch.source), torch.from_numpy(batch.target)
     if net.config.descriptor == "supplied":
-        return net(src, tgt, torch.from_numpy(batch.source_desc), torch.from_numpy(batch.target_desc))
-    return net(src, tgt)
+        return net(src, tgt, torch.from_numpy(batch.source_desc), torch.from_numpy(batch.target_desc),
+                   detach_head=detach_head)
+    return net(src, tgt, detach_head=detach_head)
 
 
 # --- 1. the run ---------------------------------------------------------------------
@@ -231,11 +232,18 @@ def losses_of(cfg: TrainConfig, out, batch: Batch) -> dict[str, torch.Tensor]:
 
 
 def train_step(cfg: TrainConfig, net: EquiGSPR, opt: torch.optim.Optimizer, batch: Batch) -> dict[str, float]:
-    """Forward, loss, backward, gradient clipping and one optimiser update."""
-    terms = losses_of(cfg, forward(net, batch), batch)
+    """Forward, loss, backward, gradient clipping and one optimiser update.
+
+    The encoder and the pose head (LRFT, similarity, decoder) are clipped separately,
+    each to ``grad_clip``: the decoder's translation gradients are large, and one
+    global norm would scale the encoder's step down with them."""
+    terms = losses_of(cfg, forward(net, batch, cfg.detach_regression), batch)
     opt.zero_grad(set_to_none=True)
     terms["total"].backward()
-    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+    encoder = [p for n, p in net.named_parameters() if n.startswith("encoder.")]
+    head = [p for n, p in net.named_parameters() if not n.startswith("encoder.")]
+    torch.nn.utils.clip_grad_norm_(encoder, cfg.grad_clip)
+    torch.nn.utils.clip_grad_norm_(head, cfg.grad_clip)
     opt.step()
     return {k: float(v.detach()) for k, v in terms.items()}
 
