@@ -32,13 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from model.engine.onnx_engine import OnnxEngine
 from model.geometry.metrics import fitness_and_rmse, rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_cloud
 from model.geometry.profiles import PROFILES
-from model.registration import AcceptanceConfig, AmbiguousPoseError, RegistrationConfig, register
 from model.geometry.transforms import random_transform, transform_points
-from model.engine.onnx_engine import OnnxEngine
+from model.registration import AcceptanceConfig, AmbiguousPoseError, RegistrationConfig, register
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
-
 from latency import DEFAULT_PAIRS as PAIRS
 from latency import real_pairs
 

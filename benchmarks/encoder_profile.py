@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
-
 from encoder_ab import PAIRS, real_clouds
 
 

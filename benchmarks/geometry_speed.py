@@ -30,8 +30,8 @@ from model.registration.pair_cache import PairCache
 from model.registration.refinement import refine
 from model.registration.solvers import get_solver
 from model.registration.worker_pool import geometry_pool, submitter
-from model.runtime.malloc import keep_freed_memory
 from model.runtime.blas import blas_threads, limit_blas_threads
+from model.runtime.malloc import keep_freed_memory
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"

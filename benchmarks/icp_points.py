@@ -21,16 +21,16 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from model.runtime.malloc import keep_freed_memory
+from model.geometry.correspondence import sample_spacing
 from model.geometry.icp import TargetIndex, point_to_plane_icp
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import PROFILES
-from model.geometry.correspondence import sample_spacing
+from model.geometry.transforms import make_transform
 from model.registration import IcpConfig
 from model.runtime.blas import limit_blas_threads
-from model.geometry.transforms import make_transform
+from model.runtime.malloc import keep_freed_memory
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

@@ -17,14 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
-from model.geometry.correspondence import sample_spacing
+from model.data.cases import real_cases
+from model.geometry.correspondence import mutual_matches, sample_spacing
+from model.geometry.preprocess import prepare_pair
+from model.geometry.transforms import transform_points
 from model.registration import FpfhConfig
 from model.registration.fpfh_solver import describe, description_grid
-from model.data.cases import real_cases
-from model.geometry.correspondence import mutual_matches
-from model.geometry.preprocess import prepare_pair
 from model.runtime.blas import limit_blas_threads
-from model.geometry.transforms import transform_points
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -32,10 +32,10 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from model.data.cases import real_cases
+from model.geometry.correspondence import sample_spacing
 from model.geometry.metrics import evaluate_pair
 from model.geometry.preprocess import prepare_pair
 from model.geometry.profiles import get_profile
-from model.geometry.correspondence import sample_spacing
 from model.training.evaluate import DEFAULT_PAIRS, markdown_table, summarise
 
 

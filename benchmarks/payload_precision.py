@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from model.engine.onnx_engine import OnnxEngine
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.pointio import read_points
 from model.registration import NoPoseError, register
-from model.engine.onnx_engine import OnnxEngine
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

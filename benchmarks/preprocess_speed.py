@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model.runtime.malloc import keep_freed_memory
 from model.geometry.pointio import read_points
 from model.geometry.preprocess import clean_points, prepare_cloud, voxel_downsample
+from model.runtime.malloc import keep_freed_memory
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

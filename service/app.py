@@ -29,8 +29,8 @@ from pydantic import TypeAdapter
 
 from model.geometry.preprocess import MIN_POINTS
 
-from .api import health, models, registration
 from .admission import RegistrationSlots
+from .api import health, models, registration
 from .budget import MemoryBudget
 from .errors import install_error_handlers
 from .logs import configure_logging

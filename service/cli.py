@@ -50,12 +50,11 @@ def _export(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     # torch-free: service.app imports onnxruntime, numpy, fastapi only
     import uvicorn
+    from pydantic import ValidationError
 
     from service.app import create_app
     from service.http_protocol import server_options
     from service.settings import Settings
-
-    from pydantic import ValidationError
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
     try:

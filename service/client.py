@@ -57,7 +57,16 @@ from .client_errors import (
     ServerError,
     TransportError,
 )
-from .client_points import COMPRESSIONS, DTYPES, Compression, DType, PointsLike, decode_points, encode_points, load_points
+from .client_points import (
+    COMPRESSIONS,
+    DTYPES,
+    Compression,
+    DType,
+    PointsLike,
+    decode_points,
+    encode_points,
+    load_points,
+)
 from .client_response import RegistrationResponse
 from .client_retry import RetryPolicy, as_policy, parse_retry_after
 from .client_wire import (

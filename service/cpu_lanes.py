@@ -19,9 +19,8 @@ import asyncio
 import itertools
 import threading
 import time
-from typing import Any, Callable
-
 from concurrent.futures import Future
+from typing import Any, Callable
 
 import anyio
 import anyio.to_thread

@@ -22,7 +22,6 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from model.registration.config import RegistrationConfig
 from model.registration.solvers import DEFAULT_SOLVERS, SOLVER_NAMES
 
-
 __all__ = ["Settings", "get_default_settings", "settings_table", "PROVIDER_ALIASES", "MODELS_DIR"]
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"

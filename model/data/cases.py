@@ -19,7 +19,13 @@ import numpy as np
 from model.data.datasets import JsonPairs
 from model.geometry.pointio import read_points
 from model.geometry.transforms import (
-    compose, invert_transform, make_transform, quaternion_to_matrix, random_rotation, transform_points, yaw_rotation,
+    compose,
+    invert_transform,
+    make_transform,
+    quaternion_to_matrix,
+    random_rotation,
+    transform_points,
+    yaw_rotation,
 )
 
 __all__ = ["Case", "real_cases", "random_motion"]

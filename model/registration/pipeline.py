@@ -31,8 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.engine.contract import Engine, EngineOutput, NetworkInputs, needs_descriptors, run_engine
-from model.engine.contract import ModelInfo
+from model.engine.contract import Engine, EngineOutput, ModelInfo, NetworkInputs, needs_descriptors, run_engine
 from model.geometry.descriptors import keypoint_descriptors
 from model.geometry.preprocess import N_POINTS, PreparedCloud, PreparedPair, TooFewPointsError, prepare_cloud
 from model.geometry.profiles import PROFILES, Profile

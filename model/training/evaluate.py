@@ -23,8 +23,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from model.data.cases import Case, real_cases
-from model.geometry.metrics import PairMetrics, evaluate_pair
 from model.engine.contract import EngineOutput, ModelInfo, needs_descriptors
+from model.geometry.metrics import PairMetrics, evaluate_pair
 from model.registration import NoPoseError, Options, Pipeline
 from model.registration.pair_cache import PairCache
 from model.registration.solvers import SOLVER_NAMES

@@ -38,6 +38,7 @@ from ..body_reader import body_chunks, read_body
 from ..budget import MemoryBudget, Reservation, points_cost
 from ..deps import get_registrar, get_settings, require_api_key
 from ..errors import ApiError, from_validation_error
+from ..multipart_form import CLOUD_FIELDS
 from ..registrar import PairInput, Registrar
 from ..schemas import BatchItem, BatchResponse, ErrorResponse, RegisterOptions, RegisterRequest, RegisterResponse
 from ..settings import Settings
@@ -54,7 +55,6 @@ from .decoding import (
     read_uploads,
     reserve_points,
 )
-from ..multipart_form import CLOUD_FIELDS
 
 __all__ = ["router"]
 

@@ -25,7 +25,7 @@ import pytest
 import yaml
 
 from service.settings import Settings
-from tests.deploy.dockerfile import DockerIgnore, Dockerfile
+from tests.deploy.dockerfile import Dockerfile, DockerIgnore
 
 REPO = Path(__file__).resolve().parents[2]
 DOCKERFILE = REPO / "Dockerfile"

@@ -32,7 +32,7 @@ from typing import Iterator
 import numpy as np
 import pytest
 
-from tests.deploy.dockerfile import DockerIgnore, Dockerfile, copy_context
+from tests.deploy.dockerfile import Dockerfile, DockerIgnore, copy_context
 
 pytestmark = pytest.mark.slow
 

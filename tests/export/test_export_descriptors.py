@@ -9,7 +9,7 @@ import torch
 
 import export.onnx_export as ex
 from model.geometry.descriptors import DIM
-from model.network import EquiGSPR, NetworkConfig, OnnxWrapper
+from model.network import EquiGSPR, NetworkConfig
 
 
 @pytest.fixture(scope="module", params=["regression", "procrustes"])

@@ -15,7 +15,8 @@ def test_normals_of_a_plane_are_its_normal():
     rng = np.random.default_rng(0)
     uv = rng.uniform(-1, 1, size=(500, 2))
     n = np.array([1.0, 2.0, 2.0]) / 3.0
-    a = np.cross(n, [1, 0, 0]); a /= np.linalg.norm(a)
+    a = np.cross(n, [1, 0, 0])
+    a /= np.linalg.norm(a)
     b = np.cross(n, a)
     pts = uv[:, :1] * a + uv[:, 1:] * b + 0.3
     est = estimate_normals(pts)
@@ -92,9 +93,11 @@ def test_lazy_normals_equal_the_full_computation():
 
 
 def _small_motion(rng, deg: float, metres: float) -> np.ndarray:
-    axis = rng.normal(size=3); axis /= np.linalg.norm(axis)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
     half = np.radians(deg) / 2
-    d = rng.normal(size=3); d /= np.linalg.norm(d)
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
     return make_transform(quaternion_to_matrix(np.r_[np.cos(half), np.sin(half) * axis]), d * metres)
 
 

@@ -1,7 +1,13 @@
 import numpy as np
 import pytest
 
-from model.geometry.metrics import evaluate_pair, fitness_and_rmse, registration_recall, rotation_error_deg, translation_error_m
+from model.geometry.metrics import (
+    evaluate_pair,
+    fitness_and_rmse,
+    registration_recall,
+    rotation_error_deg,
+    translation_error_m,
+)
 from model.geometry.transforms import make_transform, quaternion_to_matrix
 
 

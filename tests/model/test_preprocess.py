@@ -2,8 +2,15 @@ import numpy as np
 import pytest
 
 from model.geometry.preprocess import (
-    MIN_POINTS, N_POINTS, TooFewPointsError, clean_points, order_by_range, prepare_cloud,
-    prepare_pair, select_indices, voxel_downsample,
+    MIN_POINTS,
+    N_POINTS,
+    TooFewPointsError,
+    clean_points,
+    order_by_range,
+    prepare_cloud,
+    prepare_pair,
+    select_indices,
+    voxel_downsample,
 )
 from model.geometry.profiles import PROFILES, get_profile
 from model.geometry.transforms import random_transform, transform_points

@@ -10,6 +10,7 @@ import torch
 
 from model.network import EquiGSPR, NetworkConfig
 from model.network.egnn_layer import EquivariantGraphLayer
+from model.network.frames import neighbourhood_centre
 from model.network.graph import (
     ball_query,
     build_graph,
@@ -26,7 +27,6 @@ from model.network.graph import (
     slot_mean_cf,
     slot_sum,
 )
-from model.network.frames import neighbourhood_centre
 
 
 @pytest.fixture

@@ -2,9 +2,20 @@ import numpy as np
 import pytest
 
 from model.geometry.transforms import (
-    canonical_quaternion, compose, invert_transform, is_rigid, make_transform,
-    matrix_to_quaternion, quaternion_to_matrix, random_quaternion, random_rotation,
-    random_transform, rotation_angle_deg, split_transform, transform_points, yaw_rotation,
+    canonical_quaternion,
+    compose,
+    invert_transform,
+    is_rigid,
+    make_transform,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    random_quaternion,
+    random_rotation,
+    random_transform,
+    rotation_angle_deg,
+    split_transform,
+    transform_points,
+    yaw_rotation,
 )
 
 

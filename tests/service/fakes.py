@@ -21,11 +21,11 @@ from typing import AsyncIterator, Mapping
 import httpx
 import numpy as np
 
+from model.engine.contract import EngineOutput
 from model.geometry.preprocess import N_POINTS, PreparedPair, prepare_cloud
 from model.geometry.profiles import PROFILES
-from model.engine.contract import EngineOutput
-from model.registration import AcceptanceConfig, RegistrationConfig
 from model.geometry.transforms import make_transform, matrix_to_quaternion, random_rotation
+from model.registration import AcceptanceConfig, RegistrationConfig
 from service.app import create_app
 from service.registrar import fake_model_info
 from service.settings import Settings

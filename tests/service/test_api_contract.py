@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.registration import SOLVER_NAMES as SOLVERS
 from model.geometry import pointio
 from model.geometry.transforms import is_rigid, matrix_to_quaternion
+from model.registration import SOLVER_NAMES as SOLVERS
 from service.codecs import encode_point_array
 
 from .fakes import GateEngine, apply, box_scene, make_settings, oracle_engines, random_motion, running_app

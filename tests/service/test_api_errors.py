@@ -16,7 +16,16 @@ import zstandard
 from model.geometry import pointio
 from service.codecs import encode_point_array
 
-from .fakes import NO_FITNESS_FLOOR, GateEngine, PoisonEngine, apply, box_scene, make_settings, random_motion, running_app
+from .fakes import (
+    NO_FITNESS_FLOOR,
+    GateEngine,
+    PoisonEngine,
+    apply,
+    box_scene,
+    make_settings,
+    random_motion,
+    running_app,
+)
 
 pytestmark = pytest.mark.anyio
 

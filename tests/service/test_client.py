@@ -743,7 +743,6 @@ def test_in_process_and_service_modes_give_the_same_transform(real_pairs) -> Non
     LocalRegistrar on a real pair: the same transform within 1e-6."""
     create_app = _real_app_or_skip()
     from service.local import LocalRegistrar
-
     from service.settings import Settings
 
     pair = next(p for p in real_pairs if p["profile"] == "indoor")

@@ -13,7 +13,15 @@ import pytest
 
 from model.geometry.transforms import make_transform, quaternion_to_matrix, yaw_rotation
 from service import client_cli
-from service.client_bags import BagRef, bag_pointcloud_topics, extract_messages, is_bag, pointcloud2_xyz, read_bag_scans, write_bag
+from service.client_bags import (
+    BagRef,
+    bag_pointcloud_topics,
+    extract_messages,
+    is_bag,
+    pointcloud2_xyz,
+    read_bag_scans,
+    write_bag,
+)
 from service.client_trajectory import read_tum_poses
 from tests.service.test_client import LoopbackServer, StubState, centroid_transform, make_stub_app
 from tests.service.test_client_cli import lines

@@ -6,7 +6,6 @@ close (499) whose queued work is dropped, and the shutdown answers what it cance
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import json
 import re
@@ -17,7 +16,6 @@ from typing import Iterator
 
 import httpx
 import numpy as np
-import pytest
 import uvicorn
 
 from service import body_reader

@@ -16,11 +16,11 @@ import httpx
 import numpy as np
 import pytest
 
-from model.registration import default_solver
 from model.geometry import pointio
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.profiles import PROFILES
 from model.geometry.transforms import compose, invert_transform
+from model.registration import default_solver
 from service.codecs import encode_point_array
 
 from .fakes import apply, box_scene, random_motion

@@ -15,9 +15,9 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
+from model.engine.onnx_engine import ProviderError
 from model.geometry import pointio
 from service.app import create_app
-from model.engine.onnx_engine import ProviderError
 
 from .conftest import free_port
 from .fakes import NO_FITNESS_FLOOR, box_scene, make_settings, running_app

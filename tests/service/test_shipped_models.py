@@ -13,8 +13,8 @@ from model.data.cases import random_motion
 from model.geometry import pointio
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.profiles import PROFILES
-from model.registration import default_solver
 from model.geometry.transforms import compose, invert_transform, transform_points
+from model.registration import default_solver
 from service.codecs import encode_point_array
 
 from .fakes import make_settings, running_app

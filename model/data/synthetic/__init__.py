@@ -58,9 +58,9 @@ from model.data.synthetic.scene_types import SCENES, SceneType
 from model.data.synthetic.scenes_indoor import IndoorScene
 from model.data.synthetic.scenes_office_hall import HallScene, OfficeScene
 from model.data.synthetic.scenes_outdoor import OutdoorScene, ParkScene, SuburbScene
-from model.data.synthetic.terrestrial import TerrestrialScanner
 from model.data.synthetic.sensors import SENSORS, SPLITS, SensorPreset, presets
 from model.data.synthetic.synthetic_pair import OVERLAP_DISTANCE, OVERLAP_VOXEL, SyntheticPair, overlap_ratio
+from model.data.synthetic.terrestrial import TerrestrialScanner
 from model.data.synthetic.trajectories import MOUNTS, Mount
 
 __all__ = [

@@ -15,7 +15,6 @@ import numpy as np
 
 from model.geometry.transforms import yaw_rotation
 
-
 KINDS = ("box", "cylinder", "ellipsoid", "plane")
 
 

@@ -17,7 +17,6 @@ import numpy as np
 
 from model.data.synthetic.primitives import KINDS, Primitive
 
-
 _T_EPS = 1e-4  # m; hits closer than this along a ray are ignored (self-intersection)
 _MAX_PAIRS_PER_CHUNK = 131_072  # bounds the temporaries of one batched intersection
 

@@ -93,10 +93,10 @@ def _desk_cluster(rng: np.random.Generator, n: int, w: float, d: float) -> tuple
 
 def _ceiling_panels(rng: np.random.Generator, Lx: float, Ly: float, H: float, pitch: float) -> list[Primitive]:
     out = []
-    w, l = (0.6, 0.6) if rng.random() < 0.5 else (0.3, 1.2)
+    w, length = (0.6, 0.6) if rng.random() < 0.5 else (0.3, 1.2)
     for x in np.arange(-Lx / 2 + pitch / 2, Lx / 2, pitch):
         for y in np.arange(-Ly / 2 + pitch / 2, Ly / 2, pitch):
-            out.append(box((x, y, H - 0.03), (w, l, 0.06), reflectivity=0.8))
+            out.append(box((x, y, H - 0.03), (w, length, 0.06), reflectivity=0.8))
     return out
 
 

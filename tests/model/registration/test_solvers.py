@@ -20,9 +20,10 @@ from model.registration.solvers import SOLVER_NAMES, SOLVERS, SolverSpec, get_so
 def test_the_registry_is_the_one_list_of_names():
     assert SOLVER_NAMES == tuple(SOLVERS) == ("regression", "correspondence", "auto", "fpfh", "hybrid")
     assert get_solver("hybrid").fallback == "fpfh" and get_solver("fpfh").uses == "none"
+    import typing
+
     from service.schemas import SolverName
     from service.settings import Settings
-    import typing
 
     assert typing.get_args(SolverName) == SOLVER_NAMES
     assert set(typing.get_args(typing.get_args(Settings.model_fields["default_solver"].annotation)[0])) == set(SOLVER_NAMES)
