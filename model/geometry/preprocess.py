@@ -119,9 +119,14 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
         raise ValueError("voxel_size must be positive")
     if len(points) == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
-    scaled = points.astype(np.float64)
-    scaled *= 1.0 / voxel_size
-    grid = np.floor(scaled, out=scaled).astype(np.int64)  # (n, 3); in place: 7x fewer passes
+    # the integer voxel coordinates (n, 3), a column at a time through one float64 buffer
+    # (a whole float64 copy of the cloud beside the grid doubled this step's memory)
+    grid = np.empty((len(points), 3), np.int64)
+    col = np.empty(len(points), np.float64)
+    for k in range(3):
+        np.multiply(points[:, k], 1.0 / voxel_size, out=col, dtype=np.float64)
+        grid[:, k] = np.floor(col, out=col)
+    del col
     # per column: an axis-0 reduction of an (n, 3) array is ~15x slower
     lo = [int(grid[:, k].min()) for k in range(3)]
     span = [int(grid[:, k].max()) - lo[k] for k in range(3)]
@@ -133,6 +138,7 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
         rel |= grid[:, 2] - lo[2]
         order = _radix_order(rel, sum(bits)) if sum(bits) <= 32 else np.argsort(rel, kind="stable")
         sk = np.take(rel, order)
+        del rel
     else:
         # rows in lexicographic (x, y, z) order, ties in input order; the voxel index of
         # each sorted row as the key. lexsort releases the GIL, where np.unique(axis=0)
@@ -143,16 +149,23 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
         del g
     # one sort, then segment sums: cheaper than np.unique(return_inverse) + bincounts
     starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
-    counts = np.diff(np.r_[starts, len(sk)]).astype(np.float64)
-    sums = np.add.reduceat(np.take(points, order, axis=0).astype(np.float64), starts, axis=0)  # (m, 3)
-    centroids = sums / counts[:, None]
+    del sk
     ug = np.take(grid, order[starts], axis=0)  # (m, 3) one row per voxel; take: 3x faster than []
+    del grid  # each array goes as soon as it is used: a cloud of 2M points is 24 MB a column
     if max(span) < (1 << 21):
         g = ug & _MASK21
         keys = (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+        del g
     else:
         keys = (ug[:, 0] * 73856093) ^ (ug[:, 1] * 19349663) ^ (ug[:, 2] * 83492791)
-    return centroids.astype(np.float32), keys.astype(np.int64)
+    del ug
+    counts = np.diff(np.r_[starts, len(order)]).astype(np.float64)
+    gathered = np.take(points, order, axis=0)
+    del order
+    sums = np.add.reduceat(gathered.astype(np.float64), starts, axis=0)  # (m, 3)
+    del gathered
+    sums /= counts[:, None]
+    return sums.astype(np.float32), keys.astype(np.int64)
 
 
 def order_by_range(points: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
