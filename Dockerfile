@@ -80,7 +80,9 @@ COPY --from=builder /opt/venv /opt/venv
 # PORT, when a platform sets it, wins over EQUIGSPR_PORT. Thread counts: set
 # EQUIGSPR_INTRA_OP_THREADS and EQUIGSPR_CPU_THREADS to the CPUs the container may use
 # (onnxruntime's default counts the host's cores, not the container's quota); BLAS stays at
-# one thread because the service parallelises across requests itself.
+# one thread because the service parallelises across requests itself. MALLOC_ARENA_MAX=2:
+# glibc's per-thread malloc arenas each keep their own freed memory, so the resident size
+# grows to the sum of their peaks; two arenas keep it near the memory budget's (docs/deploy.md).
 ENV PATH=/opt/venv/bin:$PATH \
     EQUIGSPR_HOST=0.0.0.0 \
     EQUIGSPR_PORT=8000 \
@@ -90,7 +92,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     EQUIGSPR_WARMUP=true \
     OMP_NUM_THREADS=1 \
     OPENBLAS_NUM_THREADS=1 \
-    MKL_NUM_THREADS=1
+    MKL_NUM_THREADS=1 \
+    MALLOC_ARENA_MAX=2
 
 # nothing is written at run time except temporary upload spools: /tmp (a tmpfs or emptyDir
 # when the root filesystem is read-only)

@@ -2,7 +2,8 @@
 
 Starts ``equigspr serve`` (shipped models; ``EQUIGSPR_*`` from the environment, plus
 ``EQUIGSPR_MEMORY_LIMIT_BYTES`` = ``--memory-limit``, the Kubernetes manifest's 2 GiB, so
-that the budget is derived as in a pod) on 127.0.0.1 and measures, per scenario:
+that the budget is derived as in a pod, and the image's ``MALLOC_ARENA_MAX=2`` unless the
+environment sets it) on 127.0.0.1 and measures, per scenario:
 
 - ``uploads``: one hostile or large body at a time (PCD LZF bomb, PLY list before vertex,
   ascii over the point limit, JSON with millions of keys, 64 MiB JSON / multipart
@@ -69,6 +70,7 @@ class Server:
         self.url = f"http://127.0.0.1:{self.port}"
         full = dict(os.environ)
         full.setdefault("EQUIGSPR_LOG_LEVEL", "WARNING")
+        full.setdefault("MALLOC_ARENA_MAX", "2")  # as the image sets it (Dockerfile)
         full.update(env)
         self.stderr = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"hostile-server-{self.port}.log", "w+")
         self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
