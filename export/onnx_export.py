@@ -215,18 +215,27 @@ def export_model(
     pairs_json: Path | None = DEFAULT_PAIRS,
     version: str | None = None,
     split: bool = True,
+    pose_head: str | None = None,
 ) -> ParityReport:
-    """Export a training checkpoint; see :func:`export_network`."""
+    """Export a training checkpoint; see :func:`export_network`. ``pose_head`` replaces
+    the checkpoint's (the Procrustes head has no weights, so any checkpoint can use it)."""
     from model.training.train import load_checkpoint
 
     net, ckpt = load_checkpoint(checkpoint)
+    if pose_head is not None and pose_head != net.config.pose_head:
+        state = net.state_dict()
+        net = EquiGSPR(net.config.model_copy(update={"pose_head": pose_head}))
+        net.load_state_dict(state)
+        net.eval()
     profile = ckpt.get("profile") or ckpt.get("train_config", {}).get("profile", "indoor")
     tc = ckpt.get("train_config", {})
     meta = {
         "model_version": version or f"{profile}-step{ckpt.get('step', 0)}",
         "git_commit": str(ckpt.get("git_commit", "unknown")),
-        "training_data": f"{ckpt.get('data', tc.get('data', 'unknown'))}: {tc.get('train_pairs', '?')} pairs x "
-                         f"{tc.get('samples_per_pair', '?')} samples, {ckpt.get('step', 0)} steps of batch {tc.get('batch_size', '?')}",
+        "training_data": (f"synthetic pool {tc['pool_dir']}: {ckpt.get('pool_size', '?')} entries, "
+                          f"{ckpt.get('step', 0)} steps of batch {tc.get('batch_size', '?')}") if tc.get("pool_dir") else
+                         (f"{ckpt.get('data', tc.get('data', 'unknown'))}: {tc.get('train_pairs', '?')} pairs x "
+                          f"{tc.get('samples_per_pair', '?')} samples, {ckpt.get('step', 0)} steps of batch {tc.get('batch_size', '?')}"),
         "config_digest": str(ckpt.get("config_digest", "unknown")),
         "validation": json.dumps(ckpt.get("metrics", {}), sort_keys=True),
     }
@@ -346,7 +355,8 @@ def export_network(
 
 
 def main(args: argparse.Namespace) -> int:
-    rep = export_model(args.checkpoint, args.output, args.opset, args.random, args.pairs, args.version)
+    rep = export_model(args.checkpoint, args.output, args.opset, args.random, args.pairs, args.version,
+                       pose_head=getattr(args, "pose_head", None))
     print(f"wrote {args.output}: {rep}")
     return 0
 

@@ -144,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--pairs", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json",
                    help="pairs.json whose pairs of the model's profile join the parity check")
     x.add_argument("--version", help="model_version metadata (default: <profile>-step<N>)")
+    x.add_argument("--pose-head", choices=["regression", "procrustes"],
+                   help="head whose pose the graph outputs: the paper's decoder or the equivariant Procrustes "
+                        "head (default: the checkpoint's pose_head)")
     x.set_defaults(func=_export)
     return ap
 

@@ -103,6 +103,7 @@ class State:
     step: int
     best: float
     rng: np.random.Generator
+    pool_size: int = 0
 
 
 def build_model(cfg: TrainConfig) -> tuple[EquiGSPR, torch.optim.Optimizer]:
@@ -132,7 +133,7 @@ def save_checkpoint(path: Path, net: EquiGSPR, opt: torch.optim.Optimizer, cfg: 
         "rng": state.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
         "network_config": net.config.model_dump(mode="json"), "train_config": cfg.model_dump(mode="json"),
         "config_digest": cfg.digest(), "git_commit": git_commit(), "metrics": metrics or {},
-        "profile": cfg.profile, "data": cfg.data,
+        "profile": cfg.profile, "data": cfg.data, "pool_size": state.pool_size,
     }, tmp)
     os.replace(tmp, path)
 
@@ -350,6 +351,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     last, best_path = out / "last.pt", out / "best.pt"
     state = resume(cfg, net, opt, last)
     pool, val_batches = load_pools(cfg)
+    state.pool_size = len(pool)
     log_f, writer = _open_log(out / "log.csv", fresh=state.step == 0)
     bar = None
     if progress:
@@ -387,6 +389,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
             save_checkpoint(last, net, opt, cfg, state)
         if cfg.pool_dir is not None and step % cfg.pool_reload_every == 0:
             pool = train_pool(cfg)
+            state.pool_size = len(pool)
     log_f.close()
     if bar is not None:
         bar.close()
