@@ -2,8 +2,8 @@
 
 Starts ``equigspr serve`` (shipped models; ``EQUIGSPR_*`` from the environment, plus
 ``EQUIGSPR_MEMORY_LIMIT_BYTES`` = ``--memory-limit``, the Kubernetes manifest's 2 GiB, so
-that the budget is derived as in a pod, and the image's ``MALLOC_ARENA_MAX=2`` unless the
-environment sets it) on 127.0.0.1 and measures, per scenario:
+that the budget is derived as in a pod, and the image's ``MALLOC_ARENA_MAX=2``,
+``--malloc-arena-max``) on 127.0.0.1 and measures, per scenario:
 
 - ``uploads``: one hostile or large body at a time (PCD LZF bomb, PLY list before vertex,
   ascii over the point limit, JSON with millions of keys, 64 MiB JSON / multipart
@@ -70,8 +70,8 @@ class Server:
         self.url = f"http://127.0.0.1:{self.port}"
         full = dict(os.environ)
         full.setdefault("EQUIGSPR_LOG_LEVEL", "WARNING")
-        full.setdefault("MALLOC_ARENA_MAX", "2")  # as the image sets it (Dockerfile)
         full.update(env)
+        full = {k: v for k, v in full.items() if v != ""}  # an empty value: leave it unset
         self.stderr = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"hostile-server-{self.port}.log", "w+")
         self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
                                       "--port", str(self.port)], cwd=REPO, env=full,
@@ -440,10 +440,12 @@ def main() -> int:
     ap.add_argument("--slow-seconds", type=float, default=40.0)
     ap.add_argument("--minutes", type=float, default=30.0, help="length of the load scenario")
     ap.add_argument("--only", help="uploads: only the bodies whose name matches this regular expression")
+    ap.add_argument("--malloc-arena-max", default="2",
+                    help="MALLOC_ARENA_MAX of the server (the image's 2; '' leaves glibc's default)")
     args = ap.parse_args()
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
 
-    env = {"EQUIGSPR_MEMORY_LIMIT_BYTES": str(args.memory_limit)}
+    env = {"EQUIGSPR_MEMORY_LIMIT_BYTES": str(args.memory_limit), "MALLOC_ARENA_MAX": args.malloc_arena_max}
     max_points = int(os.environ.get("EQUIGSPR_MAX_POINTS", 2_000_000))
     body = normal_body()
     load_before = os.getloadavg()
@@ -454,7 +456,8 @@ def main() -> int:
         asyncio.run(burst(server.url, body, 4))
         steady = server.status()["VmRSS"]
         out.append(f"Server RSS in steady state (after 8 normal requests): {steady / MiB:.0f} MiB; "
-                   f"memory limit told: {args.memory_limit / MiB:.0f} MiB.\n")
+                   f"memory limit told: {args.memory_limit / MiB:.0f} MiB; MALLOC_ARENA_MAX "
+                   f"{args.malloc_arena_max or 'unset'}.\n")
         for name in scenarios:
             t0 = time.perf_counter()
             if name == "uploads":
