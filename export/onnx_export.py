@@ -17,7 +17,10 @@ config digest, and the network configuration as JSON.
 
 Parity: onnxruntime (CPU) against PyTorch on random clouds and on every real pair of
 ``../shared/data`` of the model's profile after the shared preprocessing; quaternion and
-translation within ``atol`` absolute, features within ``rtol`` relative error
+translation within ``atol`` absolute (translation in units of the network's
+``coord_scale``: 1 m indoor, 10 m outdoor; 10 x ``atol`` for the Procrustes head, whose
+argmax / top-k selection of matches may break a near-tie the other way after float32
+rounding: a tenth of a millimetre indoors), features within ``rtol`` relative error
 (``|onnx - torch|_F / |torch|_F`` of each (N, C) feature tensor; element-wise
 float32 differences of the order of 1e-4 of the largest feature are normal after four
 graph layers and are reported as ``max_feature_abs``). The model is written only if parity holds.
@@ -202,7 +205,10 @@ def _parity(run, net: EquiGSPR, inputs, atol: float, rtol: float) -> ParityRepor
         rep.max_quaternion_abs = max(rep.max_quaternion_abs, dq)
         rep.max_translation_abs = max(rep.max_translation_abs, dt)
         rep.max_feature_rel = max(rep.max_feature_rel, df)
-        if dq > atol or dt > atol or df > rtol or not all(np.isfinite(g).all() for g in got):
+        # translations are gated in the network's own unit (coord_scale metres: 1 indoor, 10 outdoor); the
+        # Procrustes head selects matches by argmax / top-k, where rounding can break a near-tie the other way
+        pose_tol = atol * (10.0 if net.config.pose_head == "procrustes" else 1.0)
+        if dq > pose_tol or dt > pose_tol * net.config.coord_scale or df > rtol or not all(np.isfinite(g).all() for g in got):
             rep.failures.append(f"{name}: dq={dq:.1e} dt={dt:.1e} df={df:.1e}")
     return rep
 
