@@ -166,6 +166,7 @@ class OnnxEngine:
         )
         self._encoder: ort.InferenceSession | None = None
         self._head: ort.InferenceSession | None = None
+        self._head_inputs: tuple[str, ...] = ()
         self._pool: ThreadPoolExecutor | None = None
         if split is not False:
             why = self._load_split(path, meta, got, threads or _cpu_count(), options)
@@ -211,7 +212,11 @@ class OnnxEngine:
         have = set(_input_shapes(sessions["encoder"]))
         if have != want:
             return f"the encoder file takes {sorted(have)}, this model needs {sorted(want)}"
-        self._encoder, self._head = sessions["encoder"], sessions["head"]
+        head_inputs = tuple(i.name for i in sessions["head"].get_inputs())
+        known = ({"source_H", "target_H"}, {"source_points", "target_points", "source_features", "target_features"})
+        if set(head_inputs) not in known:
+            return f"the head file takes {sorted(head_inputs)}, neither the decoder's nor the Procrustes head's inputs"
+        self._encoder, self._head, self._head_inputs = sessions["encoder"], sessions["head"], head_inputs
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="equigspr-encoder")
         return None
 
@@ -257,5 +262,9 @@ class OnnxEngine:
         target = self._pool.submit(self._encoder.run, ENCODER_OUTPUTS, enc_tgt)
         fs, hs = self._encoder.run(ENCODER_OUTPUTS, enc_src)
         ft, ht = target.result()
-        q, t = self._head.run(HEAD_OUTPUTS, {"source_H": hs, "target_H": ht})
+        # the head file's inputs say which head it is: the decoder takes H, the
+        # Procrustes head the points and features (export/onnx_export.py)
+        available = {"source_H": hs, "target_H": ht, "source_points": src, "target_points": tgt,
+                     "source_features": fs, "target_features": ft}
+        q, t = self._head.run(HEAD_OUTPUTS, {name: available[name] for name in self._head_inputs})
         return EngineOutput(q, t, fs, ft)

@@ -60,3 +60,17 @@ def test_the_exported_pose_is_the_chosen_heads(exported):
     np.testing.assert_allclose(q, q_ref.numpy(), atol=1e-4)
     np.testing.assert_allclose(t, t_ref.numpy(), atol=1e-3)
     np.testing.assert_allclose(fs, out.source_features.numpy(), atol=1e-4)
+
+
+def test_the_engine_runs_the_split_files_of_either_head(exported):
+    """model.engine's split execution (two encoders, then the head by its input names)
+    gives the main file's outputs for a descriptor model with either head."""
+    from model.engine.onnx_engine import OnnxEngine
+
+    head, net, path, _ = exported
+    _, src, tgt, ds, dt = ex.parity_inputs("outdoor", net.config.n_points, 1, None, seed=11)[0]
+    split = OnnxEngine(path, providers=["CPUExecutionProvider"], threads=2)
+    main = OnnxEngine(path, providers=["CPUExecutionProvider"], threads=2, split=False)
+    assert split.split and not main.split and split.needs_descriptors
+    for a, b in zip(split(src, tgt, ds, dt), main(src, tgt, ds, dt)):
+        np.testing.assert_allclose(a, b, atol=1e-5)
