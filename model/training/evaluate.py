@@ -217,12 +217,28 @@ def main(args: argparse.Namespace) -> int:
     if not engines:
         raise SystemExit("give --indoor-checkpoint/--outdoor-checkpoint or --indoor-onnx/--outdoor-onnx")
     cases = real_cases(args.pairs, args.motions, args.seed, profiles=sorted(engines))
-    rows = evaluate_cases(cases, engines, progress=not args.no_progress)
+    methods = tuple(getattr(args, "methods", None) or METHODS)
+    rows = evaluate_cases(cases, engines, methods=methods, progress=not args.no_progress)
     summary = summarise(rows, "real")
+    synthetic_summary: list[dict] = []
+    if getattr(args, "synthetic", 0):
+        from model.data.synthetic_cases import synthetic_cases
+
+        syn = [c for p in sorted(engines) for c in synthetic_cases(p, args.synthetic, args.seed)]
+        syn_rows = evaluate_cases(syn, engines, methods=methods, progress=not args.no_progress)
+        for r in syn_rows:
+            r["set"] = r["case"].partition("#")[0]
+        for name in sorted({r["set"] for r in syn_rows}):
+            synthetic_summary += summarise([r for r in syn_rows if r["set"] == name], name)
+        rows += syn_rows
     for peer in args.peer or []:
         summary += json.loads(Path(peer).read_text())["summary"]
     table = markdown_table(summary)
     print(table)
+    synthetic_table = ""
+    if synthetic_summary:
+        synthetic_table = markdown_table(synthetic_summary)
+        print("\n" + synthetic_table)
     if args.markdown:
         import shlex
         import sys
@@ -247,13 +263,20 @@ def main(args: argparse.Namespace) -> int:
             + "".join(f"| {f['profile']} | {f['method']} | {f['successes']} | {f['failures']} | {f['refused']} | "
                       f"{f['min_fitness_success']:.3f} | {f['max_fitness_failure']:.3f} |\n"
                       for f in fitness_separation(rows))
+            + ("" if not synthetic_table else
+               f"\n## Generalisation: synthetic cases the training never saw\n\n{args.synthetic} cases per set "
+               "(`model/data/synthetic_cases.py`): sensors of the heldout split (never drawn in training), indoor "
+               "fragments overlapping by 25-40 %, outdoor scans 10-15 m apart with any heading change, and each "
+               "scene type, each pair under a random rigid motion. Seeds start at 50,000,000, far from every "
+               "training seed.\n\n" + synthetic_table + "\n")
             + f"\nLoad average when the run ended: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs).\n"
             + (f"\n{NOTES_MARKER}{notes}" if notes else ""))
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items() if k != "func"},
-                                   "summary": summary, "rows": rows}, indent=1))
+                                   "summary": summary, "synthetic_summary": synthetic_summary, "rows": rows},
+                                  indent=1))
     return 0
 
 
@@ -270,3 +293,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--markdown", type=Path, help="write the table and the command to this markdown file")
     ap.add_argument("--peer", type=Path, action="append", help="JSON of benchmarks/open3d_peer.py to add to the table")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--synthetic", type=int, default=0, metavar="N",
+                    help="also N cases of every generalisation set (model.data.synthetic_cases: heldout sensors, "
+                         "low overlap, long baselines, each scene type), in their own table")
+    ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
+                    help="methods to run (default: all)")
