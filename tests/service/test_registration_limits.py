@@ -80,3 +80,46 @@ async def test_the_reservation_covers_the_pipeline_then_shrinks(monkeypatch) -> 
     points = len(SRC) + len(TGT)
     assert seen == [points_cost(points)]
     assert points_cost(points) < admission_cost(len(str(GOOD)))
+
+
+def _multipart(parts: list[tuple[str, bytes, str | None]]) -> tuple[bytes, str]:
+    out = []
+    for name, data, filename in parts:
+        disp = f'form-data; name="{name}"' + (f'; filename="{filename}"' if filename else "")
+        out.append(f"--B0UNDARY\r\nContent-Disposition: {disp}\r\n\r\n".encode() + data + b"\r\n")
+    return b"".join(out) + b"--B0UNDARY--\r\n", "multipart/form-data; boundary=B0UNDARY"
+
+
+async def test_a_compressed_pcd_bomb_is_refused_from_its_header() -> None:
+    import tracemalloc
+
+    from model.geometry import pointio
+
+    from .hostile_payloads import pcd_lzf_bomb
+
+    bomb = pcd_lzf_bomb(3_000_000)  # 36 MB of points in a 400 kB upload
+    async with running_app(make_settings(max_points=100_000)) as (client, app):
+        body, ctype = _multipart([("source", bomb, "bomb.pcd"), ("target", bomb, "bomb.pcd")])
+        tracemalloc.start()
+        r = await client.post("/register", content=body, headers={"content-type": ctype})
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        err = check_error(r, 422, "too_many_points", "source")
+        assert "3000000 points" in err["message"] and peak < 8 * len(body) + 2_000_000
+        assert released(app)
+    # under the point limit it is read, zeros and all: the pipeline refuses it, not the reader
+    small = pcd_lzf_bomb(50_000)
+    assert pointio.probe_points(small).decode_bytes > 50_000 * 12
+
+
+async def test_a_file_part_without_a_filename_is_read_by_its_content(tmp_path) -> None:
+    from model.geometry import pointio
+
+    pointio.write_ply(tmp_path / "s.ply", SRC)
+    pointio.write_ply(tmp_path / "t.ply", TGT)
+    body, ctype = _multipart([("source", (tmp_path / "s.ply").read_bytes(), None),
+                              ("target", (tmp_path / "t.ply").read_bytes(), None), ("refine", b"false", None)])
+    async with running_app() as (client, app):
+        r = await client.post("/register", content=body, headers={"content-type": ctype})
+        assert r.status_code == 200, r.text
+        assert r.json()["refined"] is False and released(app)
