@@ -305,3 +305,14 @@ def test_tof_noise_grows_linearly_with_depth():
         pts = np.concatenate([tof.scan(scene, np.eye(4), np.random.default_rng(i)) for i in range(3)])
         assert abs(np.std(pts[:, 2] - z0) / tof.depth_sigma(z0) - 1.0) < 0.1
     assert tof.depth_sigma(3.0) - tof.depth_sigma(2.0) == pytest.approx(tof.depth_sigma(2.0) - tof.depth_sigma(1.0))
+
+
+def test_a_named_scene_draws_among_the_sensors_that_scan_it():
+    """make_pair(scene=...) without a sensor picks one that scans that scene type
+    (the TLS for halls), for every seed."""
+    from model.data.synthetic import SENSORS, draw_recipe
+
+    for seed in range(12):
+        r = draw_recipe("indoor", seed, scene="hall")
+        assert r.scene == "hall" and "hall" in SENSORS[r.preset.name].scenes
+    assert {draw_recipe("indoor", s, scene="office").preset.name for s in range(40)} >= {"tls", "kinect"}

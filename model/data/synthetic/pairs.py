@@ -30,7 +30,7 @@ def _choose(rng: np.random.Generator, names: list[str]) -> str:
 
 
 def _preset(profile: str, split: str | None, sensor: str | None, exclude_scenes: set[str],
-            rng: np.random.Generator) -> SensorPreset:
+            rng: np.random.Generator, scene: str | None = None) -> SensorPreset:
     if split is not None and split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
     if sensor is not None:
@@ -43,9 +43,10 @@ def _preset(profile: str, split: str | None, sensor: str | None, exclude_scenes:
             raise ValueError(f"sensor {sensor!r} is in the {p.split} split, not {split}")
         return p
     names = [p.name for p in SENSORS.values() if p.profile == profile and p.split == (split or "train")
-             and set(p.scenes) - exclude_scenes]
+             and set(p.scenes) - exclude_scenes and (scene is None or scene in p.scenes)]
     if not names:
-        raise ValueError(f"no {split or 'train'} {profile} sensor scans a scene outside {sorted(exclude_scenes)}")
+        what = f"scene {scene!r}" if scene is not None else f"a scene outside {sorted(exclude_scenes)}"
+        raise ValueError(f"no {split or 'train'} {profile} sensor scans {what}")
     return SENSORS[_choose(rng, names)]
 
 
@@ -80,7 +81,7 @@ def draw_recipe(
     if unknown:
         raise ValueError(f"unknown scene types {sorted(unknown)}; known: {sorted(SCENES)}")
     rng = rng_stream(seed, _DRAW_STREAM)
-    preset = _preset(profile, split, sensor, excluded, rng)
+    preset = _preset(profile, split, sensor, excluded, rng, scene)
     if scene is None:
         scene = _choose(rng, [s for s in preset.scenes if s not in excluded])
     else:
