@@ -4,9 +4,10 @@ Hostile clouds whose points do not shrink under voxelisation (uniform in a cube 
 +-1e5 m, issue 15's finding 3) go through the in-process pipeline with the shipped model
 of the profile and the default solver (``hybrid``: random-looking network matches, so
 its FPFH candidate runs). Per size: the FPFH description grid and the points described,
-and each stage's time. ``--predicted-grid`` reruns with the grid the pipeline chose
-before it counted (a surface's shrink of 1 / 2.25 per 1.5x step assumed, not measured),
-to show what counting bounds; ``--deadline`` gives each registration a time budget.
+and each stage's time (prepare, network, finish), as far as the pair got.
+``--predicted-grid`` reruns with the grid the pipeline chose before it counted (a
+surface's shrink of 1 / 2.25 per 1.5x step assumed, not measured), to show what counting
+bounds; ``--deadline`` gives each registration a time budget.
 
     .venv/bin/python benchmarks/scattered_points.py [--sizes 50000 250000] [--predicted-grid] [--deadline 10]
 """
@@ -26,7 +27,8 @@ sys.path.insert(0, str(REPO))
 
 import model.registration.fpfh_solver as fpfh_solver  # noqa: E402
 from model.engine.onnx_engine import OnnxEngine  # noqa: E402
-from model.registration import Deadline, RegistrationError, register  # noqa: E402
+from model.registration import Deadline, Options, Pipeline, RegistrationError  # noqa: E402
+from model.registration.worker_pool import geometry_pool, submitter  # noqa: E402
 from model.runtime.blas import limit_blas_threads  # noqa: E402
 
 
@@ -62,29 +64,37 @@ def main() -> None:
     fpfh_solver.description_grid = spy
     print(f"{'predicted' if args.predicted_grid else 'counted'} FPFH grid, profile {args.profile}, deadline "
           f"{args.deadline or 'none'}; {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}\n")
-    print("| points per cloud | voxels src / tgt | FPFH grid (m) | described src / tgt | preprocess s | network s "
-          "| solve s | refine s | total s | outcome |")
-    print("|---:|---|---:|---|---:|---:|---:|---:|---:|---|")
+    print("| points per cloud | voxels src / tgt | FPFH grid (m) | described src / tgt | prepare s | network s "
+          "| finish s | total s | outcome |")
+    print("|---:|---|---:|---|---:|---:|---:|---:|---|")
     rng = np.random.default_rng(0)
+    pipe = Pipeline.for_model(args.profile, engine.info)
+    submit = submitter(geometry_pool())
     for n in args.sizes:
         src = rng.uniform(-1e5, 1e5, (n, 3)).astype(np.float32)
         tgt = rng.uniform(-1e5, 1e5, (n, 3)).astype(np.float32)
         seen.clear()
+        deadline = Deadline(args.deadline)
+        times: list[float] = []
         t0 = time.perf_counter()
         try:
-            r = register(src, tgt, engine, args.profile, deadline=Deadline(args.deadline), min_fitness=0.0)
-            t = r.timings_ms
-            times = [t["preprocess"] / 1e3, t["inference"] / 1e3, t["solve"] / 1e3, t["refine"] / 1e3]
+            prepared = pipe.prepare(src, tgt, deadline=deadline, submit=submit)
+            times.append(time.perf_counter() - t0)
+            out = pipe.infer(engine, prepared)
+            deadline.check("inference")
+            times.append(time.perf_counter() - t0 - sum(times))
+            r = pipe.finish(prepared, out, Options(min_fitness=0.0, deadline=deadline), submit)
+            times.append(time.perf_counter() - t0 - sum(times))
             outcome = f"pose, fitness {r.fitness:.2f}"
         except RegistrationError as exc:
-            times = [float("nan")] * 4
-            outcome = f"{exc.code}: {exc.message[:60]}"
+            times.append(time.perf_counter() - t0 - sum(times))
+            outcome = f"{exc.code}: {exc.message[:110]}"
         total = time.perf_counter() - t0
+        cells = [f"{x:.2f}" for x in times] + ["-"] * (3 - len(times))
         vox = "/".join(str(v) for v in seen.get("voxels", ["-"]))
         desc = "/".join(str(v) for v in seen.get("described", ["-"]))
         grid = f"{seen['grid']:.1f}" if "grid" in seen else "-"
-        print(f"| {n} | {vox} | {grid} | {desc} | " + " | ".join(f"{x:.2f}" for x in times)
-              + f" | {total:.2f} | {outcome} |")
+        print(f"| {n} | {vox} | {grid} | {desc} | " + " | ".join(cells) + f" | {total:.2f} | {outcome} |")
 
 
 if __name__ == "__main__":

@@ -36,26 +36,42 @@ __all__ = ["description_grid", "describe", "fpfh_pose"]
 _MAX_STEP = 16.0
 
 
+def _on_grid(voxels: tuple[np.ndarray, ...], grid: float) -> list[np.ndarray]:
+    return [voxel_downsample(v, grid)[0].astype(np.float64) for v in voxels]
+
+
 def description_grid(
     voxels: tuple[np.ndarray, ...], voxel_size: float, config: FpfhConfig, check: Callable[[], None] | None = None
 ) -> tuple[float, list[np.ndarray]]:
     """(grid, each cloud on that grid (float64)) with every cloud at most ``max_described``.
 
-    The step grows (squared, up to 16) after a step that shrank the largest cloud by less than
-    ``grid_step``: points that are no surface at this scale need far coarser grids, and
-    a fixed step would take dozens of passes over them. ``check`` runs before each pass.
+    Surfaces coarsen by ``grid_step`` per pass. After a pass that shrank the largest cloud
+    by less than ``grid_step`` the step grows (squared, up to 16): points that are no
+    surface at this scale need far coarser grids, and a fixed step would take dozens of
+    passes over them. A grown step overshoots, so the grid is then searched back
+    (geometric bisection) to within ``grid_step`` of the finest one counted to hold the
+    bound. ``check`` runs before each pass.
     """
-    grid = voxel_size
+    grid, lo = voxel_size, None
     clouds = [np.asarray(v, np.float64) for v in voxels]
     step = config.grid_step
     while max(len(c) for c in clouds) > config.max_described:
         if check is not None:
             check()
         before = max(len(c) for c in clouds)
-        grid *= step
-        clouds = [voxel_downsample(v, grid)[0].astype(np.float64) for v in voxels]
+        lo, grid = grid, grid * step
+        clouds = _on_grid(voxels, grid)
         if max(len(c) for c in clouds) * config.grid_step > before:
             step = min(step * step, _MAX_STEP)  # barely shrank: scattered points, coarsen faster
+    while lo is not None and grid > lo * config.grid_step * (1 + 1e-9):  # lo is over the bound, grid holds it
+        if check is not None:
+            check()
+        mid = float(np.sqrt(lo * grid))
+        trial = _on_grid(voxels, mid)
+        if max(len(c) for c in trial) <= config.max_described:
+            grid, clouds = mid, trial
+        else:
+            lo = mid
     return grid, clouds
 
 

@@ -92,6 +92,7 @@ def test_scattered_points_are_counted_onto_a_grid_that_holds_the_bound():
     passes = []
     grid, (a, b) = description_grid((scattered, surface), 0.3, config, lambda: passes.append(1))
     assert max(len(a), len(b)) <= 2000 and len(a) > 0 and len(b) > 0
+    assert max(len(a), len(b)) > 200  # searched back from the coarse grid a grown step overshot to
     assert len(passes) <= 12  # a fixed 1.5x step would need over 25
     # a surface shrinks step by step: plain 1.5x steps, the first grid that holds the bound
     g2, (c,) = description_grid((surface,), 0.3, config)
