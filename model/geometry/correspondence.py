@@ -106,7 +106,7 @@ def _mutual_in_one_product(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np
     Where every column's maximum is attained by exactly one row, that row is the
     column's argmax, so row i is mutual iff its own best score is its partner column's
     maximum: the same answer as two argmaxes, for one product instead of two (a
-    column-wise argmax is 30x slower than a column-wise max). Ties (e.g. padded,
+    column-wise argmax is far slower than a column-wise max). Ties (e.g. padded,
     duplicated points) return None: the caller takes the exact two-product path.
     """
     if not len(a) or not len(b):

@@ -49,7 +49,7 @@ def fpfh(
     row = np.repeat(np.arange(m), k - 1)
     keep = np.isfinite(dist) & (dist > 0)  # in radius; coincident points carry no direction
     i, j, dist = row[keep], nb[keep], dist[keep]  # directed pairs p_i -> p_j, (E,)
-    # np.take: 3x faster than fancy indexing for these (E, 3) row gathers
+    # np.take: faster than fancy indexing for these (E, 3) row gathers
     d = (np.take(P, j, axis=0) - np.take(P, i, axis=0)) / dist[:, None]  # (E, 3) unit directions (float64: the swap below is a near-tie on planes)
     n = np.asarray(normals, np.float64)
     ni, nj = np.take(n, i, axis=0), np.take(n, j, axis=0)
@@ -81,8 +81,8 @@ def fpfh(
 
     # FPFH: own SPFH + normalised 1/d^2-weighted sum of the neighbours' SPFHs
     # the pairs come grouped by i (the query's rows), each (i, j) once: CSR directly,
-    # its columns sorted as the COO route sorts them (same sums, bit for bit; about
-    # 1.25x cheaper than that route, the sort being most of it)
+    # its columns sorted as the COO route sorts them (same sums, bit for bit; cheaper
+    # than that route, whose sort is most of its cost)
     indptr = np.zeros(m + 1, np.int64)
     np.cumsum(np.bincount(i, minlength=m), out=indptr[1:])
     W = sparse.csr_matrix((1.0 / (dist * dist), j, indptr), shape=(m, m))
