@@ -8,7 +8,8 @@ for as long: a normal request waited 18 s behind two such pairs (issue 15).
 
 ``OverrunLimiter`` keeps ``tokens`` threads for normal work and lends one more thread per
 stage that has held its own for longer than ``overrun_s`` (at most ``max_extra`` such
-loans). The long stages keep running; the short stages of other requests no longer wait
+loans, three per token by default: two slow pairs preparing both clouds at once are four
+overrunning stages). The long stages keep running; the short stages of other requests no longer wait
 for them, and the operating system shares the cores among all of them. Once the long
 stages end, the limit returns to ``tokens``.
 """
@@ -33,12 +34,12 @@ __all__ = ["OverrunLimiter", "inline_when_busy"]
 class OverrunLimiter:
     """``run_sync(fn, *args)``: ``fn`` in a worker thread, at most ``tokens`` at once plus
     one per stage running longer than ``overrun_s`` (at most ``max_extra``, default
-    ``tokens``)."""
+    ``3 * tokens``)."""
 
     def __init__(self, tokens: int, overrun_s: float = 0.5, max_extra: int | None = None):
         self.tokens = int(tokens)
         self.overrun_s = float(overrun_s)
-        self.max_extra = self.tokens if max_extra is None else int(max_extra)
+        self.max_extra = 3 * self.tokens if max_extra is None else int(max_extra)
         self.limiter = anyio.CapacityLimiter(self.tokens)
         self._started: dict[int, float] = {}  # stage id -> when its thread began it
         self._ids = itertools.count()
