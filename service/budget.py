@@ -48,7 +48,7 @@ __all__ = [
 #: chunks while they are joined, and the parsed strings)
 BODY_BYTES_PER_BYTE = 4
 #: bytes the pipeline holds per input point at its peak (both clouds preprocessed at once)
-POINT_BYTES = 112
+POINT_BYTES = 80
 #: body bytes per point of the densest common encoding (base64 of float32 x, y, z)
 BODY_BYTES_PER_POINT = 16
 #: the server itself: both models, onnxruntime's arenas, the interpreter and its modules

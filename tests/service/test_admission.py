@@ -92,12 +92,12 @@ def _request(headers: dict[str, str], messages: list[dict] | None = None, delays
 
 async def test_admission_before_the_body() -> None:
     metrics = Metrics()
-    budget = MemoryBudget(30_000)
+    budget = MemoryBudget(20_000)
     slots = RegistrationSlots(1)
     res = admit(_request({"content-length": "1000"}), budget, slots, metrics, 2)
-    assert res.nbytes == admission_cost(1000) == 4000 + 62 * 112 and budget.used == res.nbytes
+    assert res.nbytes == admission_cost(1000) == 4000 + 62 * 80 and budget.used == res.nbytes
     with pytest.raises(ApiError) as info:
-        admit(_request({"content-length": "2000"}), budget, slots, metrics, 2)  # 22000 more: over
+        admit(_request({"content-length": "2000"}), budget, slots, metrics, 2)  # 18000 more: over
     assert (info.value.status, info.value.code, info.value.headers) == (503, "over_capacity", {"Retry-After": "2"})
     res.release()
     # a full queue: every slot busy and as many waiting

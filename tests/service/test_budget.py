@@ -63,7 +63,7 @@ def test_reservations_from_many_threads_never_pass_the_capacity() -> None:
 
 def test_prices_and_shrinking() -> None:
     assert body_cost(1000) == 4000
-    assert points_cost(2) == 224
+    assert points_cost(2) == 160
     assert admission_cost(1600) == body_cost(1600) + points_cost(100)  # 16 body bytes a float32 point
     budget = MemoryBudget(10_000)
     r = budget.try_reserve(8000)
