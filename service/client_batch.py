@@ -245,7 +245,7 @@ async def _batch_async(
                     rec = {**base, "ok": False, "attempts": exc.attempts, "error": exc.as_dict()}
                 except (OSError, ValueError) as exc:  # unreadable file, bad format: this pair only
                     rec = {**base, "ok": False, "attempts": 0,
-                           "error": {"type": type(exc).__name__, "status": None, "code": "bad_file",
+                           "error": {"type": type(exc).__name__, "status": None, "code": "invalid_file",
                                      "message": str(exc), "field": None}}
                 except Exception as exc:  # a bug must not take the other pairs down with it
                     rec = {**base, "ok": False, "attempts": 0,

@@ -181,5 +181,5 @@ def test_batch_reads_bag_messages_named_in_the_manifest(stub, tmp_path: Path, ca
     assert recs["loop-3-0"]["result"]["T_target_source"] == centroid_transform(scans[3], scans[0]).tolist()
     assert recs["2-1"]["result"]["T_target_source"] == centroid_transform(scans[2], scans[1]).tolist()
     bad = recs["no-such-message"]
-    assert not bad["ok"] and bad["error"]["code"] == "bad_file" and "no such message" in bad["error"]["message"]
+    assert not bad["ok"] and bad["error"]["code"] == "invalid_file" and "no such message" in bad["error"]["message"]
     assert len(state.registered) == 2

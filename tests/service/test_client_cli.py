@@ -228,9 +228,9 @@ def test_batch_records_failures_and_goes_on(stub, tmp_path: Path, capsys) -> Non
     assert not tiny["ok"] and tiny["error"]["status"] == 422 and tiny["error"]["code"] == "too_few_points"
     assert tiny["error"]["field"] == "source" and "fewer than 3" in tiny["error"]["message"]
     missing = recs["nope.ply|t0.npy"]
-    assert not missing["ok"] and missing["error"]["code"] == "bad_file"
+    assert not missing["ok"] and missing["error"]["code"] == "invalid_file"
     text = capsys.readouterr().out
-    assert "succeeded 2" in text and "failed 2" in text and "422 too_few_points" in text and "bad_file" in text
+    assert "succeeded 2" in text and "failed 2" in text and "422 too_few_points" in text and "invalid_file" in text
     # a plain rerun sends nothing, but does not hide the failures still in the output:
     # it exits 1, says how many remain and how to retry them
     state.requests.clear()
