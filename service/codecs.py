@@ -126,8 +126,8 @@ def decode_point_array(
         raise CodecError(f"data holds more than the {expected} bytes of {count} {dtype} xyz rows",
                          "count_mismatch")
     try:
-        # pybase64 (SIMD): 0.1 ms for a 120k-point float32 cloud where the standard
-        # library takes 4 ms and holds the GIL throughout
+        # pybase64 (SIMD): the standard library's decoder is many times slower and holds
+        # the GIL throughout (docs/service-benchmark.md, decode)
         raw = pybase64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as exc:
         raise CodecError(f"data is not valid base64 (standard alphabet, padded, no whitespace): {exc}",
@@ -176,7 +176,7 @@ def encode_point_array(
     if compression == "zstd":
         import zstandard
 
-        # level 3 (zstd's default): about 80 % of a float32 cloud in a few ms; the frame
+        # level 3 (zstd's default; sizes and times: docs/service-benchmark.md); the frame
         # records the content size, so the receiver can bound its allocation
         raw = zstandard.ZstdCompressor(level=3 if level is None else level, write_content_size=True).compress(raw)
     elif compression == "lz4":

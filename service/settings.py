@@ -79,19 +79,16 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads per session (0: onnxruntime's default, one per physical core).")
     intra_op_spinning: bool = Field(
         False, description="Let onnxruntime's intra-op threads spin-wait between runs (its default). Off here: "
-        "the CPU stages run next to the session and need those cycles (measured: network -28 %, solver "
-        "throughput +20 % with spinning off under load).")
+        "the CPU stages run next to the session and need those cycles (`docs/decisions.md`, Runtime).")
     blas_threads: int = Field(
         1, ge=0, description="Threads numpy's BLAS may use inside one CPU stage (0: the library's default, one per "
         "core). 1: requests already run in parallel worker threads next to onnxruntime, and small matrix "
-        "products with more BLAS threads contend with them (measured: 14.7 vs 10.6 pairs/s at concurrency 32, "
-        "`docs/service-benchmark.md`).")
+        "products with more BLAS threads contend with them (`docs/decisions.md`, Runtime).")
     malloc_keep_freed: bool = Field(
         True, description="Keep freed memory in the process (glibc mallopt: arrays under 32 MiB from the heap, "
         "up to 1 GiB of free heap kept) instead of returning it to the OS after every request, so the next request "
-        "does not page-fault its arrays again (measured at concurrency 1: p50 61-62 vs 65-74 ms; preprocessing "
-        "of a 120k-point scan 7 vs 14 ms alone, `benchmarks/preprocess_speed.py --malloc`). RSS then stays near "
-        "its peak: 813 vs 668 MiB at concurrency 32. No effect without glibc.")
+        "does not page-fault its arrays again; RSS then stays near its peak (`docs/decisions.md`, Runtime). "
+        "No effect without glibc.")
     cpu_threads: int = Field(
         default_factory=_default_cpu_threads, ge=1,
         description="Worker threads for the CPU stages (decode, preprocess, solve, refine) that run off the event "

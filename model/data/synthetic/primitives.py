@@ -21,14 +21,14 @@ KINDS = ("box", "cylinder", "ellipsoid", "plane")
 def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """T (4, 4) applied to points (n, 3), float64. Same maths as
     ``transforms.transform_points``, but through einsum: a BLAS matmul of an (n, 3)
-    array starts OpenBLAS threads, which stall (10-30x) on this shared 2-core machine."""
+    array starts OpenBLAS threads, which stall on a machine whose cores are busy."""
     T = np.asarray(T, np.float64)
     return np.einsum("ij,nj->ni", T[:3, :3], np.asarray(points, np.float64)) + T[:3, 3]
 
 
 def rotate_frames(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """R (F, 3, 3) applied to vectors v (F, n, 3), frame by frame (column arithmetic:
-    einsum's generic loop is 5x slower here and BLAS threads stall on a busy machine)."""
+    einsum's generic loop is slower here and BLAS threads stall on a busy machine)."""
     return np.stack([v[..., 0] * R[:, None, i, 0] + v[..., 1] * R[:, None, i, 1] + v[..., 2] * R[:, None, i, 2]
                      for i in range(3)], axis=-1)
 
