@@ -101,8 +101,9 @@ def error_code(body: bytes) -> str:
 
 
 def head(length: int, path: str = "/register") -> bytes:
-    return (f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-            f"Content-Length: {length}\r\n\r\n").encode()
+    return (
+        f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {length}\r\n\r\n"
+    ).encode()
 
 
 def test_slow_headers_get_408_and_idle_connections_close() -> None:
@@ -160,7 +161,7 @@ def test_slow_bodies_hold_no_slot_and_are_cut(monkeypatch) -> None:
             while time.monotonic() < t_end:
                 for s in slow:
                     with contextlib.suppress(OSError):
-                        s.sendall(GOOD[i:i + 1])
+                        s.sendall(GOOD[i : i + 1])
                 i += 1
                 time.sleep(0.1)
 
@@ -188,6 +189,26 @@ def test_a_request_over_the_budget_is_refused_before_its_body() -> None:
         assert r.status_code == 200, r.text  # a normal request fits
 
 
+def test_a_client_that_expects_100_continue_is_refused_before_it_sends_its_body() -> None:
+    """``Expect: 100-continue`` (curl's default for bodies over 1 MiB): a request over the
+    budget gets its 503 instead of ``100 Continue``, so its body never travels; one that
+    fits gets ``100 Continue``, sends its body and is registered."""
+    with serve(memory_budget_bytes=10_000_000) as live:
+        expect = b"Expect: 100-continue\r\n\r\n"
+        sock = live.connect()
+        sock.sendall(head(5_000_000)[:-2] + expect)  # and no body byte: the answer must not need it
+        status, headers, body, _ = read_response(sock, timeout=5)  # the first status line: no 100 before it
+        assert (status, error_code(body), headers["retry-after"]) == (503, "over_capacity", "1")
+        sock = live.connect()
+        sock.sendall(head(len(GOOD))[:-2] + expect)
+        sock.settimeout(5)
+        assert sock.recv(4096).startswith(b"HTTP/1.1 100 Continue\r\n")
+        sock.sendall(GOOD)
+        status, _, body, _ = read_response(sock, timeout=30)
+        assert status == 200, body
+        assert live.app.state.budget.used == 0
+
+
 def test_a_client_that_leaves_mid_body_is_a_client_close(capsys) -> None:
     with serve() as live:
         sock = live.connect()
@@ -196,8 +217,9 @@ def test_a_client_that_leaves_mid_body_is_a_client_close(capsys) -> None:
         sock.close()
         time.sleep(0.5)
         metrics = live.metrics()
-        assert re.search(r'equigspr_http_errors_total\{code="client_closed",route="/register",status="499"\} 1\.0',
-                         metrics), metrics
+        assert re.search(
+            r'equigspr_http_errors_total\{code="client_closed",route="/register",status="499"\} 1\.0', metrics
+        ), metrics
         assert "internal_error" not in metrics
     err = capsys.readouterr().err
     assert "unhandled error" not in err and "Traceback" not in err
@@ -206,8 +228,11 @@ def test_a_client_that_leaves_mid_body_is_a_client_close(capsys) -> None:
 def test_queued_work_of_a_client_that_left_is_dropped() -> None:
     gate = GateEngine("indoor")
     with serve({"indoor": gate}, max_in_flight=1) as live:
-        first = threading.Thread(target=lambda: httpx.post(f"{live.url}/register", content=GOOD, timeout=60,
-                                                           headers={"content-type": "application/json"}))
+        first = threading.Thread(
+            target=lambda: httpx.post(
+                f"{live.url}/register", content=GOOD, timeout=60, headers={"content-type": "application/json"}
+            )
+        )
         first.start()
         assert gate.entered.wait(10)
         calls = len(gate.calls)
