@@ -14,7 +14,7 @@ from typing import Annotated, Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from model.registration.solvers import SOLVER_NAMES
+from model.registration.solvers import DEFAULT_SOLVERS, SOLVER_NAMES
 
 __all__ = [
     "FiniteFloat",
@@ -63,7 +63,8 @@ class RegisterOptions(BaseModel):
     refine: Optional[bool] = Field(
         None, description="run ICP refinement after the solver; default: the server's `refine_default`")
     solver: Optional[SolverName] = Field(
-        None, description="pose solver; default: the server's `default_solver`, else the profile's (`hybrid` for both)")
+        None, description="pose solver; default: the server's `default_solver`, else the profile's ("
+        + ", ".join(f"`{s}` for {p}" for p, s in DEFAULT_SOLVERS.items()) + ")")
 
 
 class RegisterRequest(RegisterOptions):
@@ -106,6 +107,11 @@ class RegisterResponse(BaseModel):
                            "profile's tau after alignment (0..1); measured on at most 5000 of them, evenly "
                            "strided (standard error under 0.01)")
     inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
+    confidence: float = Field(ge=0.0, le=1.0, description="calibrated probability that the pose is right "
+                              "(the verification stage: docs/verification.md); under its threshold no pose "
+                              "is returned (422 no_overlap / ambiguous)")
+    winner: Literal["network", "classical"] = Field(description="which candidate the pose is: the network's "
+                                                    "correspondences, or the classical FPFH candidate")
     solver: SolverName
     refined: bool
     model: ModelRef

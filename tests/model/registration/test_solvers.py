@@ -29,6 +29,18 @@ def test_the_registry_is_the_one_list_of_names():
     assert set(typing.get_args(typing.get_args(Settings.model_fields["default_solver"].annotation)[0])) == set(SOLVER_NAMES)
 
 
+def test_the_api_and_settings_name_the_registrys_defaults():
+    """The request's and the settings' descriptions spell each profile's default from
+    ``DEFAULT_SOLVERS``, so a changed default cannot leave a stale name in /docs."""
+    from service.schemas import RegisterOptions
+    from service.settings import Settings
+
+    for desc in (RegisterOptions.model_fields["solver"].description,
+                 Settings.model_fields["default_solver"].description):
+        for profile, name in solvers.DEFAULT_SOLVERS.items():
+            assert f"`{name}` for {profile}" in desc
+
+
 def hybrid_with(monkeypatch, candidates: dict[str, tuple[np.ndarray, float]], config: RegistrationConfig | None = None):
     """``hybrid`` with its two candidate solvers, ICP and score replaced:
     ``candidates[name] = (refined pose, fitness)``; returns (candidate, solvers run)."""
