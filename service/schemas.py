@@ -107,11 +107,6 @@ class RegisterResponse(BaseModel):
                            "profile's tau after alignment (0..1); measured on at most 5000 of them, evenly "
                            "strided (standard error under 0.01)")
     inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
-    confidence: float = Field(ge=0.0, le=1.0, description="calibrated probability that the pose is right "
-                              "(the verification stage: docs/verification.md); under its threshold no pose "
-                              "is returned (422 no_overlap / ambiguous)")
-    winner: Literal["network", "classical"] = Field(description="which candidate the pose is: the network's "
-                                                    "correspondences, or the classical FPFH candidate")
     solver: SolverName
     refined: bool
     model: ModelRef
