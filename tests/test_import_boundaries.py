@@ -33,6 +33,10 @@ def test_the_scan_sees_lazy_imports(tmp_path: Path) -> None:
 def test_the_model_side_never_imports_the_service(package: str) -> None:
     files = sorted((REPO / package).rglob("*.py"))
     assert files
-    bad = [f"{f.relative_to(REPO)}:{line} imports {mod}" for f in files for line, mod in imported_modules(f)
-           if mod == "service" or mod.startswith("service.")]
+    bad = [
+        f"{f.relative_to(REPO)}:{line} imports {mod}"
+        for f in files
+        for line, mod in imported_modules(f)
+        if mod == "service" or mod.startswith("service.")
+    ]
     assert not bad, "\n".join(bad)
