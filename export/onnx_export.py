@@ -56,6 +56,7 @@ import onnx
 import torch
 
 from model.geometry.profiles import get_profile
+from model.geometry.transforms import quaternion_to_matrix
 from model.network import EquiGSPR, OnnxEncoderWrapper, OnnxHeadWrapper, OnnxWrapper
 
 __all__ = [
@@ -109,18 +110,21 @@ def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path |
     extent = 2.0 if profile == "indoor" else 25.0
     out = []
     for k in range(n_random):
+        # points on a few random planes (like surfaces); the target is the same surfaces
+        # under a random rotation with fresh noise, so the pose is determined (two unrelated
+        # clouds have none: the Procrustes head's top-k would then choose among near-ties)
+        m = rng.integers(2, 6)
+        normals = rng.normal(size=(m, 3))
+        which = rng.integers(0, m, n_points)
+        base = rng.uniform(-extent, extent, size=(n_points, 3))
+        n = normals[which] / np.linalg.norm(normals[which], axis=1, keepdims=True)
+        base -= (np.einsum("ij,ij->i", base, n) - rng.uniform(-extent, extent, m)[which])[:, None] * n
+        q = rng.normal(size=4)
         clouds = []
-        for _ in range(2):
-            # points on a few random planes (like surfaces), centred as preprocessing does
-            m = rng.integers(2, 6)
-            normals = rng.normal(size=(m, 3))
-            which = rng.integers(0, m, n_points)
-            p = rng.uniform(-extent, extent, size=(n_points, 3))
-            n = normals[which] / np.linalg.norm(normals[which], axis=1, keepdims=True)
-            p -= (np.einsum("ij,ij->i", p, n) - rng.uniform(-extent, extent, m)[which])[:, None] * n
-            p += rng.normal(scale=prof.voxel_size * 0.2, size=p.shape)
-            r = np.linalg.norm(p, axis=1)
-            p = p[np.argsort(-r, kind="stable")]
+        for p in (base, base @ quaternion_to_matrix(q / np.linalg.norm(q)).T):
+            p = p + rng.normal(scale=prof.voxel_size * 0.2, size=p.shape)
+            r = np.linalg.norm(p - p.mean(0), axis=1)
+            p = p[np.argsort(-r, kind="stable")]  # centred as preprocessing does
             clouds.append((p - p.mean(0)).astype(np.float32)[None])
         desc = [keypoint_descriptors(c[0], c[0], prof.voxel_size)[None] for c in clouds]
         out.append((f"random-{k}", clouds[0], clouds[1], desc[0], desc[1]))
