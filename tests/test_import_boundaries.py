@@ -1,6 +1,10 @@
-"""The package boundaries: the model side (``model/``, ``export/``) never imports the
-service, and the service never imports torch (``tests/service/test_providers_and_cli.py``
-checks the latter at run time)."""
+"""The package boundaries, read from the source (lazy imports in functions included):
+- the model side (``model/``, ``export/``) never imports the service;
+- the torch-free side (the service, and the engine, pipeline, geometry and runtime
+  modules it runs) never imports torch nor the torch side (``model.network``,
+  ``model.training``, ``export``), except the training-side commands of
+  ``service/cli.py`` (train, evaluate, export), which import theirs lazily.
+``tests/service/test_providers_and_cli.py`` checks at run time that serving loads no torch."""
 
 from __future__ import annotations
 
@@ -39,4 +43,35 @@ def test_the_model_side_never_imports_the_service(package: str) -> None:
         for line, mod in imported_modules(f)
         if mod == "service" or mod.startswith("service.")
     ]
+    assert not bad, "\n".join(bad)
+
+
+#: packages that the service imports and that must not need torch
+TORCH_FREE = ["service", "model/engine", "model/registration", "model/geometry", "model/runtime"]
+TORCH_SIDE = ("torch", "model.network", "model.training", "export")
+#: the console script's training-side commands (train, evaluate, export): imported lazily
+ALLOWED = {
+    "service/cli.py": {"model.training.config", "model.training.train", "model.training.evaluate", "export.onnx_export"}
+}
+
+
+def torch_side(module: str) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in TORCH_SIDE)
+
+
+def test_the_scan_tells_the_torch_side():
+    assert torch_side("torch.nn") and torch_side("model.training.evaluate") and torch_side("export")
+    assert not torch_side("torchvision_like") and not torch_side("model.engine.onnx_engine")
+
+
+@pytest.mark.parametrize("package", TORCH_FREE)
+def test_the_torch_free_side_never_imports_torch(package: str) -> None:
+    files = sorted((REPO / package).rglob("*.py"))
+    assert files
+    bad = []
+    for f in files:
+        rel = str(f.relative_to(REPO))
+        for line, mod in imported_modules(f):
+            if torch_side(mod) and mod not in ALLOWED.get(rel, set()):
+                bad.append(f"{rel}:{line} imports {mod}")
     assert not bad, "\n".join(bad)
