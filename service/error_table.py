@@ -10,6 +10,8 @@ the same way.
 | ``InvalidOptionError`` | 422 | ``invalid_choice`` |
 | ``InvalidPointsError`` | 422 | ``invalid_points`` |
 | ``NotEnoughPointsError`` | 422 | ``too_few_points`` |
+| ``ProfileMismatchError`` | 422 | ``profile_mismatch`` |
+| ``DegenerateGeometryError`` | 422 | ``degenerate_geometry`` |
 | ``NoPoseError`` (and its kinds) | 422 | ``registration_failed`` |
 | ``DeadlineExceeded`` | 504 | ``deadline_exceeded`` |
 | ``RequestCancelled`` | 499 | ``client_closed`` (the client is gone: for logs and metrics) |
@@ -22,7 +24,9 @@ from model.registration.errors import (
     InvalidOptionError,
     InvalidPointsError,
     NoPoseError,
+    DegenerateGeometryError,
     NotEnoughPointsError,
+    ProfileMismatchError,
     RegistrationError,
     RequestCancelled,
 )
@@ -33,6 +37,8 @@ STATUS: dict[type[RegistrationError], int] = {
     InvalidOptionError: 422,
     InvalidPointsError: 422,
     NotEnoughPointsError: 422,
+    ProfileMismatchError: 422,
+    DegenerateGeometryError: 422,
     NoPoseError: 422,
     DeadlineExceeded: 504,
     RequestCancelled: 499,

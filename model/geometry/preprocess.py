@@ -3,7 +3,20 @@ export and serving (numpy only).
 
 Pipeline per cloud (``prepare_cloud``):
 1. ``clean_points``: drop rows with NaN or Inf and exact (0, 0, 0) rows (LiDAR dropouts).
-2. ``voxel_downsample``: centroid of each occupied voxel of the profile's size.
+   Float64 input stays float64 until step 2 (a map frame 1e6 m out keeps its millimetres).
+2. ``voxel_downsample``: centroid of each occupied voxel of the profile's size, in the
+   cloud's *local frame*: the caller's frame shifted by ``frame_origin`` (float64).
+   Without a ``frame_origin`` (training, its cached pool, the default) the local frame is
+   the caller's: the grid is anchored at (0, 0, 0) and the points are read as float32,
+   exactly as before the local frame existed. The registration pipeline passes one
+   (``model.registration.frames``: for a pair, the mean of the target's valid points,
+   shared by both clouds). Reason: anchored at the absolute origin, the voxels, hence
+   the sample, the network's input and the pose, changed when both clouds were moved by
+   the same vector, and float32 coordinates 5 km out lost ICP's precision. The local
+   frame moves with the clouds, so sampling, solvers, ICP and scoring are the same for
+   any shift; the pose is mapped back to the caller's frames in float64
+   (``PreparedPair.from_local``). Two scans of one place in one pair sharing a frame
+   still get the same keys for the same voxels.
 3. ``select_indices``: exactly N points.
    - more than N voxels: the N voxels with the smallest hash of their integer voxel key
      (splitmix64). This is a uniform random sample over the occupied voxels, so uniform
@@ -26,7 +39,9 @@ Pipeline per cloud (``prepare_cloud``):
 
 Poses: with c_s, c_t the centroids, the canonical pose is
 ``T_can = Trans(-c_t) @ T_target_source @ Trans(c_s)`` and ``PreparedPair.to_caller``
-inverts it.
+inverts it. With o_s, o_t the frame origins, the local pose (what solvers and ICP work
+on) is ``T_local = Trans(-o_t) @ T_target_source @ Trans(o_s)`` (``to_local`` /
+``from_local``).
 """
 
 from __future__ import annotations
@@ -48,6 +63,7 @@ __all__ = [
     "MIN_POINTS",
     "TooFewPointsError",
     "clean_points",
+    "valid_mean",
     "voxel_downsample",
     "select_indices",
     "order_by_range",
@@ -62,19 +78,21 @@ class TooFewPointsError(ValueError):
     """A cloud has fewer valid voxels than ``MIN_POINTS``."""
 
 
-def as_points(points: np.ndarray) -> np.ndarray:
-    """Validate the (n, 3) shape; returns a float32 C-contiguous view or copy."""
+def as_points(points: np.ndarray, keep_float64: bool = False) -> np.ndarray:
+    """Validate the (n, 3) shape; returns a float32 C-contiguous view or copy (float64
+    input stays float64 with ``keep_float64``)."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"expected an (n, 3) point array, got shape {points.shape}")
     if not (np.issubdtype(points.dtype, np.floating) or np.issubdtype(points.dtype, np.integer)):
         raise ValueError(f"expected numeric points, got dtype {points.dtype}")
-    return np.ascontiguousarray(points, dtype=np.float32)
+    dtype = np.float64 if keep_float64 and points.dtype == np.float64 else np.float32
+    return np.ascontiguousarray(points, dtype=dtype)
 
 
-def clean_points(points: np.ndarray) -> np.ndarray:
-    """Drop non-finite rows and exact (0, 0, 0) rows."""
-    points = as_points(points)
+def clean_points(points: np.ndarray, keep_float64: bool = False) -> np.ndarray:
+    """Drop non-finite rows and exact (0, 0, 0) rows (float64 kept with ``keep_float64``)."""
+    points = as_points(points, keep_float64)
     # |p|^2 in float64 (no overflow or underflow from float32): non-finite iff a
     # coordinate is, zero iff the row is; one pass instead of two row reductions
     r2 = np.einsum("ij,ij->i", points, points, dtype=np.float64)
@@ -104,27 +122,45 @@ def _radix_order(key: np.ndarray, bits: int) -> np.ndarray:
     return order
 
 
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+def valid_mean(points: np.ndarray) -> np.ndarray:
+    """The float64 mean (3,) of a cloud's valid rows (those ``clean_points`` keeps);
+    zeros for a cloud without one. It moves with the cloud: a local frame there does
+    not depend on the caller's frame."""
+    return _mean_of(clean_points(points, keep_float64=True))
+
+
+def voxel_downsample(
+    points: np.ndarray, voxel_size: float, origin: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Centroids of the occupied voxels and their integer keys.
 
     Returns (centroids (m, 3) float32, keys (m,) int64) in lexicographic order of the
     voxels' integer coordinates, so the result does not depend on the order of the input
-    rows. Keys pack 21 bits per axis of the absolute voxel coordinates (wrapped: they
-    depend on where a voxel is, not on the cloud's extent, so the same place gets the
-    same key, hence the same sample, in any scan); extents over 2 million voxels per
-    axis get a spatial hash instead.
+    rows. Keys pack 21 bits per axis of the voxel coordinates (wrapped: they depend on
+    where a voxel is, not on the cloud's extent, so the same place gets the same key,
+    hence the same sample, in any scan voxelised from the same origin); extents over 2
+    million voxels per axis get a spatial hash instead.
+
+    ``origin`` (3,): the grid is anchored there and the centroids are relative to it
+    (the local frame, module docstring); float64 points are then read as float64.
+    None: anchored at (0, 0, 0), float32 points, as before the local frame.
     """
-    points = as_points(points)
+    points = as_points(points, keep_float64=origin is not None)
     if voxel_size <= 0:
         raise ValueError("voxel_size must be positive")
     if len(points) == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+    o = None if origin is None else np.asarray(origin, np.float64).reshape(3)
     # the integer voxel coordinates (n, 3), a column at a time through one float64 buffer
     # (a whole float64 copy of the cloud beside the grid doubled this step's memory)
     grid = np.empty((len(points), 3), np.int64)
     col = np.empty(len(points), np.float64)
     for k in range(3):
-        np.multiply(points[:, k], 1.0 / voxel_size, out=col, dtype=np.float64)
+        if o is None:
+            np.multiply(points[:, k], 1.0 / voxel_size, out=col, dtype=np.float64)
+        else:
+            np.subtract(points[:, k], o[k], out=col, dtype=np.float64)
+            col *= 1.0 / voxel_size
         grid[:, k] = np.floor(col, out=col)
     del col
     # per column: an axis-0 reduction of an (n, 3) array is ~15x slower
@@ -162,9 +198,11 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray,
     counts = np.diff(np.r_[starts, len(order)]).astype(np.float64)
     gathered = np.take(points, order, axis=0)
     del order
-    sums = np.add.reduceat(gathered.astype(np.float64), starts, axis=0)  # (m, 3)
+    sums = np.add.reduceat(gathered.astype(np.float64, copy=False), starts, axis=0)  # (m, 3)
     del gathered
     sums /= counts[:, None]
+    if o is not None:
+        sums -= o  # float64: a voxel of a cloud 1e6 m out keeps its micrometres
     return sums.astype(np.float32), keys.astype(np.int64)
 
 
@@ -196,17 +234,38 @@ class PreparedCloud:
 
     points: (N, 3) float32 in the canonical frame, ordered by descending range.
     centroid: (3,) float64, the translation from canonical back to the caller's frame.
-    voxels: (m, 3) float32 voxelised cloud in the caller's frame (for solvers and ICP).
-    indices: (N,) rows of ``voxels`` that ``points`` came from (with repeats if padded).
+    local_voxels: (m, 3) float32 voxelised cloud in the local frame (caller's frame minus
+        ``frame_origin``): what the solvers, ICP and the scores work on.
+    indices: (N,) rows of ``local_voxels`` that ``points`` came from (with repeats if padded).
+    frame_origin: (3,) float64, the local frame's origin in the caller's frame.
     """
 
     points: np.ndarray
     centroid: np.ndarray
-    voxels: np.ndarray
+    local_voxels: np.ndarray
     indices: np.ndarray
     n_input: int
     n_valid: int
     padded: bool
+    frame_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def local_centroid(self) -> np.ndarray:
+        """(3,) float64: the canonical frame's origin in the local frame."""
+        return self.centroid - self.frame_origin
+
+    @property
+    def local_points(self) -> np.ndarray:
+        """The N network points (N, 3) float64 in the local frame."""
+        return self.points.astype(np.float64) + self.local_centroid
+
+    @property
+    def voxels(self) -> np.ndarray:
+        """The voxelised cloud (m, 3) float32 in the caller's frame (for evaluations and
+        plots; float32 far from the origin rounds, so the pipeline uses ``local_voxels``)."""
+        if not self.frame_origin.any():  # the caller's frame: the array itself
+            return self.local_voxels
+        return (self.local_voxels.astype(np.float64) + self.frame_origin).astype(np.float32)
 
     @property
     def caller_points(self) -> np.ndarray:
@@ -221,37 +280,57 @@ def prepare_cloud(
     origin: np.ndarray | None = None,
     seed: int = 0,
     min_points: int = MIN_POINTS,
+    frame_origin: np.ndarray | None = None,
 ) -> PreparedCloud:
-    """Clean, voxelise, sample/pad to n, order by range, centre. See the module doc."""
+    """Clean, voxelise, sample/pad to n, order by range, centre. See the module doc.
+
+    ``origin``: the sensor origin in the caller's frame (default (0, 0, 0));
+    ``frame_origin``: (3,) the local frame's origin in the caller's frame (float64 input
+    is then read as float64 up to the subtraction). None: the caller's frame, float32,
+    the grid anchored at (0, 0, 0), as training has always prepared its pairs.
+    """
     prof = get_profile(profile) if isinstance(profile, str) else profile
-    raw = as_points(points)
-    valid = clean_points(raw)
-    voxels, keys = voxel_downsample(valid, prof.voxel_size)
+    local = frame_origin is not None
+    raw = as_points(points, keep_float64=local)
+    valid = clean_points(raw, keep_float64=local)
+    fo = np.asarray(frame_origin, np.float64).reshape(3) if local else np.zeros(3)
+    voxels, keys = voxel_downsample(valid, prof.voxel_size, origin=fo if local else None)
     m = len(voxels)
     if m < min_points:
         raise TooFewPointsError(
             f"{m} occupied {prof.voxel_size:g} m voxels after removing invalid points "
             f"({len(raw)} given, {len(valid)} valid); at least {min_points} are needed"
         )
+    sensor = (np.zeros(3) if origin is None else np.asarray(origin, np.float64).reshape(3)) - fo
     chosen = select_indices(keys, n, seed) if m >= n else np.arange(m)
-    order = chosen[order_by_range(voxels[chosen], origin)]
+    order = chosen[order_by_range(voxels[chosen], sensor)]
     if m < n:
         order = order[(np.arange(n) * m) // n]
     sampled = voxels[order].astype(np.float64)
     centroid = sampled.mean(axis=0)
     return PreparedCloud(
         points=(sampled - centroid).astype(np.float32),
-        centroid=centroid,
-        voxels=voxels,
+        centroid=centroid + fo,
+        local_voxels=voxels,
         indices=order,
         n_input=len(raw),
         n_valid=len(valid),
         padded=m < n,
+        frame_origin=fo,
     )
+
+
+def _mean_of(valid: np.ndarray) -> np.ndarray:
+    if not len(valid):
+        return np.zeros(3)
+    return np.array([valid[:, k].mean(dtype=np.float64) for k in range(3)])
 
 
 @dataclass
 class PreparedPair:
+    """Two prepared clouds of one profile; the pose conversions between the caller's,
+    the local and the canonical frames (module docstring)."""
+
     source: PreparedCloud
     target: PreparedCloud
     profile: Profile
@@ -273,6 +352,30 @@ class PreparedPair:
             @ make_transform(np.eye(3), -self.source.centroid)
         )
 
+    def to_local(self, T_target_source: np.ndarray) -> np.ndarray:
+        """Caller-frame pose -> local pose ``Trans(-o_t) T Trans(o_s)`` (float64)."""
+        return (
+            make_transform(np.eye(3), -self.target.frame_origin)
+            @ np.asarray(T_target_source, dtype=np.float64)
+            @ make_transform(np.eye(3), self.source.frame_origin)
+        )
+
+    def from_local(self, T_local: np.ndarray) -> np.ndarray:
+        """Local pose (solvers, ICP) -> ``T_target_source`` in the caller's frames."""
+        return (
+            make_transform(np.eye(3), self.target.frame_origin)
+            @ np.asarray(T_local, dtype=np.float64)
+            @ make_transform(np.eye(3), -self.source.frame_origin)
+        )
+
+    def local_from_canonical(self, T_canonical: np.ndarray) -> np.ndarray:
+        """Canonical pose (network output) -> local pose."""
+        return (
+            make_transform(np.eye(3), self.target.local_centroid)
+            @ np.asarray(T_canonical, dtype=np.float64)
+            @ make_transform(np.eye(3), -self.source.local_centroid)
+        )
+
 
 def prepare_pair(
     source: np.ndarray,
@@ -282,11 +385,17 @@ def prepare_pair(
     source_origin: np.ndarray | None = None,
     target_origin: np.ndarray | None = None,
     seed: int = 0,
+    frame_origins: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PreparedPair:
-    """Both clouds through ``prepare_cloud``; ``seed`` varies the sample (training only)."""
+    """Both clouds through ``prepare_cloud``; ``seed`` varies the sample (training only).
+
+    ``frame_origins``: (source's, target's) local frame origins (3,) each; None: the
+    caller's frames (module docstring, step 2).
+    """
     prof = get_profile(profile) if isinstance(profile, str) else profile
+    fs, ft = frame_origins if frame_origins is not None else (None, None)
     return PreparedPair(
-        source=prepare_cloud(source, prof, n, source_origin, seed),
-        target=prepare_cloud(target, prof, n, target_origin, seed),
+        source=prepare_cloud(source, prof, n, source_origin, seed, frame_origin=fs),
+        target=prepare_cloud(target, prof, n, target_origin, seed, frame_origin=ft),
         profile=prof,
     )

@@ -58,10 +58,10 @@ class Ambiguity:
 def score(pair: PreparedPair, T: np.ndarray, cache: PairCache, config: AcceptanceConfig) -> tuple[float, float]:
     """(fitness, inlier RMSE) of pose ``T`` (4, 4): the source's voxels thinned to at most
     ``fitness_max_points`` by an even stride (they are in lexicographic order, so spread)."""
-    src = pair.source.voxels
+    src = pair.source.local_voxels
     if len(src) > config.fitness_max_points:
         src = src[:: int(np.ceil(len(src) / config.fitness_max_points))]
-    return fitness_and_rmse(src, pair.target.voxels, T, pair.profile.tau, cache.target_index.tree)
+    return fitness_and_rmse(src, pair.target.local_voxels, T, pair.profile.tau, cache.target_index.tree)
 
 
 def confirms(fitness_refined: float, config: AcceptanceConfig) -> bool:

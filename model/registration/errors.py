@@ -9,6 +9,8 @@ registrar to the client's error types with the same codes.
     +-- InvalidOptionError     unknown solver or profile            (invalid_choice)
     +-- InvalidPointsError     a cloud that is not an (n, 3) array  (invalid_points)
     +-- NotEnoughPointsError   too few valid voxels in a cloud      (too_few_points)
+    +-- ProfileMismatchError   the profile does not fit the clouds  (profile_mismatch)
+    +-- DegenerateGeometryError  a line, a plane: pose not determined (degenerate_geometry)
     +-- NoPoseError            no trustworthy pose                  (registration_failed)
     |   +-- NonFiniteOutputError, SolverFailedError, AmbiguousPoseError, LowFitnessError
     +-- DeadlineExceeded       the request's time budget ran out    (deadline_exceeded)
@@ -27,6 +29,8 @@ __all__ = [
     "InvalidOptionError",
     "InvalidPointsError",
     "NotEnoughPointsError",
+    "ProfileMismatchError",
+    "DegenerateGeometryError",
     "NoPoseError",
     "NonFiniteOutputError",
     "SolverFailedError",
@@ -64,6 +68,29 @@ class NotEnoughPointsError(RegistrationError, ValueError):
     """A cloud with fewer valid voxels than preprocessing needs."""
 
     code = "too_few_points"
+
+
+class ProfileMismatchError(RegistrationError, ValueError):
+    """The named profile clearly does not fit the clouds, or the two clouds are clearly
+    of different kinds (``model.registration.profile_inference``)."""
+
+    code = "profile_mismatch"
+
+
+class DegenerateGeometryError(RegistrationError, ValueError):
+    """A cloud whose voxels lie on a line or a plane: the pose is not determined
+    (``model.registration.degeneracy``).
+
+    ``cloud``: ``source`` or ``target``; ``free_directions``: the unconstrained motions,
+    each (kind ``translation`` / ``rotation``, unit axis (3,) in the caller's frame).
+    """
+
+    code = "degenerate_geometry"
+
+    def __init__(self, message: str, field: str, cloud: str, free_directions: list[tuple[str, list[float]]]):
+        super().__init__(message, field)
+        self.cloud = cloud
+        self.free_directions = free_directions
 
 
 class NoPoseError(RegistrationError):

@@ -96,7 +96,7 @@ def fpfh_pose(pair: PreparedPair, cache: PairCache, config: FpfhConfig) -> Candi
     """The FPFH candidate of a pair (module docstring), in the caller's frames."""
     vs = pair.profile.voxel_size
     check = cache.deadline.checker("solve (FPFH)")
-    grid, (S, T) = description_grid((pair.source.voxels, pair.target.voxels), vs, config, check)
+    grid, (S, T) = description_grid((pair.source.local_voxels, pair.target.local_voxels), vs, config, check)
     on_voxels = grid == vs
     # the two clouds are independent: describe the source in the pool meanwhile
     submit = cache.submit

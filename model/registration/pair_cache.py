@@ -51,7 +51,7 @@ class PairCache:
         self._spacing: float | None = None
         if submit is not None:
             try:
-                self._pending = submit(TargetIndex, pair.target.voxels, tree=tree)
+                self._pending = submit(TargetIndex, pair.target.local_voxels, tree=tree)
             except RuntimeError:  # the executor is shut down: built inline when needed
                 self._pending = None
 
@@ -63,12 +63,12 @@ class PairCache:
             if pending is not None and not pending.cancelled():
                 self._index = pending.result()
             else:  # none started, or cancelled by a shut-down executor: build it here
-                self._index = TargetIndex(self.pair.target.voxels, tree=self._tree)
+                self._index = TargetIndex(self.pair.target.local_voxels, tree=self._tree)
         return self._index
 
     @property
     def source_spacing(self) -> float:
         """Median nearest-neighbour distance of the source's network points, at least a voxel."""
         if self._spacing is None:
-            self._spacing = max(sample_spacing(self.pair.source.caller_points), self.pair.profile.voxel_size)
+            self._spacing = max(sample_spacing(self.pair.source.local_points), self.pair.profile.voxel_size)
         return self._spacing

@@ -1,9 +1,14 @@
 """The registration pipeline and its result: one definition, run by every driver.
 
 Stages, per pair (``Pipeline``):
+0. ``survey_pair`` (``survey``), before a pipeline is chosen: the profile (inferred when
+   none is named, ``profile_mismatch`` when the named one clearly does not fit) and the
+   pair's local frame (``frames``). Solvers, ICP and scores work in that frame; ``finish``
+   maps the pose back to the caller's frames in float64.
 1. ``prepare_cloud`` (each cloud, independently: the drivers run the two in parallel):
-   preprocessing (``model.geometry.preprocess``), and the per-point descriptors
-   (``model.geometry.descriptors``) when the model takes them.
+   preprocessing (``model.geometry.preprocess``) in the local frame, the degeneracy check
+   (``degeneracy``: ``degenerate_geometry`` for a line or a plane), and the per-point
+   descriptors (``model.geometry.descriptors``) when the model takes them.
 2. ``infer``: the network (``model.engine``); the service micro-batches this stage
    across requests instead.
 3. ``finish(prepared, outputs, options)``, in one worker thread:
@@ -33,7 +38,14 @@ import numpy as np
 
 from model.engine.contract import Engine, EngineOutput, ModelInfo, NetworkInputs, needs_descriptors, run_engine
 from model.geometry.descriptors import keypoint_descriptors
-from model.geometry.preprocess import N_POINTS, PreparedCloud, PreparedPair, TooFewPointsError, prepare_cloud
+from model.geometry.preprocess import (
+    N_POINTS,
+    PreparedCloud,
+    PreparedPair,
+    TooFewPointsError,
+    prepare_cloud,
+    valid_mean,
+)
 from model.geometry.profiles import PROFILES, Profile
 from model.geometry.transforms import matrix_to_quaternion
 
@@ -41,6 +53,7 @@ from .acceptance import check_fitness, check_overlap, nearest_rigid, score
 from .candidate import Candidate
 from .config import RegistrationConfig
 from .deadline import Deadline
+from .degeneracy import check_cloud
 from .errors import (
     AmbiguousPoseError,
     InvalidOptionError,
@@ -50,12 +63,15 @@ from .errors import (
     RegistrationError,
     SolverFailedError,
 )
+from .frames import LocalFrame, frame_from_means
 from .pair_cache import PairCache
 from .refinement import refine
 from .solvers import SolverSpec, default_solver, get_solver
+from .survey import PairSurvey, survey_pair
 from .worker_pool import Submit, geometry_pool, submitter
 
-__all__ = ["Options", "CloudInputs", "Prepared", "RegistrationResult", "Pipeline", "register"]
+__all__ = ["Options", "CloudInputs", "Prepared", "RegistrationResult", "Pipeline", "register", "survey_pair",
+           "PairSurvey"]
 
 log = logging.getLogger("equigspr.pipeline")
 _NUMERICAL = (ValueError, FloatingPointError, np.linalg.LinAlgError)
@@ -126,6 +142,17 @@ class RegistrationResult:
         )
 
 
+def _local_frame(source: np.ndarray, target: np.ndarray, fields: tuple[str, str]) -> LocalFrame:
+    """``frames.local_frame``, its errors naming the field (the source's first)."""
+    means = []
+    for pts, f in ((source, fields[0]), (target, fields[1])):
+        try:
+            means.append(valid_mean(pts))
+        except ValueError as exc:
+            raise InvalidPointsError(f"{f.split('.')[0]}: {exc}", f) from None
+    return frame_from_means(*means)
+
+
 def _profile(profile: Profile | str) -> Profile:
     if isinstance(profile, Profile):
         return profile
@@ -187,33 +214,38 @@ class Pipeline:
     # -- prepare ------------------------------------------------------------------------
     def prepare_cloud(
         self, points: np.ndarray, origin: np.ndarray | None = None, field: str = "source",
-        deadline: Deadline | None = None,
+        deadline: Deadline | None = None, frame_origin: np.ndarray | None = None,
     ) -> CloudInputs:
-        """Preprocess one cloud (and describe its N points when the model takes descriptors).
+        """Preprocess one cloud in its local frame, refuse a degenerate one, and describe
+        its N points when the model takes descriptors.
 
         Args:
             points: (n, 3) the cloud in the caller's frame.
             origin: (3,) its sensor origin (points are ordered by range from it).
             field: the request field it came from, named in errors (``source.data``).
             deadline: checked after each step.
+            frame_origin: (3,) its local frame's origin (``survey_pair(...).frame``);
+                None: the caller's frame.
 
         Raises:
             InvalidPointsError: not a numeric (n, 3) array.
             NotEnoughPointsError: too few valid voxels.
+            DegenerateGeometryError: the voxels lie on a line or a plane.
             DeadlineExceeded, RequestCancelled: from ``deadline``.
         """
         name = field.split(".")[0]
         try:
-            cloud = prepare_cloud(points, self.profile, self.n_points, origin)
+            cloud = prepare_cloud(points, self.profile, self.n_points, origin, frame_origin=frame_origin)
         except TooFewPointsError as exc:
             raise NotEnoughPointsError(f"{name}: {exc}", field) from None
         except ValueError as exc:
             raise InvalidPointsError(f"{name}: {exc}", field) from None
+        check_cloud(cloud, self.profile.voxel_size, name, field)
         if deadline is not None:
             deadline.check(f"prepare ({name})")
         desc = None
         if self.descriptors:
-            desc = keypoint_descriptors(cloud.caller_points, cloud.voxels, self.profile.voxel_size)
+            desc = keypoint_descriptors(cloud.local_points, cloud.local_voxels, self.profile.voxel_size)
             if deadline is not None:
                 deadline.check(f"prepare ({name} descriptors)")
         return CloudInputs(cloud, desc)
@@ -239,15 +271,21 @@ class Pipeline:
         fields: tuple[str, str] = ("source", "target"),
         deadline: Deadline | None = None,
         submit: Submit | None = None,
+        frame: LocalFrame | None = None,
     ) -> Prepared:
-        """Both clouds through ``prepare_cloud``: the source with ``submit`` (a worker),
+        """Both clouds through ``prepare_cloud`` in the pair's local frame (``frame``,
+        default ``frames.local_frame`` of the two): the source with ``submit`` (a worker),
         the target meanwhile in this thread. A bad source is reported before a bad target."""
-        pending = submit(self.prepare_cloud, source, source_origin, fields[0], deadline) if submit else None
+        if frame is None:
+            frame = _local_frame(source, target, fields)
+        fs, ft = frame.source_origin, frame.target_origin
+        pending = submit(self.prepare_cloud, source, source_origin, fields[0], deadline, fs) if submit else None
         try:
-            tgt, tgt_error = self.prepare_cloud(target, target_origin, fields[1], deadline), None
+            tgt, tgt_error = self.prepare_cloud(target, target_origin, fields[1], deadline, ft), None
         except RegistrationError as exc:
             tgt, tgt_error = None, exc
-        src = pending.result() if pending is not None else self.prepare_cloud(source, source_origin, fields[0], deadline)
+        src = pending.result() if pending is not None else self.prepare_cloud(
+            source, source_origin, fields[0], deadline, fs)
         if tgt_error is not None:
             raise tgt_error
         assert tgt is not None
@@ -308,7 +346,7 @@ class Pipeline:
             "score": (t3 - t2) * 1e3,
         }
         return RegistrationResult(
-            T_target_source=T,
+            T_target_source=pair.from_local(T),  # the local frame's pose, in the caller's frames
             fitness=float(fitness),
             inlier_rmse=float(rmse),
             solver=spec.name,
@@ -380,7 +418,7 @@ def register(
     source: np.ndarray,
     target: np.ndarray,
     engine: Engine,
-    profile: Profile | str = "indoor",
+    profile: Profile | str | None = None,
     solver: str | None = None,
     refine_pose: bool = True,
     source_origin: np.ndarray | None = None,
@@ -396,7 +434,8 @@ def register(
     Args:
         engine: the network (``model.engine``); an engine with ``info`` (``OnnxEngine``)
             sets N, the voxel size and the descriptors from its model's metadata.
-        profile: ``indoor`` / ``outdoor`` (or a ``Profile``).
+        profile: ``indoor`` / ``outdoor`` (or a ``Profile``); None: inferred from the
+            clouds (``survey_pair``). A named one that clearly does not fit is refused.
         solver: a registered solver (None: the profile's default).
         refine_pose: run ICP.
         source_origin, target_origin: (3,) sensor origins.
@@ -408,18 +447,23 @@ def register(
     Raises:
         RegistrationError: a refusal (its subclass and ``code`` say which).
     """
-    prof = _profile(profile)
+    if profile is not None:
+        _profile(profile)  # an unknown name fails before any work
+    named = profile.name if isinstance(profile, Profile) else profile
+    t0 = time.perf_counter()  # the survey counts as preprocessing
+    survey = survey_pair(source, target, named)
+    prof = profile if isinstance(profile, Profile) else _profile(survey.profile)
     options = Options(solver or default_solver(prof.name), refine_pose, min_fitness, deadline or Deadline())
     get_solver(options.solver)  # an unknown solver fails before any work
     info = getattr(engine, "info", None)
     if isinstance(info, ModelInfo) and n_points is None:
-        pipe = Pipeline.for_model(prof.name, info, config) if isinstance(profile, str) else Pipeline(
+        pipe = Pipeline.for_model(prof.name, info, config) if not isinstance(profile, Profile) else Pipeline(
             prof, config, info.n_points, info.needs_descriptors)
     else:
         pipe = Pipeline(prof, config, n_points or N_POINTS, needs_descriptors(engine))
     submit = submitter(geometry_pool())
-    t0 = time.perf_counter()
-    prepared = pipe.prepare(source, target, source_origin, target_origin, deadline=options.deadline, submit=submit)
+    prepared = pipe.prepare(source, target, source_origin, target_origin, deadline=options.deadline, submit=submit,
+                            frame=survey.frame)
     t1 = time.perf_counter()
     outputs = pipe.infer(engine, prepared)
     options.deadline.check("inference")

@@ -23,7 +23,7 @@ def refine(pair: PreparedPair, T: np.ndarray, cache: PairCache, config: IcpConfi
     """ICP from ``T`` (4, 4); the result's ``T`` is the refined pose."""
     vs = pair.profile.voxel_size
     return point_to_plane_icp(
-        pair.source.voxels,
+        pair.source.local_voxels,
         cache.target_index,
         T,
         max_distance=config.start_spacings * cache.source_spacing,

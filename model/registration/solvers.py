@@ -81,14 +81,14 @@ def _register(name: str, uses: Uses, fallback: str | None = None) -> Callable[[S
 def regression(pair: PreparedPair, out: EngineOutput, cache: PairCache, config: RegistrationConfig) -> Candidate:
     q = np.asarray(out.quaternion[0], np.float64)
     T_can = make_transform(quaternion_to_matrix(q), np.asarray(out.translation[0], np.float64))
-    return Candidate(pair.to_caller(T_can), "regression")
+    return Candidate(pair.local_from_canonical(T_can), "regression")
 
 
 @_register("correspondence", uses="features")
 def correspondence(pair: PreparedPair, out: EngineOutput, cache: PairCache, config: RegistrationConfig) -> Candidate:
     T, info = correspondence_pose(
-        pair.source.caller_points,
-        pair.target.caller_points,
+        pair.source.local_points,
+        pair.target.local_points,
         out.source_features[0],
         out.target_features[0],
         pair.profile.voxel_size,
@@ -136,7 +136,7 @@ def hybrid(pair: PreparedPair, out: EngineOutput, cache: PairCache, config: Regi
     for other in candidates:
         if other is not best:
             amb = ambiguity(pair.profile, (best.chosen, best.T_refined, best.fitness_refined),
-                            (other.chosen, other.T_refined, other.fitness_refined), pair.source.centroid,
+                            (other.chosen, other.T_refined, other.fitness_refined), pair.source.local_centroid,
                             config.acceptance)
             if amb is not None:
                 return no_pose("hybrid", refine_ms, amb)

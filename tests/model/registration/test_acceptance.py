@@ -22,19 +22,21 @@ def kitti(real_pairs):
 def test_score_thins_the_source_evenly_and_matches_the_full_fitness(real_pairs):
     pair, prepared = kitti(real_pairs)
     config = AcceptanceConfig()
-    n = len(prepared.source.voxels)
+    src, tgt = prepared.source.local_voxels, prepared.target.local_voxels  # score works in the local frame
+    T = prepared.to_local(pair["T"])
+    n = len(src)
     assert n > 2 * config.fitness_max_points  # the case the bound is for
     stride = int(np.ceil(n / config.fitness_max_points))
     cache = PairCache(prepared)
-    fit, rmse = score(prepared, pair["T"], cache, config)
-    exact = fitness_and_rmse(prepared.source.voxels[::stride], prepared.target.voxels, pair["T"], prepared.profile.tau)
+    fit, rmse = score(prepared, T, cache, config)
+    exact = fitness_and_rmse(src[::stride], tgt, T, prepared.profile.tau)
     assert (fit, rmse) == pytest.approx(exact, rel=1e-12)
-    full, full_rmse = fitness_and_rmse(prepared.source.voxels, prepared.target.voxels, pair["T"], prepared.profile.tau)
+    full, full_rmse = fitness_and_rmse(src, tgt, T, prepared.profile.tau)
     # an estimate of the full share: within a few standard errors of a 5000-sample share
     assert abs(fit - full) < 0.02 and abs(rmse - full_rmse) < 0.02 * full_rmse
-    wrong = make_transform(np.eye(3), [5.0, 0.0, 0.0]) @ pair["T"]
+    wrong = make_transform(np.eye(3), [5.0, 0.0, 0.0]) @ T
     assert score(prepared, wrong, cache, config)[0] < fit - 0.2
-    every = score(prepared, pair["T"], cache, AcceptanceConfig(fitness_max_points=10 * n))
+    every = score(prepared, T, cache, AcceptanceConfig(fitness_max_points=10 * n))
     assert every == pytest.approx((full, full_rmse), rel=1e-12)
 
 

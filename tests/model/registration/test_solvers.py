@@ -99,11 +99,12 @@ def test_hybrid_thresholds_come_from_the_config(monkeypatch):
 
 def test_hybrid_refuses_a_rotation_only_disagreement(monkeypatch):
     rng = np.random.default_rng(0)
-    c0 = Pipeline("indoor").prepare(*(rng.normal(size=(3000, 3)).astype(np.float32),) * 2).pair.source.centroid
+    pts = rng.normal(size=(3000, 3)).astype(np.float32)
+    c0 = Pipeline("indoor").prepare(pts, pts).pair.source.local_centroid  # solvers' poses are local
     R = random_rotation(np.random.default_rng(3))
     turned = make_transform(R, c0 - R @ c0)  # about the source's centroid: no displacement there
     c, _, pair = hybrid_with(monkeypatch, {"correspondence": (np.eye(4), 0.45), "fpfh": (turned, 0.48)})
-    np.testing.assert_allclose(pair.source.centroid, c0)
+    np.testing.assert_allclose(pair.source.local_centroid, c0)
     assert c.ambiguity is not None and c.ambiguity.translation_apart_m < 1e-6
     assert c.ambiguity.rotation_apart_deg > 15.0
 
