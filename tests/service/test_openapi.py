@@ -69,7 +69,9 @@ async def test_the_service_refuses_what_the_document_excludes() -> None:
     ok = rng.normal(size=(2000, 3)).astype(np.float32)
     async with running_app(make_settings(max_points=5000, max_batch_pairs=3)) as (client, _):
         for cloud, code in ((few, "too_few_points"), (many, "too_many_points")):
-            r = await client.post("/register", json={"source": encode_point_array(cloud), "target": encode_point_array(ok)})
+            r = await client.post(
+                "/register", json={"source": encode_point_array(cloud), "target": encode_point_array(ok)}
+            )
             assert r.status_code == 422 and r.json()["error"]["code"] == code, r.text
         pair = {"source": encode_point_array(ok), "target": encode_point_array(ok)}
         r = await client.post("/register/batch", json={"pairs": [pair] * 4})
@@ -90,12 +92,24 @@ async def test_bearer_security_is_optional_unless_a_key_is_set() -> None:
 
 def test_schemathesis_all_checks_pass(live_server) -> None:
     """The issue's reproduction, bounded: every operation, every check, a fixed seed."""
-    cmd = [str(VENV_BIN / "schemathesis"), "--config-file", str(HERE / "schemathesis.toml"), "run", "--checks", "all",
-           "--seed", "16", "--no-color", f"{live_server.url}/openapi.json"]
+    cmd = [
+        str(VENV_BIN / "schemathesis"),
+        "--config-file",
+        str(HERE / "schemathesis.toml"),
+        "run",
+        "--checks",
+        "all",
+        "--seed",
+        "16",
+        "--no-color",
+        f"{live_server.url}/openapi.json",
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     tail = r.stdout[-6000:] + r.stderr[-2000:]
     assert r.returncode == 0, tail
-    assert "Selected: 10/10" in r.stdout and "Tested: 10" in r.stdout, tail
+    # every operation of the document was run (a route added later is fuzzed too)
+    n = sum(len(ops) for ops in httpx.get(f"{live_server.url}/openapi.json").json()["paths"].values())
+    assert n >= 10 and f"Selected: {n}/{n}" in r.stdout and f"Tested: {n}" in r.stdout, tail
 
 
 # ----------------------------------------------------------------------------------
@@ -108,8 +122,11 @@ def model_server():
     """uvicorn on loopback serving the shipped ONNX models (no oracle)."""
     app = create_app(make_settings(max_in_flight=8))
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, access_log=False,
-                                           lifespan="on", log_level="warning"))
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app, host="127.0.0.1", port=port, log_config=None, access_log=False, lifespan="on", log_level="warning"
+        )
+    )
     thread = threading.Thread(target=server.run, name="uvicorn-models", daemon=True)
     thread.start()
     url = f"http://127.0.0.1:{port}"
@@ -135,9 +152,23 @@ def generated_client(model_server, tmp_path_factory):
     out = tmp_path_factory.mktemp("generated")
     (out / "openapi.json").write_bytes(httpx.get(f"{model_server}/openapi.json").content)
     env = {**os.environ, "PATH": f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}"}  # it formats with ruff
-    r = subprocess.run([str(VENV_BIN / "openapi-python-client"), "generate", "--path", "openapi.json",
-                        "--output-path", "pkg", "--meta", "none"], cwd=out, capture_output=True, text=True,
-                       timeout=300, env=env)
+    r = subprocess.run(
+        [
+            str(VENV_BIN / "openapi-python-client"),
+            "generate",
+            "--path",
+            "openapi.json",
+            "--output-path",
+            "pkg",
+            "--meta",
+            "none",
+        ],
+        cwd=out,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "Warning" not in r.stdout + r.stderr, r.stdout + r.stderr  # nothing left out of the client
     shutil.move(str(out / "pkg"), str(out / "equigspr_generated"))
@@ -169,19 +200,28 @@ def test_a_generated_client_registers_a_dev_pair(generated_client, model_server,
     # a plain Client: the document says the token is optional on a server without a key
     client = pkg.Client(base_url=model_server, timeout=httpx.Timeout(120.0))
     with client:
-        arrays = {k: models.PointArray.from_dict(encode_point_array(v, compression="zstd"))
-                  for k, v in (("source", src), ("target", tgt))}
-        body = models.RegisterRequest(source=arrays["source"], target=arrays["target"],
-                                      profile=models.RegisterRequestProfileType0("outdoor"))
+        arrays = {
+            k: models.PointArray.from_dict(encode_point_array(v, compression="zstd"))
+            for k, v in (("source", src), ("target", tgt))
+        }
+        body = models.RegisterRequest(
+            source=arrays["source"], target=arrays["target"], profile=models.RegisterRequestProfileType0("outdoor")
+        )
         res = register.sync(client=client, body=body)
         assert isinstance(res, models.RegisterResponse), res
         _assert_within_thresholds(np.asarray(res.to_dict()["T_target_source"]), pair)
-        files = {k: types.File(payload=open(pair[f"{k}_path"], "rb"), file_name=pair[f"{k}_path"].name)
-                 for k in ("source", "target")}
+        files = {
+            k: types.File(payload=open(pair[f"{k}_path"], "rb"), file_name=pair[f"{k}_path"].name)
+            for k in ("source", "target")
+        }
         try:
-            form = models.RegisterUpload(source=files["source"], target=files["target"],
-                                         profile=models.RegisterUploadProfileType0("outdoor"), refine=True,
-                                         source_origin=[0.0, 0.0, 0.0])
+            form = models.RegisterUpload(
+                source=files["source"],
+                target=files["target"],
+                profile=models.RegisterUploadProfileType0("outdoor"),
+                refine=True,
+                source_origin=[0.0, 0.0, 0.0],
+            )
             res2 = upload.sync(client=client, body=form)
         finally:
             for f in files.values():
