@@ -26,13 +26,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from model.data.cases import real_cases
-from model.geometry.correspondence import mutual_matches
+from model.geometry.correspondence import correspondence_pose, mutual_matches, sample_spacing
 from model.geometry.descriptors import keypoint_descriptors
 from model.geometry.fpfh import fpfh
 from model.geometry.icp import estimate_normals
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.preprocess import prepare_pair
-from model.geometry.registration import correspondence_pose, sample_spacing
 from model.geometry.transforms import transform_points
 
 ROOT = Path(__file__).resolve().parents[1]
