@@ -109,17 +109,18 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
                 res = pipe.finish(prepared, out, Options(solver, bool(icp), min_fitness=0.0), cache=cache)
             except NoPoseError:  # no pose (e.g. hybrid's ambiguity refusal): a failure, as the service answers 422
                 m, fit = _refused(case.T_target_source, pair, prof, tree), float("nan")
-                solve_ms, icp_ms = (time.perf_counter() - t3) * 1e3, 0.0
+                solve_ms, icp_ms, candidate = (time.perf_counter() - t3) * 1e3, 0.0, ""
             else:
                 m = evaluate_pair(res.T_target_source, case.T_target_source, pair.source.voxels, pair.target.voxels,
                                   prof, tree)
                 fit = res.fitness  # the service's fitness (<= 5000 source voxels)
                 # ICP inside a solver (hybrid) counts as ICP, not as solving
                 solve_ms, icp_ms = res.timings_ms["solve"], res.timings_ms["refine"]
+                candidate = res.candidate
             rows.append({
                 "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
                 "time_ms": (t2 - t0) * 1e3 + solve_ms + icp_ms,
-                "network_ms": (t2 - t1) * 1e3, "solve_ms": solve_ms, "icp_ms": icp_ms,
+                "network_ms": (t2 - t1) * 1e3, "solve_ms": solve_ms, "icp_ms": icp_ms, "candidate": candidate,
             })
     return rows
 
@@ -150,6 +151,9 @@ def summarise(rows: list[dict], group: str = "") -> list[dict]:
             "time_p90_ms": float(np.percentile([r["time_ms"] for r in rs], 90)),
             # the budget: network plus solver (preprocessing and ICP excluded)
             **_net_solve(rs),
+            # share of the cases answered by the classical candidate (hybrid's fallback)
+            "fpfh_share": (float(np.mean([r.get("candidate") == "fpfh" for r in rs]))
+                           if all("candidate" in r for r in rs) else float("nan")),
         })
     return out
 
@@ -186,13 +190,14 @@ def markdown_table(summary: list[dict]) -> str:
         return "-" if v is None or v != v else f"{v:.0f}"
 
     lines = ["| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time p50 / p90 (ms) "
-             "| network + solver p50 / p90 (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| network + solver p50 / p90 (ms) | FPFH pose (%) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lines.append(f"| {s['set']} | {s['profile']} | {s['method']} | {s['cases']} | {s['RE_deg']:.2f} | "
                      f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | "
                      f"{ms(s['time_ms'])} / {ms(s.get('time_p90_ms'))} | "
-                     f"{ms(s.get('net_solve_ms'))} / {ms(s.get('net_solve_p90_ms'))} |")
+                     f"{ms(s.get('net_solve_ms'))} / {ms(s.get('net_solve_p90_ms'))} | "
+                     f"{ms(100 * s.get('fpfh_share', float('nan')))} |")
     return "\n".join(lines)
 
 
