@@ -22,8 +22,8 @@ import numpy as np
 
 from model.data.cases import real_cases
 from model.engine.contract import needs_descriptors
-from model.geometry.descriptors import keypoint_descriptors
 from model.geometry.correspondence import mutual_matches, sample_spacing
+from model.geometry.descriptors import keypoint_descriptors
 from model.geometry.preprocess import prepare_pair
 from model.geometry.transforms import transform_points
 from model.registration import FpfhConfig
