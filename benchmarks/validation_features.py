@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.geometry.correspondence import mutual_matches
+from model.geometry.correspondence import correspondence_pose, mutual_matches
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.profiles import get_profile
-from model.geometry.registration import correspondence_pose
 from model.training.config import load_config
 from model.training.train import forward, load_checkpoint, load_pools
 

@@ -31,10 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.geometry.correspondence import mutual_matches
+from model.geometry.correspondence import correspondence_pose, mutual_matches
 from model.geometry.metrics import rotation_error_deg, translation_error_m
 from model.geometry.profiles import get_profile
-from model.geometry.registration import correspondence_pose
 from model.geometry.transforms import make_transform, quaternion_to_matrix
 from model.network import EquiGSPR, NetworkConfig
 from model.network.losses import registration_loss
