@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -63,6 +64,30 @@ def test_invalid_values_refused(monkeypatch: pytest.MonkeyPatch, name: str, valu
 def test_every_field_documented() -> None:
     for name, field in Settings.model_fields.items():
         assert field.description and len(field.description) > 20, name
+
+
+def test_every_registration_tunable_has_one_line_and_a_variable(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``RegistrationConfig``: each section and field says what it is in one line, with
+    no measurement (those are docs/decisions.md's), and is set by its variable."""
+    from pydantic import BaseModel
+
+    from model.registration.config import RegistrationConfig
+
+    sections = RegistrationConfig.model_fields
+    assert {"fpfh", "icp", "acceptance"} <= set(sections)
+    for section, info in sections.items():
+        assert info.description, section
+        kind = info.annotation
+        assert isinstance(kind, type) and issubclass(kind, BaseModel), section
+        for name, field in kind.model_fields.items():
+            desc = field.description or ""
+            assert 20 < len(desc) <= 200 and "\n" not in desc, f"{section}.{name}: one line of description"
+            assert not re.search(r"\d ?(ms|%)|\bvs\b|\d ?-> ?\d", desc), f"{section}.{name}: a measurement"
+    for var, value in (("FPFH__MAX_POINTS", "5000"), ("ICP__END_VOXELS", "2.0"), ("ACCEPTANCE__MIN_FITNESS", "0.3")):
+        monkeypatch.setenv(f"EQUIGSPR_REGISTRATION__{var}", value)
+    reg = Settings().registration
+    assert (reg.fpfh.max_points, reg.icp.end_voxels, reg.acceptance.min_fitness) == (5000, 2.0, 0.3)
+    assert reg.icp.start_spacings == RegistrationConfig().icp.start_spacings  # the others keep their defaults
 
 
 def test_docs_table_matches_fields() -> None:
