@@ -32,7 +32,8 @@ from model.geometry.descriptors import keypoint_descriptors
 from model.geometry.preprocess import N_POINTS
 from model.geometry.profiles import PROFILES
 from model.registration import Deadline, NoPoseError, Options, Pipeline, RegistrationError, RegistrationResult
-from model.registration.pipeline import CloudInputs
+from model.registration.frames import LocalFrame
+from model.registration.pipeline import CloudInputs, survey_pair
 from model.registration.solvers import get_solver
 from model.registration.worker_pool import Submit, submitter
 from model.runtime.blas import limit_blas_threads
@@ -257,22 +258,32 @@ class Registrar:
 
     _cpu = run_cpu
 
-    async def register(self, pair: PairInput, profile: str, solver: str, refine_pose: bool,
+    async def register(self, pair: PairInput, profile: str | None, solver: str, refine_pose: bool,
                        deadline: Deadline | None = None) -> dict[str, Any]:
         """Register one decoded pair; returns the response fields (less request_id,
-        decode and total timings, which the route adds).
+        decode and total timings, which the route adds). ``profile`` None: inferred
+        from the clouds (``survey_pair``, the pipeline's first stage), else checked.
 
         Raises:
             ApiError: the pipeline's refusals (``service.error_table``), 503 when the
                 service is not ready or shuts down.
         """
+        self.check_ready()
+        fields = (pair.source_field, pair.target_field)
+        t_survey = time.perf_counter()
+        try:
+            survey = await self.run_cpu(lambda: survey_pair(pair.source, pair.target, profile, fields=fields))
+        except RegistrationError as exc:
+            raise from_registration_error(exc) from None
+        profile = survey.profile
         self.check_available(profile)
         pipe = self.pipelines[profile]
         info = self.infos[profile]
         deadline = deadline if deadline is not None else Deadline()
         try:
             get_solver(solver)
-            return await self._register(pair, pipe, info, Options(solver, refine_pose, deadline=deadline))
+            return await self._register(pair, pipe, info, Options(solver, refine_pose, deadline=deadline), survey.frame,
+                                        time.perf_counter() - t_survey)
         except NoPoseError as exc:
             self.metrics.pairs.labels(profile, solver, "failed").inc()
             log.warning("registration failed", extra={"profile": profile, "solver": solver, "reason": str(exc)})
@@ -283,14 +294,16 @@ class Registrar:
             deadline.cancel()
             raise
 
-    async def _register(self, pair: PairInput, pipe: Pipeline, info: ModelInfo, options: Options) -> dict[str, Any]:
+    async def _register(self, pair: PairInput, pipe: Pipeline, info: ModelInfo, options: Options,
+                        frame: LocalFrame, survey_s: float = 0.0) -> dict[str, Any]:
         timings: dict[str, float] = {}
         # prepare both clouds at once (two worker threads), each with its descriptors
-        t0 = time.perf_counter()
+        t0 = time.perf_counter() - survey_s  # the survey counts as preprocessing
         prepared: dict[str, CloudInputs] = {}
 
         async def prep(key: str, pts: np.ndarray, origin: np.ndarray | None, field: str) -> None:
-            prepared[key] = await self.run_cpu(pipe.prepare_cloud, pts, origin, field, options.deadline)
+            o = frame.source_origin if key == "source" else frame.target_origin  # the pair's local frame
+            prepared[key] = await self.run_cpu(pipe.prepare_cloud, pts, origin, field, options.deadline, o)
 
         try:
             with self.batchers[pipe.profile.name].incoming():  # this pair will join a micro-batch soon
@@ -330,6 +343,7 @@ class Registrar:
             "fitness": result.fitness,
             "inlier_rmse": result.inlier_rmse if math.isfinite(result.inlier_rmse) else None,
             "solver": result.solver,
+            "profile": result.profile,
             "refined": result.refined,
             "timings_ms": timings,
             "model": {"name": info.name, "version": info.version, "execution_provider": info.provider},

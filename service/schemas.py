@@ -59,7 +59,9 @@ class RegisterOptions(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     profile: Optional[ProfileName] = Field(
-        None, description="sensor profile (voxel size, thresholds); default: the server's `default_profile`")
+        None, description="sensor profile (voxel size, thresholds); omitted: the server's `default_profile`, "
+        "unset by default: inferred from the clouds (extent, point pattern; docs/decisions.md). A profile that "
+        "clearly does not fit the clouds is refused (422 `profile_mismatch`)")
     refine: Optional[bool] = Field(
         None, description="run ICP refinement after the solver; default: the server's `refine_default`")
     solver: Optional[SolverName] = Field(
@@ -108,6 +110,9 @@ class RegisterResponse(BaseModel):
                            "strided (standard error under 0.01)")
     inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
     solver: SolverName
+    profile: Optional[ProfileName] = Field(
+        None, description="the profile that ran: the request's, or inferred from the clouds where it named none "
+        "(docs/decisions.md, 'Profile inference')")
     refined: bool
     model: ModelRef
     timings_ms: Timings

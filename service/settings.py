@@ -158,7 +158,7 @@ class Settings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = Field("INFO", description="Log level of the service's loggers.")
 
     # -- registration defaults -----------------------------------------------------
-    default_profile: Literal["indoor", "outdoor"] = Field("indoor", description="Profile used when a request names none (e.g. `curl -F source=@a.ply -F target=@b.ply`).")
+    default_profile: Literal["indoor", "outdoor"] | None = Field(None, description="Profile used when a request names none (e.g. `curl -F source=@a.ply -F target=@b.ply`). Unset: inferred from the clouds (extent, point pattern: `docs/decisions.md`).")
     default_solver: Literal[SOLVER_NAMES] | None = Field(  # type: ignore[valid-type]
         None, description="Solver used when a request names none, for every profile. Unset: each profile's "
         f"measured default (`model.registration.solvers.DEFAULT_SOLVERS`: {_solver_defaults()}; "

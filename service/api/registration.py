@@ -137,7 +137,7 @@ async def _register_pair(registrar: Registrar, settings: Settings, options: Regi
                "solve": t["solve"], "refine": t["refine"], "total": (time.perf_counter() - t_start) * 1e3}
     res["timings_ms"] = {k: round(v, 3) for k, v in timings.items()}
     res["request_id"] = request_id
-    registrar.metrics.observe_stages(profile, timings)
+    registrar.metrics.observe_stages(res.get("profile") or profile or "unknown", timings)
     return res, batch_size
 
 
