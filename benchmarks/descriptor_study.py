@@ -74,17 +74,22 @@ def main() -> None:
             i, j, _ = mutual_matches(fs, ft)
             inl = float(np.mean(np.linalg.norm(transform_points(case.T_target_source, sp[i]) - tp[j], axis=1) < thr))
             T, _ = correspondence_pose(sp, tp, fs, ft, vs)
-            ok = pair.profile.success(rotation_error_deg(T, case.T_target_source),
-                                      translation_error_m(T, case.T_target_source))
+            ok = pair.profile.success(
+                rotation_error_deg(T, case.T_target_source), translation_error_m(T, case.T_target_source)
+            )
             rows.setdefault((case.profile, name), []).append((inl, ok, ms))
-    print(f"{args.motions} motions per dev pair; inliers: share of mutual matches within 1.5 sample spacings "
-          "under the ground truth; RR: correspondence solver without ICP; ms: one cloud's descriptors\n")
+    print(
+        f"{args.motions} motions per dev pair; inliers: share of mutual matches within 1.5 sample spacings "
+        "under the ground truth; RR: correspondence solver without ICP; ms: one cloud's descriptors\n"
+    )
     print("| profile | descriptor | cases | inliers median (%) | inliers mean (%) | RR (%) | ms p50 |")
     print("|---|---|---:|---:|---:|---:|---:|")
     for (profile, name), r in sorted(rows.items()):
         a = np.array(r, dtype=np.float64)
-        print(f"| {profile} | {name} | {len(a)} | {100 * np.median(a[:, 0]):.1f} | {100 * a[:, 0].mean():.1f} | "
-              f"{100 * a[:, 1].mean():.1f} | {np.median(a[:, 2]):.0f} |")
+        print(
+            f"| {profile} | {name} | {len(a)} | {100 * np.median(a[:, 0]):.1f} | {100 * a[:, 0].mean():.1f} | "
+            f"{100 * a[:, 1].mean():.1f} | {np.median(a[:, 2]):.0f} |"
+        )
 
 
 if __name__ == "__main__":

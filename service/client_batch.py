@@ -187,8 +187,10 @@ class BatchSummary:
             f"  succeeded {self.succeeded}   failed {self.failed}",
         ]
         if self.latencies_ms:
-            lines.append(f"  latency per pair (client side, retries included): p50 {self.percentile(50):.1f} ms   "
-                         f"p95 {self.percentile(95):.1f} ms")
+            lines.append(
+                f"  latency per pair (client side, retries included): p50 {self.percentile(50):.1f} ms   "
+                f"p95 {self.percentile(95):.1f} ms"
+            )
         if self.failures:
             reasons: dict[str, int] = {}
             for _, why in self.failures:
@@ -205,8 +207,10 @@ class BatchSummary:
             if len(self.earlier_failures) > 20:
                 lines.append(f"    ... and {len(self.earlier_failures) - 20} more (see the output file)")
         if self.failures_left:
-            lines.append(f"  {self.failures_left} pair(s) of the manifest have no result, only a failure: "
-                         "run the same command with --retry-failed to run them again")
+            lines.append(
+                f"  {self.failures_left} pair(s) of the manifest have no result, only a failure: "
+                "run the same command with --retry-failed to run them again"
+            )
         return "\n".join(lines)
 
 
@@ -220,9 +224,17 @@ def _now() -> str:
 
 
 async def _batch_async(
-    todo: list[ManifestPair], out_fh: Any, summary: BatchSummary, url: str, concurrency: int,
-    client_kwargs: dict[str, Any], refine: bool, solver: str | None, progress: Any,
-    transport: Any = None, local: Callable[[Path], Path] = lambda p: p,
+    todo: list[ManifestPair],
+    out_fh: Any,
+    summary: BatchSummary,
+    url: str,
+    concurrency: int,
+    client_kwargs: dict[str, Any],
+    refine: bool,
+    solver: str | None,
+    progress: Any,
+    transport: Any = None,
+    local: Callable[[Path], Path] = lambda p: p,
 ) -> None:
     import httpx
 
@@ -238,19 +250,42 @@ async def _batch_async(
                 base = {"id": pair.id, "source": pair.source, "target": pair.target, "profile": pair.profile}
                 t0 = time.perf_counter()
                 try:
-                    res = await client.register(local(pair.source_path), local(pair.target_path),
-                                                profile=pair.profile, refine=refine, solver=solver)
+                    res = await client.register(
+                        local(pair.source_path),
+                        local(pair.target_path),
+                        profile=pair.profile,
+                        refine=refine,
+                        solver=solver,
+                    )
                     rec = {**base, "ok": True, "attempts": res.attempts, "result": res.to_dict()}
                 except EquiGSPRError as exc:
                     rec = {**base, "ok": False, "attempts": exc.attempts, "error": exc.as_dict()}
                 except (OSError, ValueError) as exc:  # unreadable file, bad format: this pair only
-                    rec = {**base, "ok": False, "attempts": 0,
-                           "error": {"type": type(exc).__name__, "status": None, "code": "invalid_file",
-                                     "message": str(exc), "field": None}}
+                    rec = {
+                        **base,
+                        "ok": False,
+                        "attempts": 0,
+                        "error": {
+                            "type": type(exc).__name__,
+                            "status": None,
+                            "code": "invalid_file",
+                            "message": str(exc),
+                            "field": None,
+                        },
+                    }
                 except Exception as exc:  # a bug must not take the other pairs down with it
-                    rec = {**base, "ok": False, "attempts": 0,
-                           "error": {"type": type(exc).__name__, "status": None, "code": "client_error",
-                                     "message": str(exc), "field": None}}
+                    rec = {
+                        **base,
+                        "ok": False,
+                        "attempts": 0,
+                        "error": {
+                            "type": type(exc).__name__,
+                            "status": None,
+                            "code": "client_error",
+                            "message": str(exc),
+                            "field": None,
+                        },
+                    }
                 latency = (time.perf_counter() - t0) * 1e3
                 rec["latency_ms"] = round(latency, 3)
                 rec["finished_at"] = _now()
@@ -312,9 +347,13 @@ def run_batch(
     todo = [p for p in pairs if p.id not in done]
     if limit is not None:
         todo = todo[: max(0, limit)]
-    summary = BatchSummary(total=len(pairs), skipped=len(pairs) - len([p for p in pairs if p.id not in done]),
-                           earlier_failures=[(p.id, _reason(done[p.id].get("error") or {})) for p in pairs
-                                             if p.id in done and not done[p.id].get("ok")])
+    summary = BatchSummary(
+        total=len(pairs),
+        skipped=len(pairs) - len([p for p in pairs if p.id not in done]),
+        earlier_failures=[
+            (p.id, _reason(done[p.id].get("error") or {})) for p in pairs if p.id in done and not done[p.id].get("ok")
+        ],
+    )
     with tempfile.TemporaryDirectory(prefix="equigspr-bag-") as scratch:
         local = _bag_scans_as_files(todo, Path(scratch))
         _run(todo, out, summary, url, concurrency, client_kwargs, refine, solver, progress, transport, local)
@@ -345,9 +384,19 @@ def _bag_scans_as_files(todo: list[ManifestPair], scratch: Path) -> Callable[[Pa
     return local
 
 
-def _run(todo: list[ManifestPair], out: Path, summary: BatchSummary, url: str, concurrency: int,
-         client_kwargs: dict[str, Any] | None, refine: bool, solver: str | None, progress: bool, transport: Any,
-         local: Callable[[Path], Path]) -> None:
+def _run(
+    todo: list[ManifestPair],
+    out: Path,
+    summary: BatchSummary,
+    url: str,
+    concurrency: int,
+    client_kwargs: dict[str, Any] | None,
+    refine: bool,
+    solver: str | None,
+    progress: bool,
+    transport: Any,
+    local: Callable[[Path], Path],
+) -> None:
     bar = None
     if progress and todo:
         from tqdm import tqdm
@@ -357,8 +406,11 @@ def _run(todo: list[ManifestPair], out: Path, summary: BatchSummary, url: str, c
     t0 = time.perf_counter()
     try:
         with open(out, "a", encoding="utf-8") as fh:
-            asyncio.run(_batch_async(todo, fh, summary, url, concurrency, client_kwargs or {}, refine, solver,
-                                     bar, transport, local))
+            asyncio.run(
+                _batch_async(
+                    todo, fh, summary, url, concurrency, client_kwargs or {}, refine, solver, bar, transport, local
+                )
+            )
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
@@ -372,22 +424,27 @@ def add_batch_command(subparsers: Any) -> None:
     from .client_args import add_connection_args, add_pipeline_args
 
     b = subparsers.add_parser(
-        "batch", help="register the pairs of a manifest through the service (resumable)",
+        "batch",
+        help="register the pairs of a manifest through the service (resumable)",
         description="Register every pair of MANIFEST (CSV with header source,target[,profile][,id], or JSONL "
-                    "of {source, target, profile?, id?}; relative paths are relative to the manifest's folder; "
-                    "a cloud may be a ROS bag message, BAG:TOPIC@N for the N-th message on TOPIC or "
-                    "BAG:TOPIC@tSECONDS for the one stamped SECONDS). One JSON line per pair is appended to "
-                    "--out as it completes; pairs already there (by id, default 'source|target' as written in "
-                    "the manifest) are skipped, so an interrupted run resumes where it stopped. The exit status "
-                    "is 1 while the output holds failures of the manifest's pairs, earlier ones included.")
+        "of {source, target, profile?, id?}; relative paths are relative to the manifest's folder; "
+        "a cloud may be a ROS bag message, BAG:TOPIC@N for the N-th message on TOPIC or "
+        "BAG:TOPIC@tSECONDS for the one stamped SECONDS). One JSON line per pair is appended to "
+        "--out as it completes; pairs already there (by id, default 'source|target' as written in "
+        "the manifest) are skipped, so an interrupted run resumes where it stopped. The exit status "
+        "is 1 while the output holds failures of the manifest's pairs, earlier ones included.",
+    )
     b.add_argument("manifest", type=Path, help="CSV or JSONL manifest of the pairs")
     b.add_argument("--out", type=Path, default=Path("results.jsonl"), help="JSONL results (default results.jsonl)")
     b.add_argument("--concurrency", type=int, default=4, help="requests in flight (default 4)")
     add_pipeline_args(b, "indoor", "profile of the pairs whose manifest row names none (default indoor)")
     b.add_argument("--limit", type=int, default=None, help="run at most this many not-yet-done pairs, then stop")
-    b.add_argument("--retry-failed", action="store_true",
-                   help="run again the pairs recorded as failed (their failure lines are removed first, "
-                        "so every pair stays in the output once)")
+    b.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="run again the pairs recorded as failed (their failure lines are removed first, "
+        "so every pair stays in the output once)",
+    )
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_connection_args(b, url_required=True)
     b.set_defaults(func=cmd_batch)
@@ -400,9 +457,17 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     try:
         summary = run_batch(
-            args.manifest, args.url, args.out, concurrency=args.concurrency, profile=args.profile,
-            refine=not args.no_refine, solver=args.solver, limit=args.limit, retry_failed=args.retry_failed,
-            progress=not args.no_progress, client_kwargs=client_kwargs(args),
+            args.manifest,
+            args.url,
+            args.out,
+            concurrency=args.concurrency,
+            profile=args.profile,
+            refine=not args.no_refine,
+            solver=args.solver,
+            limit=args.limit,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+            client_kwargs=client_kwargs(args),
         )
     except (OSError, ValueError) as exc:
         err(str(exc))

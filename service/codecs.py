@@ -92,8 +92,12 @@ def decompress_bounded(payload: bytes, compression: str, limit: int) -> bytes:
         except RuntimeError as exc:  # lz4.frame raises RuntimeError for corrupt frames
             raise CodecError(f"data is not a valid lz4 frame: {exc}", "decompression_failed") from None
         return b"".join(chunks)
-    raise CodecError(f"unknown compression {compression!r}; expected one of {list(COMPRESSIONS)}",
-                     "invalid_value", "compression", 422)
+    raise CodecError(
+        f"unknown compression {compression!r}; expected one of {list(COMPRESSIONS)}",
+        "invalid_value",
+        "compression",
+        422,
+    )
 
 
 def decode_point_array(
@@ -116,31 +120,36 @@ def decode_point_array(
     if count < 0:
         raise CodecError("count must be >= 0", "invalid_value", "count", 422)
     if max_points is not None and count > max_points:
-        raise CodecError(f"count {count} is over the limit of {max_points} points per cloud",
-                         "too_many_points", "count", 422)
+        raise CodecError(
+            f"count {count} is over the limit of {max_points} points per cloud", "too_many_points", "count", 422
+        )
     dt = DTYPES[dtype]
     row = 3 * dt.itemsize
     expected = count * row
     if compression == "none" and len(data) > 4 * ((expected + 2) // 3) + 4:
         # cheap early bound: no need to decode a string that cannot be `count` rows
-        raise CodecError(f"data holds more than the {expected} bytes of {count} {dtype} xyz rows",
-                         "count_mismatch")
+        raise CodecError(f"data holds more than the {expected} bytes of {count} {dtype} xyz rows", "count_mismatch")
     try:
         # pybase64 (SIMD): the standard library's decoder is many times slower and holds
         # the GIL throughout (docs/service-benchmark.md, decode)
         raw = pybase64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as exc:
-        raise CodecError(f"data is not valid base64 (standard alphabet, padded, no whitespace): {exc}",
-                         "invalid_base64") from None
+        raise CodecError(
+            f"data is not valid base64 (standard alphabet, padded, no whitespace): {exc}", "invalid_base64"
+        ) from None
     if compression != "none" and compression in COMPRESSIONS and not raw and expected:
         raise CodecError(f"data is empty but count is {count}", "count_mismatch")
     raw = decompress_bounded(raw, compression, expected + 1)
     if len(raw) > expected:  # (decompression stopped one byte past the expected size)
-        raise CodecError(f"count is {count} but data holds more than {count} {dtype} xyz rows "
-                         f"({expected} bytes)", "count_mismatch")
+        raise CodecError(
+            f"count is {count} but data holds more than {count} {dtype} xyz rows ({expected} bytes)", "count_mismatch"
+        )
     if len(raw) % row:
-        raise CodecError(f"data decodes to {len(raw)} bytes{' (decompressed)' if compression != 'none' else ''}, "
-                         f"not a whole number of {row}-byte {dtype} xyz rows", "byte_length")
+        raise CodecError(
+            f"data decodes to {len(raw)} bytes{' (decompressed)' if compression != 'none' else ''}, "
+            f"not a whole number of {row}-byte {dtype} xyz rows",
+            "byte_length",
+        )
     if len(raw) != expected:
         raise CodecError(f"count is {count} but data holds {len(raw) // row} {dtype} xyz rows", "count_mismatch")
     points = np.frombuffer(raw, dtype=dt).reshape(count, 3).astype(np.float32)  # always a fresh copy
@@ -148,13 +157,18 @@ def decode_point_array(
     big = float(np.abs(points).max()) if count else 0.0
     if not np.isfinite(big):
         bad = int(np.flatnonzero(~np.isfinite(points).all(axis=1))[0])
-        raise CodecError(f"data holds NaN or Inf (first at row {bad}); drop invalid points before sending",
-                         "non_finite", "data", 422)
+        raise CodecError(
+            f"data holds NaN or Inf (first at row {bad}); drop invalid points before sending", "non_finite", "data", 422
+        )
     if max_abs is not None and count:
         if big > max_abs:
-            raise CodecError(f"a coordinate of {float(big):.4g} m is over the limit of {max_abs:g} m; "
-                             "re-centre the cloud (e.g. subtract a map origin) before sending",
-                             "coordinate_out_of_range", "data", 422)
+            raise CodecError(
+                f"a coordinate of {float(big):.4g} m is over the limit of {max_abs:g} m; "
+                "re-centre the cloud (e.g. subtract a map origin) before sending",
+                "coordinate_out_of_range",
+                "data",
+                422,
+            )
     return points
 
 
@@ -186,8 +200,12 @@ def encode_point_array(
         raw = lz4.frame.compress(raw, compression_level=0 if level is None else level, store_size=True)
     elif compression != "none":
         raise ValueError(f"compression must be one of {list(COMPRESSIONS)}")
-    out = {"data": pybase64.b64encode(raw).decode("ascii"), "dtype": dtype, "count": int(len(pts)),
-           "compression": compression}
+    out = {
+        "data": pybase64.b64encode(raw).decode("ascii"),
+        "dtype": dtype,
+        "count": int(len(pts)),
+        "compression": compression,
+    }
     if origin is not None:
         out["origin"] = [float(x) for x in origin]
     return out

@@ -57,16 +57,23 @@ def _default_cpu_threads() -> int:
 class Settings(BaseSettings):
     """Settings of the HTTP registration service (``equigspr serve``)."""
 
-    model_config = SettingsConfigDict(env_prefix="EQUIGSPR_", env_nested_delimiter="__", extra="ignore",
-                                      validate_default=True)
+    model_config = SettingsConfigDict(
+        env_prefix="EQUIGSPR_", env_nested_delimiter="__", extra="ignore", validate_default=True
+    )
 
     # -- network -------------------------------------------------------------------
-    host: str = Field("127.0.0.1", description="Address `equigspr serve` binds (`--host` overrides; use 0.0.0.0 in a container).")
+    host: str = Field(
+        "127.0.0.1", description="Address `equigspr serve` binds (`--host` overrides; use 0.0.0.0 in a container)."
+    )
     port: int = Field(8000, ge=0, le=65535, description="TCP port `equigspr serve` listens on (`--port` overrides).")
 
     # -- models and onnxruntime ----------------------------------------------------
-    indoor_model: Path = Field(MODELS_DIR / "indoor.onnx", description="ONNX model served for `profile=indoor` (default: the shipped model).")
-    outdoor_model: Path = Field(MODELS_DIR / "outdoor.onnx", description="ONNX model served for `profile=outdoor` (default: the shipped model).")
+    indoor_model: Path = Field(
+        MODELS_DIR / "indoor.onnx", description="ONNX model served for `profile=indoor` (default: the shipped model)."
+    )
+    outdoor_model: Path = Field(
+        MODELS_DIR / "outdoor.onnx", description="ONNX model served for `profile=outdoor` (default: the shipped model)."
+    )
     providers: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: [CUDA, CPU],
         description="onnxruntime execution providers in order of preference (JSON list or comma-separated; "
@@ -74,102 +81,180 @@ class Settings(BaseSettings):
         "resort; the providers each session really got are logged and shown by `/v1/models`.",
     )
     require_cuda: bool = Field(
-        False, description="Strict mode: refuse to start unless every model session really runs on "
-        "CUDAExecutionProvider (instead of falling back to CPU).")
-    intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads per session (0: onnxruntime's default, one per physical core).")
+        False,
+        description="Strict mode: refuse to start unless every model session really runs on "
+        "CUDAExecutionProvider (instead of falling back to CPU).",
+    )
+    intra_op_threads: int = Field(
+        0,
+        ge=0,
+        description="onnxruntime intra-op threads per session (0: onnxruntime's default, one per physical core).",
+    )
     intra_op_spinning: bool = Field(
-        False, description="Let onnxruntime's intra-op threads spin-wait between runs (its default). Off here: "
-        "the CPU stages run next to the session and need those cycles (`docs/decisions.md`, Runtime).")
+        False,
+        description="Let onnxruntime's intra-op threads spin-wait between runs (its default). Off here: "
+        "the CPU stages run next to the session and need those cycles (`docs/decisions.md`, Runtime).",
+    )
     blas_threads: int = Field(
-        1, ge=0, description="Threads numpy's BLAS may use inside one CPU stage (0: the library's default, one per "
+        1,
+        ge=0,
+        description="Threads numpy's BLAS may use inside one CPU stage (0: the library's default, one per "
         "core). 1: requests already run in parallel worker threads next to onnxruntime, and small matrix "
-        "products with more BLAS threads contend with them (`docs/decisions.md`, Runtime).")
+        "products with more BLAS threads contend with them (`docs/decisions.md`, Runtime).",
+    )
     malloc_keep_freed: bool = Field(
-        True, description="Keep freed memory in the process (glibc mallopt: arrays under 32 MiB from the heap, "
+        True,
+        description="Keep freed memory in the process (glibc mallopt: arrays under 32 MiB from the heap, "
         "up to 1 GiB of free heap kept) instead of returning it to the OS after every request, so the next request "
         "does not page-fault its arrays again; RSS then stays near its peak (`docs/decisions.md`, Runtime). "
-        "No effect without glibc.")
+        "No effect without glibc.",
+    )
     cpu_threads: int = Field(
-        default_factory=_default_cpu_threads, ge=1,
+        default_factory=_default_cpu_threads,
+        ge=1,
         description="Worker threads for the CPU stages (decode, preprocess, solve, refine) that run off the event "
-        "loop; numpy and scipy release the GIL there. Default: the number of CPUs (at least 2).")
+        "loop; numpy and scipy release the GIL there. Default: the number of CPUs (at least 2).",
+    )
 
     # -- micro-batching ------------------------------------------------------------
-    batch_max_size: int = Field(8, ge=1, le=256, description="Most pairs of one profile run in one onnxruntime session call (micro-batch).")
+    batch_max_size: int = Field(
+        8, ge=1, le=256, description="Most pairs of one profile run in one onnxruntime session call (micro-batch)."
+    )
     batch_max_wait_ms: float = Field(
-        20.0, ge=0.0, le=1000.0, description="Longest a pair waits for others to join its micro-batch, in ms, counted "
+        20.0,
+        ge=0.0,
+        le=1000.0,
+        description="Longest a pair waits for others to join its micro-batch, in ms, counted "
         "from its arrival. It waits only while other requests of its profile are still being preprocessed (they "
-        "announce themselves), so a lone request never waits; pairs queued while the session was busy go at once.")
+        "announce themselves), so a lone request never waits; pairs queued while the session was busy go at once.",
+    )
 
     # -- limits --------------------------------------------------------------------
-    max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="Largest request body in bytes (Content-Length and streamed bytes); larger -> 413.")
+    max_body_bytes: int = Field(
+        64 * 1024 * 1024,
+        ge=1024,
+        description="Largest request body in bytes (Content-Length and streamed bytes); larger -> 413.",
+    )
     max_points: int = Field(2_000_000, ge=1, description="Most points per cloud (before voxelisation); more -> 422.")
     max_batch_pairs: int = Field(16, ge=1, description="Most pairs in one `POST /register/batch`; more -> 422.")
     max_in_flight: int = Field(
-        32, ge=1, description="Most registration requests (single or batch) registering at once. A request takes its "
+        32,
+        ge=1,
+        description="Most registration requests (single or batch) registering at once. A request takes its "
         "slot once its body is in and waits for one in arrival order; when as many again are already waiting, a new "
         "request gets 503 with Retry-After before its body is read. Health, readiness and metrics are not counted "
-        "and never refused.")
+        "and never refused.",
+    )
     max_abs_coordinate: float = Field(
-        1.0e6, gt=0, description="Largest accepted |x|, |y|, |z| in metres (float32 keeps about 6 cm of resolution "
-        "at 1e6 m); re-centre map coordinates before sending. Larger -> 422.")
-    retry_after_s: int = Field(1, ge=0, description="Seconds sent in Retry-After with a 503 (overloaded or warming up).")
+        1.0e6,
+        gt=0,
+        description="Largest accepted |x|, |y|, |z| in metres (float32 keeps about 6 cm of resolution "
+        "at 1e6 m); re-centre map coordinates before sending. Larger -> 422.",
+    )
+    retry_after_s: int = Field(
+        1, ge=0, description="Seconds sent in Retry-After with a 503 (overloaded or warming up)."
+    )
     request_timeout_s: float = Field(
-        60.0, gt=0, description="Deadline of a registration request once its body is in: waiting for a slot, decoding "
+        60.0,
+        gt=0,
+        description="Deadline of a registration request once its body is in: waiting for a slot, decoding "
         "and the pipeline; past it the work stops at the next stage and the request gets 504 `deadline_exceeded` "
-        "(a batch: each unfinished pair).")
+        "(a batch: each unfinished pair).",
+    )
 
     # -- memory --------------------------------------------------------------------
     memory_limit_bytes: int | None = Field(
-        None, gt=0, description="Memory the process may use in bytes. Unset: the container's limit (cgroup "
-        "`memory.max`), else the machine's memory. Only used to derive `memory_budget_bytes`.")
+        None,
+        gt=0,
+        description="Memory the process may use in bytes. Unset: the container's limit (cgroup "
+        "`memory.max`), else the machine's memory. Only used to derive `memory_budget_bytes`.",
+    )
     memory_budget_bytes: int | None = Field(
-        None, gt=0, description="Bytes that registration requests in flight may hold in all (bodies, decoded clouds, "
+        None,
+        gt=0,
+        description="Bytes that registration requests in flight may hold in all (bodies, decoded clouds, "
         "the pipeline's arrays; `service/budget.py` prices each request). A request that does not fit is refused "
         "with 503 before its body is read, or once its point counts are known. Unset: derived from "
-        "`memory_limit_bytes` (`docs/deploy.md`).")
+        "`memory_limit_bytes` (`docs/deploy.md`).",
+    )
 
     # -- connections ---------------------------------------------------------------
     max_connections: int = Field(
-        1024, ge=1, description="Most open client connections; a request on a connection past it gets 503 and the "
-        "connection is closed.")
+        1024,
+        ge=1,
+        description="Most open client connections; a request on a connection past it gets 503 and the "
+        "connection is closed.",
+    )
     header_timeout_s: float = Field(
-        10.0, gt=0, description="Longest a client may take to send a request's headers, counted from the connection "
-        "or from the request's first byte; then 408 and the connection is closed.")
+        10.0,
+        gt=0,
+        description="Longest a client may take to send a request's headers, counted from the connection "
+        "or from the request's first byte; then 408 and the connection is closed.",
+    )
     max_header_bytes: int = Field(
-        65536, ge=1024, description="Largest request line and headers in bytes; larger -> 431 and the connection is closed.")
+        65536,
+        ge=1024,
+        description="Largest request line and headers in bytes; larger -> 431 and the connection is closed.",
+    )
     body_timeout_s: float = Field(
-        60.0, gt=0, description="Longest a request body may take to arrive; then 408 and the connection is closed. "
-        "The body is read before the request takes a registration slot, so a slow client holds no slot.")
+        60.0,
+        gt=0,
+        description="Longest a request body may take to arrive; then 408 and the connection is closed. "
+        "The body is read before the request takes a registration slot, so a slow client holds no slot.",
+    )
     body_min_rate_bytes_s: int = Field(
-        65536, ge=0, description="Slowest average rate a request body may arrive at, in bytes per second, after a "
-        "2 s start; slower -> 408 and the connection is closed. 0 disables the check.")
+        65536,
+        ge=0,
+        description="Slowest average rate a request body may arrive at, in bytes per second, after a "
+        "2 s start; slower -> 408 and the connection is closed. 0 disables the check.",
+    )
     shutdown_grace_s: float = Field(
-        10.0, ge=0, description="On SIGTERM, how long requests in flight may finish; those still running then "
-        "get 503 `shutting_down`.")
+        10.0,
+        ge=0,
+        description="On SIGTERM, how long requests in flight may finish; those still running then "
+        "get 503 `shutting_down`.",
+    )
 
     # -- security ------------------------------------------------------------------
     api_key: SecretStr | None = Field(
-        None, description="When set, the registration and model routes need `Authorization: Bearer <key>` (401 "
-        "otherwise); /healthz, /readyz, /metrics, /docs and /openapi.json stay open for probes and scrapers.")
+        None,
+        description="When set, the registration and model routes need `Authorization: Bearer <key>` (401 "
+        "otherwise); /healthz, /readyz, /metrics, /docs and /openapi.json stay open for probes and scrapers.",
+    )
 
     # -- logging -------------------------------------------------------------------
-    log_format: Literal["json", "text"] = Field("json", description="Log line format: one JSON object per line, or plain text.")
-    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = Field("INFO", description="Log level of the service's loggers.")
+    log_format: Literal["json", "text"] = Field(
+        "json", description="Log line format: one JSON object per line, or plain text."
+    )
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = Field(
+        "INFO", description="Log level of the service's loggers."
+    )
 
     # -- registration defaults -----------------------------------------------------
-    default_profile: Literal["indoor", "outdoor"] | None = Field(None, description="Profile used when a request names none (e.g. `curl -F source=@a.ply -F target=@b.ply`). Unset: inferred from the clouds (extent, point pattern: `docs/decisions.md`).")
+    default_profile: Literal["indoor", "outdoor"] | None = Field(
+        None,
+        description="Profile used when a request names none (e.g. `curl -F source=@a.ply -F target=@b.ply`). "
+        "Unset: inferred from the clouds (extent, point pattern: `docs/decisions.md`).",
+    )
     default_solver: Literal[SOLVER_NAMES] | None = Field(  # type: ignore[valid-type]
-        None, description="Solver used when a request names none, for every profile. Unset: each profile's "
+        None,
+        description="Solver used when a request names none, for every profile. Unset: each profile's "
         f"measured default (`model.registration.solvers.DEFAULT_SOLVERS`: {_solver_defaults()}; "
-        "`docs/decisions.md`).")
-    refine_default: bool = Field(True, description="Whether ICP refinement runs when a request does not say (`refine` omitted).")
-    warmup: bool = Field(True, description="Run one dummy batch per model after loading; /readyz answers 503 until it is done.")
+        "`docs/decisions.md`).",
+    )
+    refine_default: bool = Field(
+        True, description="Whether ICP refinement runs when a request does not say (`refine` omitted)."
+    )
+    warmup: bool = Field(
+        True, description="Run one dummy batch per model after loading; /readyz answers 503 until it is done."
+    )
 
     # -- the pipeline's tunables (EQUIGSPR_REGISTRATION__<SECTION>__<FIELD>) ----------
     registration: RegistrationConfig = Field(
-        default_factory=RegistrationConfig, description="The registration pipeline's tunables, by section "
-        "(`model.registration.config`; the reasons for each value: `docs/decisions.md`).")
+        default_factory=RegistrationConfig,
+        description="The registration pipeline's tunables, by section "
+        "(`model.registration.config`; the reasons for each value: `docs/decisions.md`).",
+    )
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -1,5 +1,5 @@
 """ROS bags as scan sources (service/client_bags.py, client_scans.py): PointCloud2 decoding,
-bags the tests write themselves (rosbag2 mcap and sqlite3), and ``equigspr odometry`` /
+bags the tests write themselves (rosbag2 mcap and sqlite3, ROS 1), and ``equigspr odometry`` /
 ``equigspr batch`` reading them through the stub service."""
 
 from __future__ import annotations
@@ -64,6 +64,25 @@ def test_a_written_bag_reads_back_with_stamps_range_and_stride(tmp_path: Path, s
     assert is_bag(single) and len(list(read_bag_scans(single))) == 6
 
 
+def test_a_ros1_bag_reads_back_and_drives_odometry(stub, tmp_path: Path, capsys) -> None:
+    """ROS 1 .bag files (the docs and --help name them) are read by the same code."""
+    server, state = stub
+    state.reset()
+    scans, t = world_and_scans(4)
+    stamps = [T0 + 0.1 * k for k in range(4)]
+    bag = write_bag(tmp_path / "drive.bag", scans, stamps, topic="/velodyne_points", storage="ros1")
+    assert bag.is_file() and is_bag(bag) and bag_pointcloud_topics(bag) == {"/velodyne_points": 4}
+    got = list(read_bag_scans(bag, start=0.05, stride=2))
+    assert [s.index for s in got] == [1, 3] and all(np.array_equal(s.points, scans[s.index]) for s in got)
+    np.testing.assert_allclose([s.stamp for s in got], [stamps[1], stamps[3]], atol=1e-6)
+    out = tmp_path / "poses.txt"
+    assert client_cli.main(["odometry", str(bag), "--url", server.url, "--out", str(out), "--no-progress"]) == 0
+    tum_stamps, tum_poses = read_tum_poses(out.with_suffix(".tum"))
+    np.testing.assert_allclose(tum_stamps, stamps, atol=1e-6)
+    np.testing.assert_allclose(tum_poses[:, :3, 3], t - t[0], atol=1e-4)
+    assert "stamps from message header stamps" in capsys.readouterr().out
+
+
 def test_bad_topics_say_what_the_bag_holds(tmp_path: Path) -> None:
     scans, _ = world_and_scans(2)
     bag = write_bag(tmp_path / "b", scans, [T0, T0 + 0.1], topic="/points")
@@ -75,25 +94,39 @@ def test_bad_topics_say_what_the_bag_holds(tmp_path: Path) -> None:
         list(read_bag_scans(tmp_path / "junk"))
 
 
-def _cloud_msg(rec: np.ndarray, fields: list[tuple[str, int, int]], height: int, width: int, row_step: int,
-               big: bool = False) -> SimpleNamespace:
+def _cloud_msg(
+    rec: np.ndarray, fields: list[tuple[str, int, int]], height: int, width: int, row_step: int, big: bool = False
+) -> SimpleNamespace:
     data = np.zeros(height * row_step, np.uint8)
     raw = rec.tobytes()
     step = rec.dtype.itemsize
     for r in range(height):
-        data[r * row_step: r * row_step + width * step] = np.frombuffer(raw[r * width * step:(r + 1) * width * step],
-                                                                        np.uint8)
-    return SimpleNamespace(fields=[SimpleNamespace(name=n, offset=o, datatype=d, count=1) for n, o, d in fields],
-                           height=height, width=width, point_step=step, row_step=row_step, is_bigendian=big,
-                           data=data)
+        data[r * row_step : r * row_step + width * step] = np.frombuffer(
+            raw[r * width * step : (r + 1) * width * step], np.uint8
+        )
+    return SimpleNamespace(
+        fields=[SimpleNamespace(name=n, offset=o, datatype=d, count=1) for n, o, d in fields],
+        height=height,
+        width=width,
+        point_step=step,
+        row_step=row_step,
+        is_bigendian=big,
+        data=data,
+    )
 
 
 def test_pointcloud2_layouts_float64_padding_rows_and_byte_order() -> None:
     rng = np.random.default_rng(5)
     xyz = rng.normal(size=(6, 3)) * 100
     # Ouster-like: intensity first, float64 x y z, 4 bytes of padding, 2 rows padded by 8 bytes
-    dt = np.dtype({"names": ["i", "x", "y", "z"], "formats": ["<f4", "<f8", "<f8", "<f8"],
-                   "offsets": [0, 4, 12, 20], "itemsize": 32})
+    dt = np.dtype(
+        {
+            "names": ["i", "x", "y", "z"],
+            "formats": ["<f4", "<f8", "<f8", "<f8"],
+            "offsets": [0, 4, 12, 20],
+            "itemsize": 32,
+        }
+    )
     rec = np.zeros(6, dt)
     rec["x"], rec["y"], rec["z"], rec["i"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], 7
     msg = _cloud_msg(rec, [("intensity", 0, 7), ("x", 4, 8), ("y", 12, 8), ("z", 20, 8)], 2, 3, 3 * 32 + 8)
@@ -121,8 +154,12 @@ def test_bag_references_parse_and_extract(tmp_path: Path) -> None:
     assert BagRef.parse("run:/points@2") == BagRef("run", "/points", index=2)
     assert BagRef.parse(f"run:/points@t{T0 + 1}") == BagRef("run", "/points", stamp=T0 + 1)
     assert BagRef.parse("scans/000001.bin") is None and BagRef.parse("C:/data/a.ply") is None
-    refs = [BagRef(str(bag), "/points", index=3), BagRef(str(bag), "/points", stamp=T0 + 1.0004),
-            BagRef(str(bag), "/points", index=9), BagRef(str(tmp_path / "missing"), "/points", index=0)]
+    refs = [
+        BagRef(str(bag), "/points", index=3),
+        BagRef(str(bag), "/points", stamp=T0 + 1.0004),
+        BagRef(str(bag), "/points", index=9),
+        BagRef(str(tmp_path / "missing"), "/points", index=0),
+    ]
     got = extract_messages(refs, tmp_path)
     assert np.array_equal(np.load(got[refs[0]]), scans[3]) and np.array_equal(np.load(got[refs[1]]), scans[1])
     assert isinstance(got[refs[2]], ValueError) and "index past the last message" in str(got[refs[2]])
@@ -136,8 +173,23 @@ def test_odometry_reads_a_bag_and_writes_tum_with_the_message_stamps(stub, tmp_p
     stamps = [T0 + 0.1 * k for k in range(6)]
     bag = write_bag(tmp_path / "drive", scans, stamps, topic="/lidar")
     out = tmp_path / "poses.txt"
-    rc = client_cli.main(["odometry", str(bag), "--topic", "/lidar", "--start", "0.05", "--stride", "2",
-                          "--url", server.url, "--out", str(out), "--no-progress"])
+    rc = client_cli.main(
+        [
+            "odometry",
+            str(bag),
+            "--topic",
+            "/lidar",
+            "--start",
+            "0.05",
+            "--stride",
+            "2",
+            "--url",
+            server.url,
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     kept = [1, 3, 5]  # from 0.05 s on, every 2nd message
     kitti = np.loadtxt(out)
@@ -169,9 +221,11 @@ def test_batch_reads_bag_messages_named_in_the_manifest(stub, tmp_path: Path, ca
     scans, _ = world_and_scans(4)
     write_bag(tmp_path / "bags" / "run1", scans, [T0 + k for k in range(4)], topic="/points")
     manifest = tmp_path / "loops.jsonl"
-    rows = [{"source": "bags/run1:/points@3", "target": "bags/run1:/points@0", "id": "loop-3-0", "profile": "outdoor"},
-            {"source": f"bags/run1:/points@t{T0 + 2}", "target": "bags/run1:/points@1", "id": "2-1"},
-            {"source": "bags/run1:/points@7", "target": "bags/run1:/points@0", "id": "no-such-message"}]
+    rows = [
+        {"source": "bags/run1:/points@3", "target": "bags/run1:/points@0", "id": "loop-3-0", "profile": "outdoor"},
+        {"source": f"bags/run1:/points@t{T0 + 2}", "target": "bags/run1:/points@1", "id": "2-1"},
+        {"source": "bags/run1:/points@7", "target": "bags/run1:/points@0", "id": "no-such-message"},
+    ]
     manifest.write_text("".join(json.dumps(r) + "\n" for r in rows))
     out = tmp_path / "r.jsonl"
     rc = client_cli.main(["batch", str(manifest), "--url", server.url, "--out", str(out), "--no-progress"])

@@ -67,8 +67,9 @@ def test_read_manifest_csv_and_jsonl(tmp_path: Path) -> None:
     assert [p.id for p in pairs] == ["a.ply|b.ply", "p2"]
     assert [p.profile for p in pairs] == ["indoor", "outdoor"]
     assert pairs[0].source_path == tmp_path / "a.ply" and pairs[1].source_path == Path("/abs/c.bin")
-    (tmp_path / "m.jsonl").write_text('{"source": "x/a.ply", "target": "b.ply"}\n\n'
-                                      '{"source": "c", "target": "d", "id": 7, "profile": "outdoor"}\n')
+    (tmp_path / "m.jsonl").write_text(
+        '{"source": "x/a.ply", "target": "b.ply"}\n\n{"source": "c", "target": "d", "id": 7, "profile": "outdoor"}\n'
+    )
     pairs = read_manifest(tmp_path / "m.jsonl", default_profile="outdoor")
     assert [p.id for p in pairs] == ["x/a.ply|b.ply", "7"] and pairs[0].profile == "outdoor"
     assert pairs[0].source_path == tmp_path / "x" / "a.ply"
@@ -101,12 +102,16 @@ def test_batch_over_the_real_pairs_through_uvicorn(stub, real_pairs, tmp_path: P
     server, state = stub
     manifest = tmp_path / "pairs.csv"
     # relative paths, resolved against the manifest's folder
-    rows = [f"{os.path.relpath(p['source_path'], tmp_path)},{os.path.relpath(p['target_path'], tmp_path)},"
-            f"{p['profile']},{p['id']}" for p in real_pairs]
+    rows = [
+        f"{os.path.relpath(p['source_path'], tmp_path)},{os.path.relpath(p['target_path'], tmp_path)},"
+        f"{p['profile']},{p['id']}"
+        for p in real_pairs
+    ]
     manifest.write_text("source,target,profile,id\n" + "\n".join(rows) + "\n")
     out = tmp_path / "results.jsonl"
-    rc = client_cli.main(["batch", str(manifest), "--url", server.url, "--concurrency", "3", "--out", str(out),
-                          "--no-progress"])
+    rc = client_cli.main(
+        ["batch", str(manifest), "--url", server.url, "--concurrency", "3", "--out", str(out), "--no-progress"]
+    )
     assert rc == 0
     recs = {r["id"]: r for r in lines(out)}
     assert set(recs) == {p["id"] for p in real_pairs} and len(lines(out)) == len(real_pairs)
@@ -117,7 +122,8 @@ def test_batch_over_the_real_pairs_through_uvicorn(stub, real_pairs, tmp_path: P
         tgt = clean_points(read_points(p["target_path"]))
         assert r["result"]["T_target_source"] == centroid_transform(src, tgt).tolist()  # exact
     assert sorted(q["source_count"] for q in state.registered) == sorted(
-        len(clean_points(read_points(p["source_path"]))) for p in real_pairs)
+        len(clean_points(read_points(p["source_path"]))) for p in real_pairs
+    )
     text = capsys.readouterr().out
     assert f"succeeded {len(real_pairs)}" in text and "failed 0" in text
     assert "p50" in text and "p95" in text and "pairs/s" in text
@@ -147,7 +153,7 @@ def test_batch_resumes_after_an_interrupted_run(stub, tmp_path: Path, capsys) ->
     recs = lines(out)
     ids = [r["id"] for r in recs]
     assert sorted(ids) == sorted(f"{s}|{t}" for s, t, _, _ in pairs)  # every pair exactly once
-    for (s, t, src, tgt) in pairs:
+    for s, t, src, tgt in pairs:
         r = next(r for r in recs if r["id"] == f"{s}|{t}")
         assert r["ok"] and r["result"]["T_target_source"] == centroid_transform(src, tgt).tolist()
     assert "3 already done" in capsys.readouterr().out
@@ -183,8 +189,9 @@ def test_batch_killed_midway_keeps_what_it_wrote(stub, tmp_path: Path) -> None:
     # Python's own Ctrl-C handling, even where SIGINT is ignored (a background job)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        summary = run_batch(manifest, "http://mock", out, concurrency=1, progress=False,
-                            transport=httpx.MockTransport(handler))
+        summary = run_batch(
+            manifest, "http://mock", out, concurrency=1, progress=False, transport=httpx.MockTransport(handler)
+        )
     finally:
         signal.signal(signal.SIGINT, previous)
     assert summary.interrupted and served["n"] == 3
@@ -193,7 +200,8 @@ def test_batch_killed_midway_keeps_what_it_wrote(stub, tmp_path: Path) -> None:
     done = {r["source"] for r in first}
     assert client_cli.main(["batch", str(manifest), "--url", server.url, "--out", str(out), "--no-progress"]) == 0
     assert sorted(q["source_count"] for q in state.registered) == sorted(
-        100 + k for k in range(5) if f"s{k}.npy" not in done)
+        100 + k for k in range(5) if f"s{k}.npy" not in done
+    )
     assert sorted(r["id"] for r in lines(out)) == sorted(f"{s}|{t}" for s, t, _, _ in pairs)
 
 
@@ -203,8 +211,21 @@ def test_batch_retries_a_server_that_first_answers_503(stub, tmp_path: Path) -> 
     (tmp_path / "m.csv").write_text("source,target\n" + "".join(f"{s},{t}\n" for s, t, _, _ in pairs))
     state.overload_first = 2
     out = tmp_path / "r.jsonl"
-    rc = client_cli.main(["batch", str(tmp_path / "m.csv"), "--url", server.url, "--concurrency", "1",
-                          "--out", str(out), "--no-progress", "--retries", "4"])
+    rc = client_cli.main(
+        [
+            "batch",
+            str(tmp_path / "m.csv"),
+            "--url",
+            server.url,
+            "--concurrency",
+            "1",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--retries",
+            "4",
+        ]
+    )
     assert rc == 0
     recs = lines(out)
     assert len(recs) == 3 and all(r["ok"] for r in recs)
@@ -242,8 +263,9 @@ def test_batch_records_failures_and_goes_on(stub, tmp_path: Path, capsys) -> Non
     write_npy(tmp_path / "tiny.npy", np.ones((50, 3), np.float32) * np.arange(50, dtype=np.float32)[:, None])
     assert client_cli.main(args + ["--retry-failed"]) == 1  # nope.ply still missing
     recs = lines(out)
-    assert sorted(r["id"] for r in recs) == sorted(["s0.npy|t0.npy", "s1.npy|t1.npy", "tiny.npy|t0.npy",
-                                                    "nope.ply|t0.npy"])
+    assert sorted(r["id"] for r in recs) == sorted(
+        ["s0.npy|t0.npy", "s1.npy|t1.npy", "tiny.npy|t0.npy", "nope.ply|t0.npy"]
+    )
     assert next(r for r in recs if r["id"] == "tiny.npy|t0.npy")["ok"]
     assert "1 pair(s) of the manifest have no result" in capsys.readouterr().out
     # once the last failure is retried with success, nothing is left: exit 0, and 0 again
@@ -265,10 +287,24 @@ def test_batch_needs_a_url() -> None:
 
 def test_register_through_the_service_prints_the_result(stub, tmp_path: Path, capsys) -> None:
     server, state = stub
-    (s, t, src, tgt), = synthetic_pairs(tmp_path, 1)
-    rc = client_cli.main(["register", str(tmp_path / s), str(tmp_path / t), "--url", server.url, "--json",
-                          "--profile", "outdoor", "--no-refine", "--solver", "regression",
-                          "--plot", str(tmp_path / "overlay.png")])
+    ((s, t, src, tgt),) = synthetic_pairs(tmp_path, 1)
+    rc = client_cli.main(
+        [
+            "register",
+            str(tmp_path / s),
+            str(tmp_path / t),
+            "--url",
+            server.url,
+            "--json",
+            "--profile",
+            "outdoor",
+            "--no-refine",
+            "--solver",
+            "regression",
+            "--plot",
+            str(tmp_path / "overlay.png"),
+        ]
+    )
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
     assert res["T_target_source"] == centroid_transform(src, tgt).tolist()
@@ -288,8 +324,18 @@ def test_register_in_process_without_url(tmp_path: Path, capsys) -> None:
     src, tgt = _small_pair()
     write_npy(tmp_path / "s.npy", src)
     write_npy(tmp_path / "t.npy", tgt)
-    rc = client_cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--json", "--threads", "1",
-                          "--plot", str(tmp_path / "o.png")])
+    rc = client_cli.main(
+        [
+            "register",
+            str(tmp_path / "s.npy"),
+            str(tmp_path / "t.npy"),
+            "--json",
+            "--threads",
+            "1",
+            "--plot",
+            str(tmp_path / "o.png"),
+        ]
+    )
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
     T = np.asarray(res["T_target_source"])
@@ -329,8 +375,21 @@ def test_odometry_through_the_service(stub, tmp_path: Path, capsys) -> None:
     gt = np.stack([make_transform(np.eye(3), tk) for tk in t])
     write_kitti_poses(tmp_path / "gt.txt", gt)
     out = tmp_path / "poses.txt"
-    rc = client_cli.main(["odometry", str(scans), "--url", server.url, "--out", str(out), "--gt",
-                          str(tmp_path / "gt.txt"), "--plot", str(tmp_path / "traj.png"), "--no-progress"])
+    rc = client_cli.main(
+        [
+            "odometry",
+            str(scans),
+            "--url",
+            server.url,
+            "--out",
+            str(out),
+            "--gt",
+            str(tmp_path / "gt.txt"),
+            "--plot",
+            str(tmp_path / "traj.png"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     vals = np.loadtxt(out)
     assert vals.shape == (5, 12)
@@ -351,7 +410,19 @@ def test_odometry_in_process_runs_the_shipped_model(tmp_path: Path, capsys) -> N
     for k in range(2):
         write_npy(tmp_path / f"{k}.npy", world - np.float32([0.5 * k, 0, 0]))
     out = tmp_path / "p.txt"
-    rc = client_cli.main(["odometry", str(tmp_path), "--glob", "*.npy", "--out", str(out), "--no-progress",
-                          "--threads", "1", "--no-refine"])
+    rc = client_cli.main(
+        [
+            "odometry",
+            str(tmp_path),
+            "--glob",
+            "*.npy",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--threads",
+            "1",
+            "--no-refine",
+        ]
+    )
     assert rc == 0
     assert np.loadtxt(out).shape == (2, 12) and "in-process" in capsys.readouterr().out

@@ -24,11 +24,20 @@ def test_defaults() -> None:
 
 def test_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     env = {
-        "EQUIGSPR_INDOOR_MODEL": str(tmp_path / "a.onnx"), "EQUIGSPR_PROVIDERS": "cuda, cpu",
-        "EQUIGSPR_REQUIRE_CUDA": "yes", "EQUIGSPR_INTRA_OP_THREADS": "3", "EQUIGSPR_BATCH_MAX_SIZE": "4",
-        "EQUIGSPR_BATCH_MAX_WAIT_MS": "2.5", "EQUIGSPR_MAX_BODY_BYTES": "2048", "EQUIGSPR_MAX_POINTS": "99",
-        "EQUIGSPR_MAX_BATCH_PAIRS": "3", "EQUIGSPR_MAX_IN_FLIGHT": "7", "EQUIGSPR_API_KEY": "s3cret",
-        "EQUIGSPR_LOG_FORMAT": "TEXT", "EQUIGSPR_LOG_LEVEL": "debug", "EQUIGSPR_DEFAULT_SOLVER": "regression",
+        "EQUIGSPR_INDOOR_MODEL": str(tmp_path / "a.onnx"),
+        "EQUIGSPR_PROVIDERS": "cuda, cpu",
+        "EQUIGSPR_REQUIRE_CUDA": "yes",
+        "EQUIGSPR_INTRA_OP_THREADS": "3",
+        "EQUIGSPR_BATCH_MAX_SIZE": "4",
+        "EQUIGSPR_BATCH_MAX_WAIT_MS": "2.5",
+        "EQUIGSPR_MAX_BODY_BYTES": "2048",
+        "EQUIGSPR_MAX_POINTS": "99",
+        "EQUIGSPR_MAX_BATCH_PAIRS": "3",
+        "EQUIGSPR_MAX_IN_FLIGHT": "7",
+        "EQUIGSPR_API_KEY": "s3cret",
+        "EQUIGSPR_LOG_FORMAT": "TEXT",
+        "EQUIGSPR_LOG_LEVEL": "debug",
+        "EQUIGSPR_DEFAULT_SOLVER": "regression",
         "EQUIGSPR_REFINE_DEFAULT": "0",
     }
     for k, v in env.items():
@@ -53,8 +62,15 @@ def test_provider_lists(monkeypatch: pytest.MonkeyPatch) -> None:
     assert Settings().api_key is None
 
 
-@pytest.mark.parametrize("name,value", [("EQUIGSPR_DEFAULT_SOLVER", "magic"), ("EQUIGSPR_LOG_FORMAT", "xml"),
-                                        ("EQUIGSPR_BATCH_MAX_SIZE", "0"), ("EQUIGSPR_PORT", "70000")])
+@pytest.mark.parametrize(
+    "name,value",
+    [
+        ("EQUIGSPR_DEFAULT_SOLVER", "magic"),
+        ("EQUIGSPR_LOG_FORMAT", "xml"),
+        ("EQUIGSPR_BATCH_MAX_SIZE", "0"),
+        ("EQUIGSPR_PORT", "70000"),
+    ],
+)
 def test_invalid_values_refused(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
     monkeypatch.setenv(name, value)
     with pytest.raises(ValidationError):

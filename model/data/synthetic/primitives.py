@@ -29,8 +29,10 @@ def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 def rotate_frames(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """R (F, 3, 3) applied to vectors v (F, n, 3), frame by frame (column arithmetic:
     einsum's generic loop is slower here and BLAS threads stall on a busy machine)."""
-    return np.stack([v[..., 0] * R[:, None, i, 0] + v[..., 1] * R[:, None, i, 1] + v[..., 2] * R[:, None, i, 2]
-                     for i in range(3)], axis=-1)
+    return np.stack(
+        [v[..., 0] * R[:, None, i, 0] + v[..., 1] * R[:, None, i, 1] + v[..., 2] * R[:, None, i, 2] for i in range(3)],
+        axis=-1,
+    )
 
 
 @dataclass(frozen=True)
@@ -61,8 +63,15 @@ class Primitive:
     def moved(self, R: np.ndarray, t: np.ndarray) -> "Primitive":
         """This primitive after the rigid motion x -> R x + t."""
         return Primitive(
-            self.kind, R @ self.center + t, R @ self.rotation, self.size, self.dropout,
-            self.reflectivity, self.porosity, self.penetration, self.label,
+            self.kind,
+            R @ self.center + t,
+            R @ self.rotation,
+            self.size,
+            self.dropout,
+            self.reflectivity,
+            self.porosity,
+            self.penetration,
+            self.label,
         )
 
     def bounding_radius(self) -> float:
@@ -77,15 +86,17 @@ class Primitive:
 
 def _prim(kind: str, center: Any, size: Any, R: np.ndarray | None = None, **attrs: Any) -> Primitive:
     return Primitive(
-        kind, np.asarray(center, np.float64), np.eye(3) if R is None else np.asarray(R, np.float64),
-        np.asarray(size, np.float64), **attrs,
+        kind,
+        np.asarray(center, np.float64),
+        np.eye(3) if R is None else np.asarray(R, np.float64),
+        np.asarray(size, np.float64),
+        **attrs,
     )
 
 
 def box(center: Any, dims: Any, yaw: float = 0.0, R: np.ndarray | None = None, **attrs: Any) -> Primitive:
     """A box of full dimensions ``dims`` (x, y, z) rotated by ``yaw`` (or ``R``)."""
-    return _prim("box", center, np.asarray(dims, np.float64) / 2.0,
-                 yaw_rotation(yaw) if R is None else R, **attrs)
+    return _prim("box", center, np.asarray(dims, np.float64) / 2.0, yaw_rotation(yaw) if R is None else R, **attrs)
 
 
 def cylinder(center: Any, radius: float, height: float, R: np.ndarray | None = None, **attrs: Any) -> Primitive:
