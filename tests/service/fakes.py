@@ -26,6 +26,7 @@ from model.geometry.preprocess import N_POINTS, PreparedPair, prepare_cloud
 from model.geometry.profiles import PROFILES
 from model.geometry.transforms import make_transform, matrix_to_quaternion, random_rotation
 from model.registration import AcceptanceConfig, RegistrationConfig
+from model.registration.frames import local_frame
 from service.app import create_app
 from service.registrar import fake_model_info
 from service.settings import Settings
@@ -50,8 +51,7 @@ class OracleEngine:
     def expect(self, source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray,
                source_origin=None, target_origin=None) -> None:
         """Announce a pair (float32 clouds as the server will decode them) and its truth."""
-        s = prepare_cloud(np.asarray(source, np.float32), self.prof, N_POINTS, source_origin)
-        t = prepare_cloud(np.asarray(target, np.float32), self.prof, N_POINTS, target_origin)
+        s, t = prepared_as_served(source, target, self.prof, source_origin, target_origin)
         T_can = PreparedPair(s, t, self.prof).to_canonical(T_target_source)
         with self._lock:
             self.truth[pair_key(s.points, t.points)] = T_can
@@ -103,6 +103,14 @@ class GateEngine(OracleEngine):
         return super().__call__(src, tgt)
 
 
+def prepared_as_served(source, target, prof, source_origin=None, target_origin=None):
+    """Both clouds as the server prepares them: float32, in the pair's local frame."""
+    source, target = np.asarray(source, np.float32), np.asarray(target, np.float32)
+    f = local_frame(source, target)
+    return (prepare_cloud(source, prof, N_POINTS, source_origin, frame_origin=f.source_origin),
+            prepare_cloud(target, prof, N_POINTS, target_origin, frame_origin=f.target_origin))
+
+
 class PoisonEngine(OracleEngine):
     """Raises for any batch that holds a poisoned pair: checks that the micro-batcher
     isolates the failure to that pair's request."""
@@ -112,8 +120,7 @@ class PoisonEngine(OracleEngine):
         self.poison: set[bytes] = set()
 
     def poison_pair(self, source: np.ndarray, target: np.ndarray) -> None:
-        s = prepare_cloud(np.asarray(source, np.float32), self.prof)
-        t = prepare_cloud(np.asarray(target, np.float32), self.prof)
+        s, t = prepared_as_served(source, target, self.prof)
         self.poison.add(pair_key(s.points, t.points))
 
     def __call__(self, src: np.ndarray, tgt: np.ndarray) -> EngineOutput:
