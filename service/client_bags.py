@@ -23,8 +23,17 @@ from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
-__all__ = ["BagScan", "BagRef", "is_bag", "bag_pointcloud_topics", "read_bag_scans", "pointcloud2_xyz",
-           "extract_messages", "write_bag", "POINTCLOUD2"]
+__all__ = [
+    "BagScan",
+    "BagRef",
+    "is_bag",
+    "bag_pointcloud_topics",
+    "read_bag_scans",
+    "pointcloud2_xyz",
+    "extract_messages",
+    "write_bag",
+    "POINTCLOUD2",
+]
 
 POINTCLOUD2 = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
 _FLOAT_FIELDS = {7: "f4", 8: "f8"}  # sensor_msgs/PointField FLOAT32, FLOAT64
@@ -83,8 +92,9 @@ def _connections(reader: Any, path: Path, topic: str | None) -> list:
     topics = sorted({c.topic for c in clouds})
     if topic is None:
         if len(topics) != 1:
-            raise ValueError(f"{path}: name the topic with --topic; PointCloud2 topics in the bag: "
-                             f"{', '.join(topics) or 'none'}")
+            raise ValueError(
+                f"{path}: name the topic with --topic; PointCloud2 topics in the bag: {', '.join(topics) or 'none'}"
+            )
         topic = topics[0]
     chosen = [c for c in clouds if c.topic == topic]
     if not chosen:
@@ -95,7 +105,11 @@ def _connections(reader: Any, path: Path, topic: str | None) -> list:
 
 
 def read_bag_scans(
-    path: str | Path, topic: str | None = None, *, start: float | None = None, end: float | None = None,
+    path: str | Path,
+    topic: str | None = None,
+    *,
+    start: float | None = None,
+    end: float | None = None,
     stride: int = 1,
 ) -> Iterator[BagScan]:
     """The clouds of ``topic`` (default: the bag's only PointCloud2 topic), in recording order.
@@ -127,7 +141,8 @@ def read_bag_scans(
             msg = reader.deserialize(raw, conn.msgtype)
             stamp = msg.header.stamp
             secs = float(getattr(stamp, "sec", getattr(stamp, "secs", 0))) + 1e-9 * float(
-                getattr(stamp, "nanosec", getattr(stamp, "nsecs", 0)))
+                getattr(stamp, "nanosec", getattr(stamp, "nsecs", 0))
+            )
             try:
                 pts = pointcloud2_xyz(msg)
             except ValueError as exc:
@@ -153,8 +168,9 @@ def pointcloud2_xyz(msg: Any) -> np.ndarray:
     for n in "xyz":
         f = fields[n]
         if f.datatype not in _FLOAT_FIELDS or f.count != 1:
-            raise ValueError(f"PointCloud2 field {n} has datatype {f.datatype} x {f.count}; "
-                             "expected one FLOAT32 (7) or FLOAT64 (8)")
+            raise ValueError(
+                f"PointCloud2 field {n} has datatype {f.datatype} x {f.count}; expected one FLOAT32 (7) or FLOAT64 (8)"
+            )
         formats.append(order + _FLOAT_FIELDS[f.datatype])
     height, width, step, row = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
     n = height * width
@@ -162,10 +178,13 @@ def pointcloud2_xyz(msg: Any) -> np.ndarray:
     if n == 0:
         return np.empty((0, 3), np.float32)
     if step <= 0 or row < width * step or data.size < (height - 1) * row + width * step:
-        raise ValueError(f"PointCloud2 data holds {data.size} bytes, too few for {height} x {width} points of "
-                         f"{step} bytes (row_step {row})")
-    dtype = np.dtype({"names": list("xyz"), "formats": formats,
-                      "offsets": [int(fields[c].offset) for c in "xyz"], "itemsize": step})
+        raise ValueError(
+            f"PointCloud2 data holds {data.size} bytes, too few for {height} x {width} points of "
+            f"{step} bytes (row_step {row})"
+        )
+    dtype = np.dtype(
+        {"names": list("xyz"), "formats": formats, "offsets": [int(fields[c].offset) for c in "xyz"], "itemsize": step}
+    )
     if row == width * step:
         rec = np.frombuffer(data[: n * step].tobytes(), dtype=dtype)
     else:  # rows padded past their points
@@ -228,7 +247,9 @@ def extract_messages(refs: Sequence[BagRef], folder: Path) -> dict[BagRef, Path 
             continue
         for r, scan in scans:
             if scan is None:
-                out[r] = ValueError(f"{r}: no such message ({'no stamp within 1 ms' if r.stamp is not None else 'index past the last message'})")
+                out[r] = ValueError(
+                    f"{r}: no such message ({'no stamp within 1 ms' if r.stamp is not None else 'index past the last message'})"
+                )
                 continue
             dest = folder / f"{len(out):06d}.npy"
             np.save(dest, scan.points)
@@ -250,28 +271,63 @@ def _selected(scans: Iterable[BagScan], wanted: list[BagRef]) -> Iterator[tuple[
         yield r, found.get(r)
 
 
-def write_bag(path: str | Path, clouds: Sequence[np.ndarray], stamps: Sequence[float], topic: str = "/points",
-              *, storage: str = "mcap", frame_id: str = "lidar") -> Path:
-    """A rosbag2 (``storage`` "mcap" or "sqlite3") of PointCloud2 messages with float32 x, y,
-    z, stamped ``stamps`` (s, rounded to the microsecond) and recorded at those times."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
+def write_bag(
+    path: str | Path,
+    clouds: Sequence[np.ndarray],
+    stamps: Sequence[float],
+    topic: str = "/points",
+    *,
+    storage: str = "mcap",
+    frame_id: str = "lidar",
+) -> Path:
+    """A bag of PointCloud2 messages with float32 x, y, z, stamped ``stamps`` (s, rounded to
+    the microsecond) and recorded at those times.
+
+    Args:
+        storage: "mcap" or "sqlite3" (a rosbag2 folder at ``path``), or "ros1" (a ROS 1
+            ``.bag`` file at ``path``).
+    """
     from rosbags.typesys import Stores, get_typestore
 
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    T = ts.types
     msgtype = "sensor_msgs/msg/PointCloud2"
-    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
     path = Path(path)
-    with Writer(path, version=9, storage_plugin=plugin) as writer:
+    if storage == "ros1":
+        from rosbags.rosbag1 import Writer as Ros1Writer
+
+        ts = get_typestore(Stores.ROS1_NOETIC)
+        writer, serialize = Ros1Writer(path), ts.serialize_ros1
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        ts = get_typestore(Stores.ROS2_HUMBLE)
+        plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+        writer, serialize = Writer(path, version=9, storage_plugin=plugin), ts.serialize_cdr
+    T = ts.types
+    with writer:
         conn = writer.add_connection(topic, msgtype, typestore=ts)
-        fields = [T["sensor_msgs/msg/PointField"](name=n, offset=4 * k, datatype=7, count=1) for k, n in enumerate("xyz")]
-        for pts, stamp in zip(clouds, stamps):
+        fields = [
+            T["sensor_msgs/msg/PointField"](name=n, offset=4 * k, datatype=7, count=1) for k, n in enumerate("xyz")
+        ]
+        for seq, (pts, stamp) in enumerate(zip(clouds, stamps)):
             pts = np.ascontiguousarray(pts, dtype="<f4")
             ns = int(round(stamp * 1e6)) * 1000
-            header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // _NS, nanosec=ns % _NS),
-                                              frame_id=frame_id)
-            msg = T[msgtype](header=header, height=1, width=len(pts), fields=fields, is_bigendian=False,
-                             point_step=12, row_step=12 * len(pts), data=pts.view(np.uint8).reshape(-1),
-                             is_dense=True)
-            writer.write(conn, ns, ts.serialize_cdr(msg, msgtype))
+            time = T["builtin_interfaces/msg/Time"](sec=ns // _NS, nanosec=ns % _NS)
+            # ROS 1's Header also counts its messages (seq)
+            header = (
+                T["std_msgs/msg/Header"](seq=seq, stamp=time, frame_id=frame_id)
+                if storage == "ros1"
+                else T["std_msgs/msg/Header"](stamp=time, frame_id=frame_id)
+            )
+            msg = T[msgtype](
+                header=header,
+                height=1,
+                width=len(pts),
+                fields=fields,
+                is_bigendian=False,
+                point_step=12,
+                row_step=12 * len(pts),
+                data=pts.view(np.uint8).reshape(-1),
+                is_dense=True,
+            )
+            writer.write(conn, ns, serialize(msg, msgtype))
     return path
