@@ -113,7 +113,8 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
 
 def _radix_order(key: np.ndarray, bits: int) -> np.ndarray:
     """Stable argsort of non-negative int64 keys below 2**bits (bits <= 32): one or two
-    passes of numpy's 16-bit radix sort, about 2x faster than a stable int64 argsort."""
+    passes of numpy's 16-bit radix sort, faster than a stable int64 argsort
+    (``benchmarks/preprocess_kernels.py``, docs/decisions.md)."""
     lo = (key & 0xFFFF).astype(np.uint16)
     order = np.argsort(lo, kind="stable")
     if bits > 16:
@@ -163,7 +164,7 @@ def voxel_downsample(
             col *= 1.0 / voxel_size
         grid[:, k] = np.floor(col, out=col)
     del col
-    # per column: an axis-0 reduction of an (n, 3) array is ~15x slower
+    # per column: an axis-0 reduction of an (n, 3) array is many times slower
     lo = [int(grid[:, k].min()) for k in range(3)]
     span = [int(grid[:, k].max()) - lo[k] for k in range(3)]
     bits = [s.bit_length() for s in span]
@@ -186,7 +187,7 @@ def voxel_downsample(
     # one sort, then segment sums: cheaper than np.unique(return_inverse) + bincounts
     starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
     del sk
-    ug = np.take(grid, order[starts], axis=0)  # (m, 3) one row per voxel; take: 3x faster than []
+    ug = np.take(grid, order[starts], axis=0)  # (m, 3) one row per voxel; take: faster than []
     del grid  # each array goes as soon as it is used: a cloud of 2M points is 24 MB a column
     if max(span) < (1 << 21):
         g = ug & _MASK21
