@@ -8,10 +8,12 @@ the same way.
 | error | status | code |
 |---|---|---|
 | ``InvalidOptionError`` | 422 | ``invalid_choice`` |
+| ``InvalidGuessError`` | 422 | ``invalid_initial_guess`` (field ``initial_guess``: not a rigid 4x4) |
 | ``InvalidPointsError`` | 422 | ``invalid_points`` |
 | ``NotEnoughPointsError`` | 422 | ``too_few_points`` |
 | ``ProfileMismatchError`` | 422 | ``profile_mismatch`` |
 | ``DegenerateGeometryError`` | 422 | ``degenerate_geometry`` |
+| ``GuessMismatchError`` | 422 | ``guess_mismatch`` (the pose is outside the initial guess's gate; no global search asked) |
 | ``NoPoseError`` (and its kinds) | 422 | ``registration_failed`` |
 | ``DeadlineExceeded`` | 504 | ``deadline_exceeded`` |
 | ``RequestCancelled`` | 499 | ``client_closed`` (the client is gone: for logs and metrics) |
@@ -21,10 +23,12 @@ from __future__ import annotations
 
 from model.registration.errors import (
     DeadlineExceeded,
+    DegenerateGeometryError,
+    GuessMismatchError,
+    InvalidGuessError,
     InvalidOptionError,
     InvalidPointsError,
     NoPoseError,
-    DegenerateGeometryError,
     NotEnoughPointsError,
     ProfileMismatchError,
     RegistrationError,
@@ -35,6 +39,8 @@ __all__ = ["STATUS", "status_of"]
 
 STATUS: dict[type[RegistrationError], int] = {
     InvalidOptionError: 422,
+    InvalidGuessError: 422,
+    GuessMismatchError: 422,
     InvalidPointsError: 422,
     NotEnoughPointsError: 422,
     ProfileMismatchError: 422,

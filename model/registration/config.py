@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["FpfhConfig", "IcpConfig", "AcceptanceConfig", "RegistrationConfig"]
+__all__ = ["FpfhConfig", "IcpConfig", "AcceptanceConfig", "GuessConfig", "RegistrationConfig"]
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
@@ -48,6 +48,16 @@ class AcceptanceConfig(BaseModel):
     fitness_max_points: int = Field(5000, ge=100, description="Fitness is scored on at most this many source voxels, an even stride over them.")
 
 
+class GuessConfig(BaseModel):
+    """An initial guess (``Options.initial_guess``): its fast ICP-only path and its gate."""
+
+    model_config = _FROZEN
+
+    max_deviation_deg: float = Field(10.0, gt=0, description="Gate: the returned rotation may differ from the guess's by at most this (deg), unless the request asks for a global search.")
+    max_deviation_m: float = Field(1.0, gt=0, description="Gate: the returned pose may move the source's centroid at most this far (m) from where the guess puts it.")
+    accept_fitness: float = Field(0.5, ge=0.0, le=1.0, description="ICP from the guess, within the gate, with at least this fitness is returned without the network or the solver.")
+
+
 class RegistrationConfig(BaseModel):
     """Every tunable of the pipeline: ``fpfh``, ``icp`` and ``acceptance`` sections."""
 
@@ -56,3 +66,4 @@ class RegistrationConfig(BaseModel):
     fpfh: FpfhConfig = Field(default_factory=FpfhConfig, description="The classical FPFH candidate.")
     icp: IcpConfig = Field(default_factory=IcpConfig, description="ICP refinement.")
     acceptance: AcceptanceConfig = Field(default_factory=AcceptanceConfig, description="Acceptance and candidate choice.")
+    guess: GuessConfig = Field(default_factory=GuessConfig, description="The initial guess: fast path and gate.")

@@ -7,12 +7,14 @@ registrar to the client's error types with the same codes.
 
     RegistrationError
     +-- InvalidOptionError     unknown solver or profile            (invalid_choice)
+    |   +-- InvalidGuessError  an initial guess that is not rigid    (invalid_initial_guess)
     +-- InvalidPointsError     a cloud that is not an (n, 3) array  (invalid_points)
     +-- NotEnoughPointsError   too few valid voxels in a cloud      (too_few_points)
     +-- ProfileMismatchError   the profile does not fit the clouds  (profile_mismatch)
     +-- DegenerateGeometryError  a line, a plane: pose not determined (degenerate_geometry)
     +-- NoPoseError            no trustworthy pose                  (registration_failed)
     |   +-- NonFiniteOutputError, SolverFailedError, AmbiguousPoseError, LowFitnessError
+    |   +-- GuessMismatchError the pose is far from the initial guess (guess_mismatch)
     +-- DeadlineExceeded       the request's time budget ran out    (deadline_exceeded)
     +-- RequestCancelled       the caller went away                 (client_closed)
 """
@@ -27,6 +29,7 @@ if TYPE_CHECKING:
 __all__ = [
     "RegistrationError",
     "InvalidOptionError",
+    "InvalidGuessError",
     "InvalidPointsError",
     "NotEnoughPointsError",
     "ProfileMismatchError",
@@ -35,6 +38,7 @@ __all__ = [
     "NonFiniteOutputError",
     "SolverFailedError",
     "AmbiguousPoseError",
+    "GuessMismatchError",
     "LowFitnessError",
     "DeadlineExceeded",
     "RequestCancelled",
@@ -56,6 +60,12 @@ class InvalidOptionError(RegistrationError, ValueError):
     """An option outside its choices (``field`` names it: ``solver``, ``profile``)."""
 
     code = "invalid_choice"
+
+
+class InvalidGuessError(InvalidOptionError):
+    """An ``initial_guess`` that is not a finite rigid 4x4 transform (``field`` names it)."""
+
+    code = "invalid_initial_guess"
 
 
 class InvalidPointsError(RegistrationError, ValueError):
@@ -116,6 +126,18 @@ class AmbiguousPoseError(NoPoseError):
     def __init__(self, ambiguity: Ambiguity):
         super().__init__(ambiguity.message())
         self.ambiguity = ambiguity
+
+
+class GuessMismatchError(NoPoseError):
+    """The registered pose lies outside the initial guess's gate and the request did not
+    ask for a global search; ``rotation_deg`` and ``translation_m`` say how far."""
+
+    code = "guess_mismatch"
+
+    def __init__(self, message: str, rotation_deg: float, translation_m: float):
+        super().__init__(message, "initial_guess")
+        self.rotation_deg = rotation_deg
+        self.translation_m = translation_m
 
 
 class LowFitnessError(NoPoseError):
