@@ -13,7 +13,8 @@ returns a subclass of ``HttpToolsProtocol`` that adds, per connection:
   ``RequestContextMiddleware``, which closes the connection;
 - a drain deadline: when the app answered before reading a body (a refusal), uvicorn
   reads and discards the rest to keep the connection; it may take ``body_timeout_s``,
-  then the connection is closed;
+  then the connection is closed. uvicorn's keep-alive timeout waits until the body is
+  discarded (armed at the answer, it reset clients that paused while still sending);
 - uvicorn's plain-text 400 for a malformed request in the service's JSON error shape.
 
 ``server_options(settings)`` is everything ``equigspr serve`` passes to ``uvicorn.run``.
@@ -36,8 +37,15 @@ __all__ = ["guarded_protocol", "server_options", "raw_error"]
 def raw_error(status: int, code: str, message: str) -> bytes:
     """A complete HTTP/1.1 error response in the JSON error shape that closes the connection."""
     body = json.dumps(error_payload(code, message, None)).encode()
-    return b"".join([STATUS_LINE[status], b"content-type: application/json\r\n",
-                     b"content-length: %d\r\n" % len(body), b"connection: close\r\n\r\n", body])
+    return b"".join(
+        [
+            STATUS_LINE[status],
+            b"content-type: application/json\r\n",
+            b"content-length: %d\r\n" % len(body),
+            b"connection: close\r\n\r\n",
+            body,
+        ]
+    )
 
 
 class _GuardedProtocol(HttpToolsProtocol):
@@ -83,8 +91,9 @@ class _GuardedProtocol(HttpToolsProtocol):
         if self.transport.is_closing():
             return
         if self._request_begun:
-            self._refuse(408, "header_timeout", f"the request's headers did not arrive within "
-                         f"{self.header_timeout_s:g} s")
+            self._refuse(
+                408, "header_timeout", f"the request's headers did not arrive within {self.header_timeout_s:g} s"
+            )
         else:
             self.transport.close()
 
@@ -98,13 +107,15 @@ class _GuardedProtocol(HttpToolsProtocol):
             self._header_bytes += len(data)
         super().data_received(data)
         if self._in_headers and self._header_bytes > self.max_header_bytes and not self.transport.is_closing():
-            self._refuse(431, "headers_too_large", f"the request line and headers are over "
-                         f"{self.max_header_bytes} bytes")
+            self._refuse(
+                431, "headers_too_large", f"the request line and headers are over {self.max_header_bytes} bytes"
+            )
 
     def send_400_response(self, msg: str) -> None:
         if self._header_bytes > self.max_header_bytes:  # (on_headers_complete raised for it)
-            self._refuse(431, "headers_too_large", f"the request line and headers are over "
-                         f"{self.max_header_bytes} bytes")
+            self._refuse(
+                431, "headers_too_large", f"the request line and headers are over {self.max_header_bytes} bytes"
+            )
             return
         self.transport.write(raw_error(400, "bad_request", f"malformed HTTP request: {msg}"))
         self.transport.close()
@@ -144,17 +155,28 @@ class _GuardedProtocol(HttpToolsProtocol):
 
     # -- bodies nobody reads -------------------------------------------------------
     def on_message_complete(self) -> None:
+        drained = self._drain_timer is not None
         self._message_complete = True
         self._request_begun = False
         if self._drain_timer is not None:
             self._drain_timer.cancel()
             self._drain_timer = None
         super().on_message_complete()
+        if drained and not self.transport.is_closing() and not self.pipeline:
+            # the refused body is discarded: the connection is idle now, so it gets the
+            # keep-alive timeout that uvicorn armed (too early) when the answer went out
+            self._unset_keepalive_if_required()
+            self.timeout_keep_alive_task = self.loop.call_later(
+                self.timeout_keep_alive, self.timeout_keep_alive_handler
+            )
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
         if not self._message_complete and not self.transport.is_closing():
-            # answered before its body was read: uvicorn discards the rest, for a while
+            # answered before its body was read: uvicorn discards the rest, for a while.
+            # Not its keep-alive timeout meanwhile: a client that pauses longer while
+            # still sending would see its connection reset and lose the answer
+            self._unset_keepalive_if_required()
             self._drain_timer = self.loop.call_later(self.drain_timeout_s, self._drain_too_slow)
 
     def _drain_too_slow(self) -> None:
@@ -165,19 +187,27 @@ class _GuardedProtocol(HttpToolsProtocol):
 
 def guarded_protocol(settings: Settings) -> type[HttpToolsProtocol]:
     """The protocol class for ``uvicorn.Config(http=...)`` with ``settings``' limits."""
-    return type("GuardedHttpToolsProtocol", (_GuardedProtocol,), {
-        "header_timeout_s": settings.header_timeout_s,
-        "max_header_bytes": settings.max_header_bytes,
-        "max_connections": settings.max_connections,
-        "drain_timeout_s": settings.body_timeout_s,
-    })
+    return type(
+        "GuardedHttpToolsProtocol",
+        (_GuardedProtocol,),
+        {
+            "header_timeout_s": settings.header_timeout_s,
+            "max_header_bytes": settings.max_header_bytes,
+            "max_connections": settings.max_connections,
+            "drain_timeout_s": settings.body_timeout_s,
+        },
+    )
 
 
 def server_options(settings: Settings) -> dict[str, Any]:
     """Keyword arguments of ``uvicorn.run`` / ``uvicorn.Config`` for ``equigspr serve``."""
     return {
-        "host": settings.host, "port": settings.port, "http": guarded_protocol(settings),
-        "log_config": None, "access_log": False, "log_level": settings.log_level.lower(),
+        "host": settings.host,
+        "port": settings.port,
+        "http": guarded_protocol(settings),
+        "log_config": None,
+        "access_log": False,
+        "log_level": settings.log_level.lower(),
         "timeout_graceful_shutdown": settings.shutdown_grace_s,
         # the backlog of connections the kernel holds before accept: past max_connections
         # new ones wait there instead of being refused

@@ -46,11 +46,12 @@ class Live:
 
 
 @contextlib.contextmanager
-def serve(engines=None, **overrides) -> Iterator[Live]:
+def serve(engines=None, uvicorn_options: dict | None = None, **overrides) -> Iterator[Live]:
     settings = make_settings(**{"log_level": "INFO", **overrides})
     app = create_app(settings, engines or oracle_engines())
     port = free_port()
     options = {**server_options(settings), "host": "127.0.0.1", "port": port, "log_level": "info"}
+    options.update(uvicorn_options or {})
     server = uvicorn.Server(uvicorn.Config(app, lifespan="on", **options))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -207,6 +208,29 @@ def test_a_client_that_expects_100_continue_is_refused_before_it_sends_its_body(
         status, _, body, _ = read_response(sock, timeout=30)
         assert status == 200, body
         assert live.app.state.budget.used == 0
+
+
+def test_a_refused_body_is_drained_past_the_keep_alive_timeout() -> None:
+    """A request refused before its body keeps its connection while the body still comes
+    (the protocol discards it), even when the client pauses longer than uvicorn's
+    keep-alive timeout: closing then would reset the connection under a client still
+    sending, which loses the 503 it was answered. The connection serves the next request,
+    and once idle it closes after the keep-alive timeout."""
+    with serve(memory_budget_bytes=10_000_000, uvicorn_options={"timeout_keep_alive": 0.5}) as live:
+        sock = live.connect()
+        length = 5_000_000
+        sock.sendall(head(length) + b"x" * 1000)
+        status, _, body, closed = read_response(sock, timeout=5)  # waits 2 s for a close
+        assert (status, error_code(body), closed) == (503, "over_capacity", False)
+        sent = 1000
+        while sent < length:  # the rest of the body, with pauses past the keep-alive timeout
+            time.sleep(0.8)
+            n = min(1_000_000, length - sent)
+            sock.sendall(b"x" * n)
+            sent += n
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        status, _, _, closed = read_response(sock, timeout=5)
+        assert (status, closed) == (200, True)  # answered, then closed once idle for 0.5 s
 
 
 def test_a_client_that_leaves_mid_body_is_a_client_close(capsys) -> None:
