@@ -6,8 +6,8 @@ that the budget is derived as in a pod, and the image's ``MALLOC_ARENA_MAX=2``,
 ``--malloc-arena-max``) on 127.0.0.1 and measures, per scenario:
 
 - ``uploads``: one hostile or large body at a time (PCD LZF bomb, PLY list before vertex,
-  ascii over the point limit, JSON with millions of keys, 64 MiB JSON / multipart
-  uploads of real scans, ...): status, seconds, the server's peak RSS growth over its
+  ascii over the point limit, JSON with millions of keys, 2 x 2M scattered points, 64 MiB
+  JSON / multipart uploads of real scans, ...): status, seconds, the server's peak RSS growth over its
   steady state (VmHWM reset through ``/proc/PID/clear_refs`` before each body), and the
   slowest ``/healthz`` answer while the body was handled;
 - ``slow``: 40 clients trickling request bodies at 1 byte/s and 10 trickling headers,
@@ -15,6 +15,9 @@ that the budget is derived as in a pod, and the image's ``MALLOC_ARENA_MAX=2``,
   latency, and how long the slow clients were kept;
 - ``overload``: 64 concurrent normal requests against ``max_in_flight`` 32: how fast a
   refusal comes, and how many are refused;
+- ``bigburst``: 32 concurrent large bodies (``--big-points`` per cloud): statuses and the
+  server's peak RSS; meanwhile requests sent with ``Expect: 100-continue``: whether they
+  are refused before sending their bodies;
 - ``scattered``: two requests of 2 x 250k points scattered over +-1e5 m, and a normal
   request sent 0.5 s after them;
 - ``load``: concurrency-32 normal requests for ``--minutes``; RSS every 10 s against the
@@ -73,9 +76,13 @@ class Server:
         full.update(env)
         full = {k: v for k, v in full.items() if v != ""}  # an empty value: leave it unset
         self.stderr = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"hostile-server-{self.port}.log", "w+")
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
-                                      "--port", str(self.port)], cwd=REPO, env=full,
-                                     stdout=subprocess.DEVNULL, stderr=self.stderr)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port)],
+            cwd=REPO,
+            env=full,
+            stdout=subprocess.DEVNULL,
+            stderr=self.stderr,
+        )
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -116,8 +123,13 @@ class Server:
 
 def normal_body() -> bytes:
     src, tgt = (read_points(DATA / p) for p in NORMAL)
-    return json.dumps({"source": encode_point_array(src, compression="zstd"),
-                       "target": encode_point_array(tgt, compression="zstd"), "profile": "outdoor"}).encode()
+    return json.dumps(
+        {
+            "source": encode_point_array(src, compression="zstd"),
+            "target": encode_point_array(tgt, compression="zstd"),
+            "profile": "outdoor",
+        }
+    ).encode()
 
 
 async def poll_health(url: str, stop: asyncio.Event, worst: list[float]) -> None:
@@ -162,8 +174,11 @@ def ply_bytes(pts: np.ndarray, extra_floats: int = 0) -> bytes:
     names = ["x", "y", "z"] + [f"f{i}" for i in range(extra_floats)]
     rec = np.zeros(len(pts), dtype=[(k, "<f4") for k in names])
     rec["x"], rec["y"], rec["z"] = pts.T
-    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
-            + "".join(f"property float {k}\n" for k in names) + "end_header\n").encode()
+    head = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
+        + "".join(f"property float {k}\n" for k in names)
+        + "end_header\n"
+    ).encode()
     buf.write(head)
     buf.write(rec.tobytes())
     return buf.getvalue()
@@ -175,8 +190,12 @@ def multipart(files: dict[str, tuple[str, bytes]], fields: dict[str, str]) -> tu
     for name, value in fields.items():
         parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode())
     for name, (filename, data) in files.items():
-        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{filename}"\r\n'
-                     f"Content-Type: application/octet-stream\r\n\r\n".encode() + data + b"\r\n")
+        parts.append(
+            f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{filename}"\r\n'
+            f"Content-Type: application/octet-stream\r\n\r\n".encode()
+            + data
+            + b"\r\n"
+        )
     parts.append(f"--{boundary}--\r\n".encode())
     return b"".join(parts), f"multipart/form-data; boundary={boundary}"
 
@@ -185,29 +204,90 @@ def upload_cases(max_points: int) -> list[tuple[str, bytes, str]]:
     """(name, body, content type), built one at a time by the caller's loop."""
     small = hp.small_request()
     cases: list[tuple[str, object]] = [
-        ("PCD binary_compressed LZF bomb, POINTS 1e8", lambda: multipart(
-            {"source": ("bomb.pcd", hp.pcd_lzf_bomb(10**8)), "target": ("t.pcd", hp.pcd_lzf_bomb(1000))}, {})),
-        ("PLY binary, 3M list rows before vertex", lambda: multipart(
-            {"source": ("l.ply", hp.ply_list_before_vertex(3_000_000)), "target": ("t.ply", hp.ply_ascii_rows(100))}, {})),
-        ("PLY ascii, 3M list rows before vertex", lambda: multipart(
-            {"source": ("l.ply", hp.ply_list_before_vertex(3_000_000, text=True)),
-             "target": ("t.ply", hp.ply_ascii_rows(100))}, {})),
-        ("PLY ascii, 10M rows (limit 2M)", lambda: multipart(
-            {"source": ("a.ply", hp.ply_ascii_rows(10_000_000)), "target": ("t.ply", hp.ply_ascii_rows(100))}, {})),
-        ("PCD ascii, 10M rows (limit 2M)", lambda: multipart(
-            {"source": ("a.pcd", hp.pcd_ascii_rows(10_000_000)), "target": ("t.ply", hp.ply_ascii_rows(100))}, {})),
+        (
+            "PCD binary_compressed LZF bomb, POINTS 1e8",
+            lambda: multipart(
+                {"source": ("bomb.pcd", hp.pcd_lzf_bomb(10**8)), "target": ("t.pcd", hp.pcd_lzf_bomb(1000))}, {}
+            ),
+        ),
+        (
+            "PLY binary, 3M list rows before vertex",
+            lambda: multipart(
+                {
+                    "source": ("l.ply", hp.ply_list_before_vertex(3_000_000)),
+                    "target": ("t.ply", hp.ply_ascii_rows(100)),
+                },
+                {},
+            ),
+        ),
+        (
+            "PLY ascii, 3M list rows before vertex",
+            lambda: multipart(
+                {
+                    "source": ("l.ply", hp.ply_list_before_vertex(3_000_000, text=True)),
+                    "target": ("t.ply", hp.ply_ascii_rows(100)),
+                },
+                {},
+            ),
+        ),
+        (
+            "PLY ascii, 10M rows (limit 2M)",
+            lambda: multipart(
+                {"source": ("a.ply", hp.ply_ascii_rows(10_000_000)), "target": ("t.ply", hp.ply_ascii_rows(100))}, {}
+            ),
+        ),
+        (
+            "PCD ascii, 10M rows (limit 2M)",
+            lambda: multipart(
+                {"source": ("a.pcd", hp.pcd_ascii_rows(10_000_000)), "target": ("t.ply", hp.ply_ascii_rows(100))}, {}
+            ),
+        ),
         ("JSON, 1.5M unknown keys", lambda: (hp.json_unknown_keys(1_500_000, small), "application/json")),
         ("JSON, 3M unknown keys", lambda: (hp.json_unknown_keys(3_000_000, small), "application/json")),
         ("JSON, arrays nested 1M deep", lambda: (hp.json_deep_nesting(1_000_000), "application/json")),
-        ("JSON, origin of 2M numbers", lambda: (json.dumps({**small, "source": {
-            **small["source"], "origin": [1.0] * 2_000_000}}).encode(), "application/json")),
-        (f"JSON 64 MB: 2 x {max_points // 10**6}M points of a real scan, float32", lambda: (json.dumps({
-            "source": encode_point_array(tiled_scan(max_points, 1)),
-            "target": encode_point_array(tiled_scan(max_points, 2)), "profile": "outdoor"}).encode(),
-            "application/json")),
-        ("multipart 64 MB: 2 PLY of 1.2M points x 7 floats", lambda: multipart(
-            {"source": ("s.ply", ply_bytes(tiled_scan(1_190_000, 3), 4)),
-             "target": ("t.ply", ply_bytes(tiled_scan(1_190_000, 4), 4))}, {"profile": "outdoor"})),
+        (
+            "JSON, origin of 2M numbers",
+            lambda: (
+                json.dumps({**small, "source": {**small["source"], "origin": [1.0] * 2_000_000}}).encode(),
+                "application/json",
+            ),
+        ),
+        (
+            f"JSON: 2 x {max_points // 10**6}M scattered points (+-1e5 m), indoor",
+            lambda: (
+                json.dumps(
+                    {
+                        "source": encode_point_array(hp.scattered_cloud(max_points, seed=3)),
+                        "target": encode_point_array(hp.scattered_cloud(max_points, seed=4)),
+                        "profile": "indoor",
+                    }
+                ).encode(),
+                "application/json",
+            ),
+        ),
+        (
+            f"JSON 64 MB: 2 x {max_points // 10**6}M points of a real scan, float32",
+            lambda: (
+                json.dumps(
+                    {
+                        "source": encode_point_array(tiled_scan(max_points, 1)),
+                        "target": encode_point_array(tiled_scan(max_points, 2)),
+                        "profile": "outdoor",
+                    }
+                ).encode(),
+                "application/json",
+            ),
+        ),
+        (
+            "multipart 64 MB: 2 PLY of 1.2M points x 7 floats",
+            lambda: multipart(
+                {
+                    "source": ("s.ply", ply_bytes(tiled_scan(1_190_000, 3), 4)),
+                    "target": ("t.ply", ply_bytes(tiled_scan(1_190_000, 4), 4)),
+                },
+                {"profile": "outdoor"},
+            ),
+        ),
     ]
     return cases  # type: ignore[return-value]
 
@@ -236,8 +316,10 @@ async def one_upload(server: Server, body: bytes, ctype: str) -> tuple[int, str,
 
 
 def scenario_uploads(server: Server, steady: int, max_points: int, only: str | None = None) -> list[str]:
-    rows = ["| body | MiB | status | code | seconds | peak RSS growth MiB | RSS after growth MiB | slowest /healthz ms |",
-            "|---|---:|---:|---|---:|---:|---:|---:|"]
+    rows = [
+        "| body | MiB | status | code | seconds | peak RSS growth MiB | RSS after growth MiB | slowest /healthz ms |",
+        "|---|---:|---:|---|---:|---:|---:|---:|",
+    ]
     for name, build in upload_cases(max_points):
         if only and not re.search(only, name):
             continue
@@ -245,8 +327,10 @@ def scenario_uploads(server: Server, steady: int, max_points: int, only: str | N
         server.reset_peak()
         status, code, seconds, worst = asyncio.run(one_upload(server, body, ctype))
         mem = server.status()
-        rows.append(f"| {name} | {len(body) / MiB:.1f} | {status} | {code} | {seconds:.2f} | "
-                    f"{(mem['VmHWM'] - steady) / MiB:.0f} | {(mem['VmRSS'] - steady) / MiB:.0f} | {worst * 1e3:.0f} |")
+        rows.append(
+            f"| {name} | {len(body) / MiB:.1f} | {status} | {code} | {seconds:.2f} | "
+            f"{(mem['VmHWM'] - steady) / MiB:.0f} | {(mem['VmRSS'] - steady) / MiB:.0f} | {worst * 1e3:.0f} |"
+        )
         print(rows[-1], file=sys.stderr)
         del body
     return rows
@@ -272,7 +356,7 @@ async def trickle(port: int, head: bytes, body: bytes, rate_s: float, results: l
         data = body
         i = 0
         while time.perf_counter() - t0 < limit_s and i < len(data):
-            writer.write(data[i:i + 1])
+            writer.write(data[i : i + 1])
             i += 1
             await writer.drain()
             try:
@@ -289,16 +373,19 @@ async def trickle(port: int, head: bytes, body: bytes, rate_s: float, results: l
 
 
 async def slow_run(server: Server, body: bytes, clients: int, header_clients: int, seconds: float) -> dict:
-    head = (f"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-            f"Content-Length: {len(body)}\r\n\r\n").encode()
+    head = (
+        f"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n"
+    ).encode()
     results: list = []
     header_results: list = []
     stop = asyncio.Event()
     worst = [0.0]
     poller = asyncio.create_task(poll_health(server.url, stop, worst))
     tasks = [asyncio.create_task(trickle(server.port, head, body, 1.0, results, seconds)) for _ in range(clients)]
-    tasks += [asyncio.create_task(trickle(server.port, b"", head, 1.0, header_results, seconds))
-              for _ in range(header_clients)]
+    tasks += [
+        asyncio.create_task(trickle(server.port, b"", head, 1.0, header_results, seconds))
+        for _ in range(header_clients)
+    ]
     await asyncio.sleep(3)
     normal: list[tuple[int, float]] = []
     async with httpx.AsyncClient(base_url=server.url, timeout=120) as c:
@@ -328,13 +415,16 @@ def scenario_slow(server: Server, body: bytes, seconds: float) -> list[str]:
     res = asyncio.run(slow_run(server, body, 40, 10, seconds))
     statuses = [s for s, _ in res["normal"]]
     lat = sorted(t for _, t in res["normal"])
-    rows = ["| what | result |", "|---|---|",
-            f"| normal requests during the run | {len(statuses)}: {statuses.count(200)} x 200, "
-            f"{sum(1 for s in statuses if s != 200)} other ({sorted(set(statuses))}) |",
-            f"| normal latency p50 / max | {np.percentile(lat, 50) * 1e3:.0f} / {lat[-1] * 1e3:.0f} ms |",
-            f"| 40 body tricklers (1 byte/s) | {summarise_outcomes(res['slow'])} |",
-            f"| 10 header tricklers (1 byte/s) | {summarise_outcomes(res['headers'])} |",
-            f"| slowest /healthz meanwhile | {res['health'] * 1e3:.0f} ms |"]
+    rows = [
+        "| what | result |",
+        "|---|---|",
+        f"| normal requests during the run | {len(statuses)}: {statuses.count(200)} x 200, "
+        f"{sum(1 for s in statuses if s != 200)} other ({sorted(set(statuses))}) |",
+        f"| normal latency p50 / max | {np.percentile(lat, 50) * 1e3:.0f} / {lat[-1] * 1e3:.0f} ms |",
+        f"| 40 body tricklers (1 byte/s) | {summarise_outcomes(res['slow'])} |",
+        f"| 10 header tricklers (1 byte/s) | {summarise_outcomes(res['headers'])} |",
+        f"| slowest /healthz meanwhile | {res['health'] * 1e3:.0f} ms |",
+    ]
     return rows
 
 
@@ -343,21 +433,26 @@ def scenario_slow(server: Server, body: bytes, seconds: float) -> list[str]:
 # ------------------------------------------------------------------------------------
 
 
-async def burst(url: str, body: bytes, n: int) -> list[tuple[int, float]]:
+async def burst(url: str, body: bytes, n: int, failures: list[str] | None = None) -> list[tuple[int, float]]:
+    """``n`` concurrent POSTs of ``body``: (status, seconds) each; status 0 for a transport
+    error, whose exception name goes to ``failures``."""
     limits = httpx.Limits(max_connections=n + 4, max_keepalive_connections=n + 4)
     async with httpx.AsyncClient(base_url=url, timeout=300, limits=limits) as c:
+
         async def one() -> tuple[int, float]:
             t0 = time.perf_counter()
             try:
                 r = await c.post("/register", content=body, headers={"content-type": "application/json"})
                 return r.status_code, time.perf_counter() - t0
-            except httpx.HTTPError:
+            except httpx.HTTPError as exc:
+                if failures is not None:
+                    failures.append(f"{type(exc).__name__}: {exc}"[:120])
                 return 0, time.perf_counter() - t0
+
         return await asyncio.gather(*(one() for _ in range(n)))
 
 
-def scenario_overload(server: Server, body: bytes) -> list[str]:
-    res = asyncio.run(burst(server.url, body, 64))
+def status_rows(res: list[tuple[int, float]]) -> list[str]:
     rows = ["| status | count | latency p50 ms | latency max ms |", "|---:|---:|---:|---:|"]
     for status in sorted({s for s, _ in res}):
         lat = [t * 1e3 for s, t in res if s == status]
@@ -365,8 +460,94 @@ def scenario_overload(server: Server, body: bytes) -> list[str]:
     return rows
 
 
+def scenario_overload(server: Server, body: bytes) -> list[str]:
+    failures: list[str] = []
+    rows = status_rows(asyncio.run(burst(server.url, body, 64, failures)))
+    return rows + ([f"\nTransport errors: {failures}"] if failures else [])
+
+
+async def expect_probe(port: int, body: bytes) -> tuple[int, float, bool]:
+    """One request sent as curl sends a large body (``Expect: 100-continue``): (final
+    status, seconds from its headers to the first answer, whether its body was sent)."""
+    head = (
+        f"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(body)}\r\nExpect: 100-continue\r\n\r\n"
+    ).encode()
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        t0 = time.perf_counter()
+        writer.write(head)
+        await writer.drain()
+        line = await asyncio.wait_for(reader.readline(), 300)
+        first = time.perf_counter() - t0
+        sent = False
+        if line.split()[1:2] == [b"100"]:
+            await reader.readline()  # the blank line after 100 Continue
+            writer.write(body)
+            await writer.drain()
+            sent = True
+            line = await asyncio.wait_for(reader.readline(), 300)
+        return int(line.split()[1]), first, sent
+    finally:
+        writer.close()
+
+
+async def bigburst_run(url: str, port: int, body: bytes, failures: list[str]) -> tuple[list, list]:
+    async def probes() -> list:
+        await asyncio.sleep(2)  # the burst's first bodies hold the budget
+        out = []
+        for _ in range(8):
+            out.append(await expect_probe(port, body))
+            await asyncio.sleep(0.5)
+        return out
+
+    return await asyncio.gather(burst(url, body, 32, failures), probes())
+
+
+def big_body(points: int) -> bytes:
+    """JSON of two real scans tiled to ``points`` each, float32 uncompressed."""
+    return json.dumps(
+        {
+            "source": encode_point_array(tiled_scan(points, 5)),
+            "target": encode_point_array(tiled_scan(points, 6)),
+            "profile": "outdoor",
+        }
+    ).encode()
+
+
+def scenario_bigburst(server: Server, steady: int, points: int) -> list[str]:
+    """32 concurrent large bodies (issue 15 measured 3.1 GiB, kept, for 32 x 31 MiB), and
+    meanwhile requests that send ``Expect: 100-continue``, as curl does for large bodies."""
+    body = big_body(points)
+    server.reset_peak()
+    failures: list[str] = []
+    res, probes = asyncio.run(bigburst_run(server.url, server.port, body, failures))
+    time.sleep(1.0)
+    mem = server.status()
+    rows = [
+        f"32 clients at once, each a {len(body) / MiB:.1f} MiB JSON body (2 x {points:,} points of a real "
+        f"scan, float32): server peak RSS {mem['VmHWM'] / MiB:.0f} MiB ({(mem['VmHWM'] - steady) / MiB:.0f} "
+        f"over the steady state), {mem['VmRSS'] / MiB:.0f} MiB a second after the last answer.",
+        "",
+        *status_rows(res),
+        *([f"\nTransport errors: {failures}"] if failures else []),
+        "",
+        "Meanwhile, 8 of the same requests sent with `Expect: 100-continue`, one every 0.5 s from 2 s after the "
+        "burst began:",
+        "",
+        "| final status | count | headers to first answer ms (p50 / max) | bodies sent |",
+        "|---:|---:|---:|---:|",
+    ]
+    for status in sorted({s for s, _, _ in probes}):
+        first = [t * 1e3 for s, t, _ in probes if s == status]
+        sent = sum(1 for s, _, b in probes if s == status and b)
+        rows.append(f"| {status} | {len(first)} | {np.percentile(first, 50):.0f} / {max(first):.0f} | {sent} |")
+    return rows
+
+
 async def scattered_run(url: str, hostile: bytes, normal: bytes) -> list[tuple[str, int, float, str]]:
     async with httpx.AsyncClient(base_url=url, timeout=900) as c:
+
         async def one(name: str, body: bytes, delay: float) -> tuple[str, int, float, str]:
             await asyncio.sleep(delay)
             t0 = time.perf_counter()
@@ -377,20 +558,26 @@ async def scattered_run(url: str, hostile: bytes, normal: bytes) -> list[tuple[s
                 return name, code, time.perf_counter() - t0, stages
             except httpx.HTTPError as exc:
                 return name, type(exc).__name__, time.perf_counter() - t0, ""
+
         stop = asyncio.Event()
         worst = [0.0]
         poller = asyncio.create_task(poll_health(url, stop, worst))
-        res = await asyncio.gather(one("hostile 1", hostile, 0), one("hostile 2", hostile, 0),
-                                   one("normal (sent 0.5 s later)", normal, 0.5))
+        res = await asyncio.gather(
+            one("hostile 1", hostile, 0), one("hostile 2", hostile, 0), one("normal (sent 0.5 s later)", normal, 0.5)
+        )
         stop.set()
         await poller
         return [*res, ("slowest /healthz meanwhile", "", worst[0], "")]
 
 
 def scenario_scattered(server: Server, normal: bytes) -> list[str]:
-    hostile = json.dumps({"source": encode_point_array(hp.scattered_cloud(250_000, seed=1)),
-                          "target": encode_point_array(hp.scattered_cloud(250_000, seed=2)),
-                          "profile": "indoor"}).encode()
+    hostile = json.dumps(
+        {
+            "source": encode_point_array(hp.scattered_cloud(250_000, seed=1)),
+            "target": encode_point_array(hp.scattered_cloud(250_000, seed=2)),
+            "profile": "indoor",
+        }
+    ).encode()
     res = asyncio.run(scattered_run(server.url, hostile, normal))
     rows = ["| request | status | seconds | server stages ms |", "|---|---|---:|---|"]
     rows += [f"| {n} | {s} | {t:.2f} | {st} |" for n, s, t, st in res]
@@ -403,6 +590,7 @@ async def load_run(server: Server, body: bytes, minutes: float, limit: int) -> l
     counts: dict[int, int] = {}
     samples: list[tuple[float, int, int]] = []
     async with httpx.AsyncClient(base_url=server.url, timeout=300, limits=limits) as c:
+
         async def worker() -> None:
             while time.perf_counter() < stop:
                 try:
@@ -426,22 +614,40 @@ async def load_run(server: Server, body: bytes, minutes: float, limit: int) -> l
         if inside:
             rows.append(f"| {lo / 60:.0f}-{hi / 60:.0f} | {max(r for r, _ in inside) / MiB:.0f} | {inside[-1][1]} |")
     peak = server.status()["VmHWM"]
-    rows.append(f"\nRequests by status: {dict(sorted(counts.items()))}; peak RSS (VmHWM) {peak / MiB:.0f} MiB "
-                f"against the limit of {limit / MiB:.0f} MiB.")
+    rows.append(
+        f"\nRequests by status: {dict(sorted(counts.items()))}; peak RSS (VmHWM) {peak / MiB:.0f} MiB "
+        f"against the limit of {limit / MiB:.0f} MiB."
+    )
     return rows
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenarios", default="uploads,slow,overload,scattered",
-                    help="comma-separated: uploads, slow, overload, scattered, load")
-    ap.add_argument("--memory-limit", type=int, default=2 * 1024**3,
-                    help="the container memory limit the server is told (EQUIGSPR_MEMORY_LIMIT_BYTES)")
+    ap.add_argument(
+        "--scenarios",
+        default="uploads,slow,overload,scattered",
+        help="comma-separated: uploads, slow, overload, bigburst, scattered, load",
+    )
+    ap.add_argument(
+        "--memory-limit",
+        type=int,
+        default=2 * 1024**3,
+        help="the container memory limit the server is told (EQUIGSPR_MEMORY_LIMIT_BYTES)",
+    )
     ap.add_argument("--slow-seconds", type=float, default=40.0)
+    ap.add_argument(
+        "--big-points",
+        type=int,
+        default=1_000_000,
+        help="bigburst: points per cloud of each body (1M: a 30.5 MiB body)",
+    )
     ap.add_argument("--minutes", type=float, default=30.0, help="length of the load scenario")
     ap.add_argument("--only", help="uploads: only the bodies whose name matches this regular expression")
-    ap.add_argument("--malloc-arena-max", default="2",
-                    help="MALLOC_ARENA_MAX of the server (the image's 2; '' leaves glibc's default)")
+    ap.add_argument(
+        "--malloc-arena-max",
+        default="2",
+        help="MALLOC_ARENA_MAX of the server (the image's 2; '' leaves glibc's default)",
+    )
     args = ap.parse_args()
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
 
@@ -455,16 +661,22 @@ def main() -> int:
         asyncio.run(burst(server.url, body, 4))  # warm: the heap grows to its working size
         asyncio.run(burst(server.url, body, 4))
         steady = server.status()["VmRSS"]
-        out.append(f"Server RSS in steady state (after 8 normal requests): {steady / MiB:.0f} MiB; "
-                   f"memory limit told: {args.memory_limit / MiB:.0f} MiB; MALLOC_ARENA_MAX "
-                   f"{args.malloc_arena_max or 'unset'}.\n")
+        out.append(
+            f"Server RSS in steady state (after 8 normal requests): {steady / MiB:.0f} MiB; "
+            f"memory limit told: {args.memory_limit / MiB:.0f} MiB; MALLOC_ARENA_MAX "
+            f"{args.malloc_arena_max or 'unset'}.\n"
+        )
         for name in scenarios:
             t0 = time.perf_counter()
             if name == "uploads":
-                out += ["### Hostile and large uploads (one at a time)", ""] + scenario_uploads(server, steady, max_points, args.only)
+                out += ["### Hostile and large uploads (one at a time)", ""] + scenario_uploads(
+                    server, steady, max_points, args.only
+                )
             elif name == "slow":
                 out += ["### 40 slow bodies and 10 slow headers, normal requests meanwhile", ""]
                 out += scenario_slow(server, body, args.slow_seconds)
+            elif name == "bigburst":
+                out += ["### 32 concurrent large bodies", ""] + scenario_bigburst(server, steady, args.big_points)
             elif name == "overload":
                 out += ["### 64 concurrent normal requests", ""] + scenario_overload(server, body)
             elif name == "scattered":
@@ -481,11 +693,15 @@ def main() -> int:
     finally:
         server.stop()
     tracebacks = log.count("Traceback")
-    print(f"## Hostile clients ({os.cpu_count()} CPUs, load average before {load_before[0]:.1f} / "
-          f"{load_before[1]:.1f} / {load_before[2]:.1f}, after {os.getloadavg()[0]:.1f}; shared machine)\n")
+    print(
+        f"## Hostile clients ({os.cpu_count()} CPUs, load average before {load_before[0]:.1f} / "
+        f"{load_before[1]:.1f} / {load_before[2]:.1f}, after {os.getloadavg()[0]:.1f}; shared machine)\n"
+    )
     print("\n".join(out))
-    print(f"Server log: {tracebacks} tracebacks, {log.count('unhandled error')} 'unhandled error', "
-          f"{log.count('Exception in ASGI application')} 'Exception in ASGI application'.")
+    print(
+        f"Server log: {tracebacks} tracebacks, {log.count('unhandled error')} 'unhandled error', "
+        f"{log.count('Exception in ASGI application')} 'Exception in ASGI application'."
+    )
     return 0
 
 
