@@ -200,7 +200,18 @@ def multipart(files: dict[str, tuple[str, bytes]], fields: dict[str, str]) -> tu
     return b"".join(parts), f"multipart/form-data; boundary={boundary}"
 
 
-def upload_cases(max_points: int) -> list[tuple[str, bytes, str]]:
+def scattered_body(n: int, profile: str, seeds: tuple[int, int]) -> bytes:
+    """JSON of two clouds of ``n`` scattered points; ``profile`` "none" leaves it out (inferred)."""
+    req = {
+        "source": encode_point_array(hp.scattered_cloud(n, seed=seeds[0])),
+        "target": encode_point_array(hp.scattered_cloud(n, seed=seeds[1])),
+    }
+    if profile != "none":
+        req["profile"] = profile
+    return json.dumps(req).encode()
+
+
+def upload_cases(max_points: int, scattered_profile: str = "indoor") -> list[tuple[str, bytes, str]]:
     """(name, body, content type), built one at a time by the caller's loop."""
     small = hp.small_request()
     cases: list[tuple[str, object]] = [
@@ -253,17 +264,8 @@ def upload_cases(max_points: int) -> list[tuple[str, bytes, str]]:
             ),
         ),
         (
-            f"JSON: 2 x {max_points // 10**6}M scattered points (+-1e5 m), indoor",
-            lambda: (
-                json.dumps(
-                    {
-                        "source": encode_point_array(hp.scattered_cloud(max_points, seed=3)),
-                        "target": encode_point_array(hp.scattered_cloud(max_points, seed=4)),
-                        "profile": "indoor",
-                    }
-                ).encode(),
-                "application/json",
-            ),
+            f"JSON: 2 x {max_points // 10**6}M scattered points (+-1e5 m), profile {scattered_profile}",
+            lambda: (scattered_body(max_points, scattered_profile, (3, 4)), "application/json"),
         ),
         (
             f"JSON 64 MB: 2 x {max_points // 10**6}M points of a real scan, float32",
@@ -315,12 +317,14 @@ async def one_upload(server: Server, body: bytes, ctype: str) -> tuple[int, str,
     return status, code, seconds, worst[0]
 
 
-def scenario_uploads(server: Server, steady: int, max_points: int, only: str | None = None) -> list[str]:
+def scenario_uploads(
+    server: Server, steady: int, max_points: int, only: str | None = None, scattered_profile: str = "indoor"
+) -> list[str]:
     rows = [
         "| body | MiB | status | code | seconds | peak RSS growth MiB | RSS after growth MiB | slowest /healthz ms |",
         "|---|---:|---:|---|---:|---:|---:|---:|",
     ]
-    for name, build in upload_cases(max_points):
+    for name, build in upload_cases(max_points, scattered_profile):
         if only and not re.search(only, name):
             continue
         body, ctype = build()
@@ -570,14 +574,8 @@ async def scattered_run(url: str, hostile: bytes, normal: bytes) -> list[tuple[s
         return [*res, ("slowest /healthz meanwhile", "", worst[0], "")]
 
 
-def scenario_scattered(server: Server, normal: bytes) -> list[str]:
-    hostile = json.dumps(
-        {
-            "source": encode_point_array(hp.scattered_cloud(250_000, seed=1)),
-            "target": encode_point_array(hp.scattered_cloud(250_000, seed=2)),
-            "profile": "indoor",
-        }
-    ).encode()
+def scenario_scattered(server: Server, normal: bytes, profile: str = "indoor") -> list[str]:
+    hostile = scattered_body(250_000, profile, (1, 2))
     res = asyncio.run(scattered_run(server.url, hostile, normal))
     rows = ["| request | status | seconds | server stages ms |", "|---|---|---:|---|"]
     rows += [f"| {n} | {s} | {t:.2f} | {st} |" for n, s, t, st in res]
@@ -636,6 +634,12 @@ def main() -> int:
     )
     ap.add_argument("--slow-seconds", type=float, default=40.0)
     ap.add_argument(
+        "--scattered-profile",
+        default="indoor",
+        choices=["indoor", "outdoor", "none"],
+        help="profile of the scattered-point requests (none: left out, the server infers it)",
+    )
+    ap.add_argument(
         "--big-points",
         type=int,
         default=1_000_000,
@@ -670,7 +674,7 @@ def main() -> int:
             t0 = time.perf_counter()
             if name == "uploads":
                 out += ["### Hostile and large uploads (one at a time)", ""] + scenario_uploads(
-                    server, steady, max_points, args.only
+                    server, steady, max_points, args.only, args.scattered_profile
                 )
             elif name == "slow":
                 out += ["### 40 slow bodies and 10 slow headers, normal requests meanwhile", ""]
@@ -680,8 +684,12 @@ def main() -> int:
             elif name == "overload":
                 out += ["### 64 concurrent normal requests", ""] + scenario_overload(server, body)
             elif name == "scattered":
-                out += ["### Two scattered-point requests (2 x 250k points, +-1e5 m) and a normal one", ""]
-                out += scenario_scattered(server, body)
+                out += [
+                    f"### Two scattered-point requests (2 x 250k points, +-1e5 m, profile "
+                    f"{args.scattered_profile}) and a normal one",
+                    "",
+                ]
+                out += scenario_scattered(server, body, args.scattered_profile)
             elif name == "load":
                 out += [f"### Concurrency 32, normal pairs, {args.minutes:g} minutes", ""]
                 out += asyncio.run(load_run(server, body, args.minutes, args.memory_limit))
