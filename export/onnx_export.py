@@ -31,7 +31,7 @@ Split files (speed, CPU). Beside ``NAME.onnx`` the export writes ``NAME.encoder.
 ``source_H``, ``target_H``; Procrustes head: ``source_points``, ``target_points``,
 ``source_features``, ``target_features``; -> ``quaternion``, ``translation``): the same
 network cut after the encoder, so that
-``model.engine.onnx_engine.OnnxEngine`` can run the source and target encoders (97 % of the work)
+``model.engine.onnx_engine.OnnxEngine`` can run the source and target encoders (most of the work)
 as two concurrent onnxruntime calls, one per core, which onnxruntime does not do for
 one graph on CPU (ORT_PARALLEL ran every node on one thread, measured). All three files
 carry the same ``metadata_props`` plus ``split_id`` (a fresh id per export; the engine

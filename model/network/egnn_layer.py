@@ -47,8 +47,8 @@ is never built and the bias is added per node; W_s s_ik is accumulated onto the 
 term in the same Gemm (addmm, s stored component-first (7, E) so it is built by plain
 block copies). phi_x runs as one Gemm with the edges as columns, (4, C) x (C, E): its
 output is already component-first, so the coefficients and the attention logits are
-contiguous rows (a Gather of the 4th column of an (E, 4) tensor was 1 ms per layer in
-onnxruntime). Every edge tensor is slot-major, (k, M, ...) with M = B * N
+contiguous rows (a Gather of the 4th column of an (E, 4) tensor is slow in onnxruntime;
+``docs/latency.md``, graph kernels). Every edge tensor is slot-major, (k, M, ...) with M = B * N
 (:class:`~model.network.graph.SlotGraph`): node terms broadcast over contiguous blocks
 and means over the neighbours are one MatMul. Geometry works on vectors stored as
 tuples of component planes (:mod:`.frames`, ``vec_``).

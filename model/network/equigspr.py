@@ -207,7 +207,7 @@ class OnnxEncoderWrapper(nn.Module):
     :class:`OnnxWrapper` (descriptors for a model with supplied descriptors).
 
     With :class:`OnnxHeadWrapper` it splits the exported network in two, so that the
-    source and target encoders (97 % of the work) can run as two concurrent
+    source and target encoders (most of the work) can run as two concurrent
     onnxruntime calls on two cores. onnxruntime's own ORT_PARALLEL mode does not do
     this on CPU: every node of two independent branches ran on one thread. Encoding
     each cloud separately is the same function as the siamese batch of

@@ -26,14 +26,14 @@ row meets its neighbours (which have similar ranges) in a long run of ever close
 and re-heapifies at almost every one of them. The candidates are therefore scanned in a
 fixed pseudo-random order (column j holds point (j * a) mod N, a coprime to N near
 N / golden ratio) and the indices mapped back: the same neighbours, sorted the same way,
-with 2x cheaper TopK in onnxruntime and PyTorch on real scans.
+with a cheaper TopK in onnxruntime and PyTorch on real scans (``docs/latency.md``, graph kernels).
 
 Slot-major layout (the network's hot path, :class:`SlotGraph`). Edge tensors are stored
 (k, M, ...) with M = B * N: slot j of every node is one contiguous block. Broadcasting a
 node tensor (M, C) or (3, 1, M) over the slots is then a loop over k large contiguous
-blocks (onnxruntime's broadcast over a trailing axis of k = 16 costs 3x more), and a mean
-over the slots is one (1, k) x (k, M * C) MatMul, 5x cheaper than a batched
-(1, k) x (k, C) MatMul per node.
+blocks (onnxruntime's broadcast over a trailing axis of k = 16 is slower), and a mean
+over the slots is one (1, k) x (k, M * C) MatMul, cheaper than a batched
+(1, k) x (k, C) MatMul per node (measurements: ``docs/latency.md``, graph kernels).
 """
 
 from __future__ import annotations
@@ -199,13 +199,13 @@ def _nearest_others(
       group minima is the distance of one of k + 1 distinct candidates, so at least k + 1
       candidates lie within it, and the ceiling sits just above it. The k + 1 nearest
       keep their exact distances: the same neighbours, with the TopK and its bound
-      together about 30 % cheaper on KITTI scans (``docs/latency.md``).
+      together cheaper on KITTI scans (``docs/latency.md``, graph kernels).
     The returned distances are clipped too. Coordinates must be finite (the service drops
     non-finite points): a NaN reaches every row's bound in PyTorch's reductions.
 
     Both select the same neighbours up to the order of exactly tied distances. Sorted by
     increasing distance unless ``ordered=False``, which lets the exported TopK skip its
-    final sort (12 % of its time in onnxruntime; PyTorch's sorts for free and stays sorted).
+    final sort (a share of its time in onnxruntime; PyTorch's sorts for free and stays sorted).
     """
     n_int = _static_int(x.shape[1])
     if k >= n_int:  # also while tracing: the padded export would otherwise hide it
@@ -312,7 +312,7 @@ def gather_neighbours_cf(t: Tensor, idx: Tensor) -> Tensor:
 
     For 3-vectors stored as (3, B, N) (see ``model.network.frames``). Implemented as a
     row Gather of the (B*N, C) table followed by a transpose: onnxruntime's Gather along
-    a non-leading axis copies element by element and was 2.5x slower.
+    a non-leading axis copies element by element (slower; ``docs/latency.md``, graph kernels).
     """
     c, n = t.shape[0], t.shape[2]
     m, k = idx.shape[1], idx.shape[2]
@@ -421,8 +421,8 @@ def gather_slots_cf(cols: Tensor, graph: SlotGraph) -> tuple[Tensor, Tensor, Ten
     """Neighbour 3-vectors as a tuple of components: cols (3, M) -> 3 x (k, M).
 
     One element gather along the node axis, with the slot index expanded to (3, k * M)
-    once per graph (``graph.cache``): a GatherElements in onnxruntime, 4x cheaper than a
-    row Gather of (M, 3) plus a transpose there (its Gather pays ~9 ns per index whatever
+    once per graph (``graph.cache``): a GatherElements in onnxruntime, cheaper than a
+    row Gather of (M, 3) plus a transpose there (its Gather pays per index whatever
     the row width, and copies element by element along a non-leading axis; profile in
     ``docs/latency.md``). Exact (a gather), so eager and export agree bit for bit.
     """
@@ -438,7 +438,7 @@ def slot_mean(values: Tensor, graph: SlotGraph, width: int | None = None) -> Ten
     One (1, k) x (k, M * C) MatMul. With a mask the values are first multiplied by the
     weights expanded to (k, M, C), built once per width and forward as a rank-1 product
     (E, 1) x (1, C) (exact: w * 1) and kept in ``graph.cache`` (onnxruntime's Expand and
-    broadcasting Mul over a trailing axis are 5x slower). ``width`` = C as a Python int
+    broadcasting Mul over a trailing axis are slower; ``docs/latency.md``). ``width`` = C as a Python int
     (the cache key; while tracing, sizes are tensors).
     """
     k = graph.k
