@@ -99,11 +99,12 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
         out = pipe.infer(engines[case.profile], prepared)
         t2 = time.perf_counter()
         pair = prepared.pair
-        tree = cKDTree(pair.target.voxels)
+        tree = cKDTree(pair.target.voxels)  # the metrics' (caller's frame)
+        local_tree = tree if not pair.target.frame_origin.any() else cKDTree(pair.target.local_voxels)
         for method in methods:
             solver, _, icp = method.partition("+")
-            # each method computes its own target normals (timed); the tree is shared
-            cache = PairCache(pair, submit, tree=tree)
+            # each method computes its own target normals (timed); the pipeline's tree (local frame) is shared
+            cache = PairCache(pair, submit, tree=local_tree)
             t3 = time.perf_counter()
             try:
                 res = pipe.finish(prepared, out, Options(solver, bool(icp), min_fitness=0.0), cache=cache)

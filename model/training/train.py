@@ -103,6 +103,7 @@ class State:
     best: float
     rng: np.random.Generator
     pool_size: int = 0
+    elapsed_s: float = 0.0  #: training wall time over every resumed segment (the log's time_s)
 
 
 def build_model(cfg: TrainConfig) -> tuple[EquiGSPR, torch.optim.Optimizer]:
@@ -118,6 +119,7 @@ def resume(cfg: TrainConfig, net: EquiGSPR, opt: torch.optim.Optimizer, last: Pa
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         state.step, state.best = ckpt["step"], ckpt.get("best", -1.0)
+        state.elapsed_s = float(ckpt.get("elapsed_s", 0.0))
         state.rng.bit_generator.state = ckpt["rng"]
         torch.set_rng_state(ckpt["torch_rng"])
         print(f"resumed from {last} at step {state.step} (best {state.best:.3f})", flush=True)
@@ -132,7 +134,7 @@ def save_checkpoint(path: Path, net: EquiGSPR, opt: torch.optim.Optimizer, cfg: 
         "rng": state.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
         "network_config": net.config.model_dump(mode="json"), "train_config": cfg.model_dump(mode="json"),
         "config_digest": cfg.digest(), "git_commit": git_commit(), "metrics": metrics or {},
-        "profile": cfg.profile, "data": cfg.data, "pool_size": state.pool_size,
+        "profile": cfg.profile, "data": cfg.data, "pool_size": state.pool_size, "elapsed_s": state.elapsed_s,
     }, tmp)
     os.replace(tmp, path)
 
@@ -343,22 +345,69 @@ def _open_log(path: Path, fresh: bool):
     return log_f, writer
 
 
+# --- 5. the loop ---------------------------------------------------------------------
+
+class Run:
+    """One training run's output folder, log and clock: what the loop's steps write to."""
+
+    def __init__(self, cfg: TrainConfig, out: Path, state: State, progress: bool):
+        self.cfg, self.out, self.state = cfg, out, state
+        self.last, self.best_path, self.log_path = out / "last.pt", out / "best.pt", out / "log.csv"
+        self.log_f, self.writer = _open_log(self.log_path, fresh=state.step == 0)
+        self._t0, self._elapsed0 = time.time(), state.elapsed_s
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=cfg.steps, initial=state.step, desc=f"train {cfg.profile}")
+
+    def tick(self) -> float:
+        """Seconds of training so far, over every resumed segment."""
+        self.state.elapsed_s = self._elapsed0 + time.time() - self._t0
+        return round(self.state.elapsed_s, 1)
+
+    def log(self, row: dict) -> None:
+        self.writer.writerow({"time_s": self.tick(), **row})
+        self.log_f.flush()
+
+    def close(self) -> None:
+        self.log_f.close()
+        if self.bar is not None:
+            self.bar.close()
+
+
+def log_train(run: Run, step: int, terms: dict[str, float], pool_size: int) -> None:
+    """Progress bar, and every ``log_every`` steps a ``train`` row."""
+    if run.bar is not None:
+        run.bar.update(1)
+        run.bar.set_postfix(loss=f"{terms['total']:.3f}", facc=f"{terms['feature_acc']:.2f}")
+    if step % run.cfg.log_every == 0:
+        run.log({"kind": "train", "step": step, "lr": lr_at(run.cfg, step), "pool_size": pool_size, **terms})
+
+
+def validate_and_keep_best(run: Run, net: EquiGSPR, opt: torch.optim.Optimizer, val_batches: list[Batch]) -> None:
+    """A ``val`` row; ``best.pt`` when the best of the three pose paths' recall (ties
+    broken by the inlier share) beats every earlier validation; the curves redrawn."""
+    state = run.state
+    m = validate(net, val_batches, run.cfg.profile)
+    run.log({"kind": "val", "step": state.step, **m})
+    print(f"step {state.step}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items()), flush=True)
+    score = max(m["regression_rr"], m["correspondence_rr"], m["procrustes_rr"]) + 1e-3 * m["inlier_ratio"]
+    if score > state.best:
+        state.best = score
+        save_checkpoint(run.best_path, net, opt, run.cfg, state, m)
+    plot_log(run.log_path, run.out / "curve.png")
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> Path:
     """Run (or resume) training; returns the path of the best checkpoint."""
     out = prepare_run(cfg)
     net, opt = build_model(cfg)
-    last, best_path = out / "last.pt", out / "best.pt"
-    state = resume(cfg, net, opt, last)
+    state = resume(cfg, net, opt, out / "last.pt")
     pool, val_batches = load_pools(cfg)
     state.pool_size = len(pool)
-    log_f, writer = _open_log(out / "log.csv", fresh=state.step == 0)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.steps, initial=state.step, desc=f"train {cfg.profile}")
+    run = Run(cfg, out, state, progress)
     net.train()
-    t_start = time.time()
     mode = rotation_mode(cfg)
     while state.step < cfg.steps:
         for g in opt.param_groups:
@@ -366,32 +415,17 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         idx = state.rng.integers(0, len(pool), cfg.batch_size)
         terms = train_step(cfg, net, opt, augment_batch(pool, idx, state.rng, mode, cfg.max_tilt_deg, cfg.jitter_m))
         state.step += 1
-        step = state.step
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{terms['total']:.3f}", facc=f"{terms['feature_acc']:.2f}")
-        if step % cfg.log_every == 0:
-            writer.writerow({"kind": "train", "step": step, "time_s": round(time.time() - t_start, 1),
-                             "lr": lr_at(cfg, step), "pool_size": len(pool), **terms})
-            log_f.flush()
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            m = validate(net, val_batches, cfg.profile)
-            writer.writerow({"kind": "val", "step": step, "time_s": round(time.time() - t_start, 1), **m})
-            log_f.flush()
-            print(f"step {step}: " + ", ".join(f"{k}={v:.3f}" for k, v in m.items()), flush=True)
-            score = max(m["regression_rr"], m["correspondence_rr"], m["procrustes_rr"]) + 1e-3 * m["inlier_ratio"]
-            if score > state.best:
-                state.best = score
-                save_checkpoint(best_path, net, opt, cfg, state, m)
-            plot_log(out / "log.csv", out / "curve.png")
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            save_checkpoint(last, net, opt, cfg, state)
+        step, final = state.step, state.step == cfg.steps
+        log_train(run, step, terms, len(pool))
+        if step % cfg.val_every == 0 or final:
+            validate_and_keep_best(run, net, opt, val_batches)
+        if step % cfg.checkpoint_every == 0 or final:
+            run.tick()
+            save_checkpoint(run.last, net, opt, cfg, state)
         if cfg.pool_dir is not None and step % cfg.pool_reload_every == 0:
             pool = train_pool(cfg)
             state.pool_size = len(pool)
-    log_f.close()
-    if bar is not None:
-        bar.close()
-    if not best_path.exists():
-        save_checkpoint(best_path, net, opt, cfg, state)
-    return best_path
+    run.close()
+    if not run.best_path.exists():
+        save_checkpoint(run.best_path, net, opt, cfg, state)
+    return run.best_path
