@@ -3,7 +3,8 @@
 ``load_points`` gives the (n, 3) float32 array the wire carries; ``load_points64`` keeps
 LAS / LAZ coordinates in float64 so that ``shared_offset`` / ``uncentre`` can move a pair
 in map coordinates near the origin before it is narrowed to float32, and move the pose
-back after. ``encode_points`` / ``decode_points`` are the ``PointArray`` codec (the
+back after; ``load_points_exact`` gives each cloud at the precision its source holds (what
+the in-process pipeline takes: it voxelises in the pair's local frame in float64). ``encode_points`` / ``decode_points`` are the ``PointArray`` codec (the
 service's own, ``service.codecs``). ``zstandard`` / ``lz4`` are imported only when that
 compression is used.
 """
@@ -30,6 +31,7 @@ __all__ = [
     "RECENTRE_ABOVE_M",
     "load_points",
     "load_points64",
+    "load_points_exact",
     "shared_offset",
     "uncentre",
     "encode_points",
@@ -55,20 +57,27 @@ def load_points(points: PointsLike) -> np.ndarray:
     return as_points(points)
 
 
+def _is_las(points: PointsLike) -> bool:
+    """Whether a file path or a file's bytes hold LAS / LAZ (its signature, not its name)."""
+    from model.geometry.lasio import LAS_SIGNATURE
+
+    if isinstance(points, (str, os.PathLike)):
+        with open(points, "rb") as fh:
+            return fh.read(4) == LAS_SIGNATURE
+    if isinstance(points, (bytes, bytearray, memoryview)):
+        return bytes(memoryview(points)[:4]) == LAS_SIGNATURE
+    return False
+
+
 def load_points64(points: PointsLike) -> np.ndarray:
     """As ``load_points``, in float64: LAS / LAZ coordinates keep the precision of their
     scale (``lasio.read_las_xyz``), float64 arrays stay as they are; other files are
     float32 on disk and are widened. Raises as ``read_points``."""
     if isinstance(points, (str, os.PathLike, bytes, bytearray, memoryview)):
-        from model.geometry.lasio import LAS_SIGNATURE, read_las_xyz  # laspy only for LAS input
+        from model.geometry.lasio import read_las_xyz  # laspy only for LAS input
 
         is_path = isinstance(points, (str, os.PathLike))
-        if is_path:
-            with open(points, "rb") as fh:
-                head = fh.read(4)
-        else:
-            head = bytes(memoryview(points)[:4])
-        if head != LAS_SIGNATURE:
+        if not _is_las(points):
             return read_points(points).astype(np.float64)
         try:
             return read_las_xyz(Path(points).read_bytes() if is_path else points)
@@ -81,6 +90,24 @@ def load_points64(points: PointsLike) -> np.ndarray:
         as_points(arr[:0])  # the shape check, without narrowing the values
         return np.array(arr, dtype=np.float64)
     return as_points(arr).astype(np.float64)
+
+
+def load_points_exact(points: PointsLike) -> np.ndarray:
+    """The cloud at the precision its source holds: float64 for LAS / LAZ (scale and offset
+    applied in float64) and for float64 arrays or nested lists, float32 (``load_points``)
+    for the other files and arrays.
+
+    What ``LocalRegistrar`` hands the pipeline, which voxelises in the pair's local float64
+    frame: survey tiles in map coordinates (UTM: y ~ 4.5e6 m, where float32 resolves 0.5 m)
+    keep their millimetres with no re-centring by the caller. Raises as ``read_points``.
+    """
+    if _is_las(points):
+        return load_points64(points)
+    if not isinstance(points, (str, os.PathLike, bytes, bytearray, memoryview)):
+        arr = np.asarray(points)
+        if arr.dtype == np.float64:
+            return load_points64(arr)
+    return load_points(points)
 
 
 def shared_offset(source: np.ndarray, target: np.ndarray) -> np.ndarray | None:
@@ -155,5 +182,6 @@ def decode_points(obj: Mapping[str, Any]) -> np.ndarray:
     The service's own bounded decoder (``service.codecs.decode_point_array``); raises
     ``CodecError`` (a ValueError).
     """
-    return decode_point_array(obj["data"], int(obj["count"]), obj.get("dtype", "float32"),
-                              obj.get("compression", "none"))
+    return decode_point_array(
+        obj["data"], int(obj["count"]), obj.get("dtype", "float32"), obj.get("compression", "none")
+    )

@@ -7,7 +7,9 @@ verification, refinement) as the service, so for the same model and the same flo
 input it gives the same transform, or the same refusal. It has the ``Client`` methods
 (``register``, ``register_batch``, ``health``, ``models``) and returns the same
 ``RegistrationResponse``, so code written against one runs with the other; the
-command-line tools use it when no ``--url`` is given.
+command-line tools use it when no ``--url`` is given. Clouds keep the precision of their
+source (``client_points.load_points_exact``: LAS / LAZ and float64 arrays in float64), so
+survey tiles in map coordinates need no re-centring by the caller.
 
 Errors come out as the client's: the pipeline's typed errors with the service's status
 (``service.error_table``) and code, as ``RequestError`` (4xx) or ``ServerError`` (5xx);
@@ -29,8 +31,9 @@ from model.geometry.profiles import PROFILES
 from model.registration import Deadline, RegistrationConfig, RegistrationError, default_solver, register
 from model.runtime.blas import limit_blas_threads
 
-from .client import PointsLike, RegistrationResponse, load_points
+from .client import PointsLike, RegistrationResponse
 from .client_errors import EquiGSPRError, RequestError, ServerError
+from .client_points import load_points_exact
 from .error_table import status_of
 
 __all__ = ["LocalRegistrar", "DEFAULT_MODELS_DIR", "client_error"]
@@ -193,7 +196,9 @@ class LocalRegistrar:
     @staticmethod
     def _load(points: PointsLike, name: str) -> np.ndarray:
         try:
-            arr = load_points(points)
+            # LAS / LAZ and float64 arrays stay float64: the pipeline voxelises in the
+            # pair's local frame, so map coordinates keep their millimetres
+            arr = load_points_exact(points)
         except PointCloudFormatError as exc:
             raise RequestError(f"{name}: {exc}", status=400, code="invalid_file", field=name) from None
         except ValueError as exc:
