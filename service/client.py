@@ -252,10 +252,20 @@ class Client(_Config):
         solver: str | None = None,
         source_origin: Sequence[float] | np.ndarray | None = None,
         target_origin: Sequence[float] | np.ndarray | None = None,
+        initial_guess: Sequence[Sequence[float]] | np.ndarray | None = None,
+        max_deviation_deg: float | None = None,
+        max_deviation_m: float | None = None,
+        global_search: bool = False,
     ) -> RegistrationResponse:
-        """Register ``source`` to ``target`` (arrays (n, 3), file paths or file bytes)."""
+        """Register ``source`` to ``target`` (arrays (n, 3), file paths or file bytes).
+
+        ``initial_guess`` (4x4 ``T_target_source``) and its gate (``max_deviation_deg``,
+        ``max_deviation_m``, ``global_search``): the HTTP contract's fields of those names.
+        """
+        guess = dict(initial_guess=initial_guess, max_deviation_deg=max_deviation_deg,
+                     max_deviation_m=max_deviation_m, global_search=global_search)
         body, offset = register_body(source, target, profile, refine, solver, source_origin, target_origin,
-                                      self.encoding)
+                                      self.encoding, guess)
         resp, attempts, rid = self._send("POST", self._route("register"), dumps(body))
         return moved_back(parse_register(resp, attempts, rid), offset)
 
@@ -373,11 +383,18 @@ class AsyncClient(_Config):
         solver: str | None = None,
         source_origin: Sequence[float] | np.ndarray | None = None,
         target_origin: Sequence[float] | np.ndarray | None = None,
+        initial_guess: Sequence[Sequence[float]] | np.ndarray | None = None,
+        max_deviation_deg: float | None = None,
+        max_deviation_m: float | None = None,
+        global_search: bool = False,
     ) -> RegistrationResponse:
         """See ``Client.register``."""
+        guess = dict(initial_guess=initial_guess, max_deviation_deg=max_deviation_deg,
+                     max_deviation_m=max_deviation_m, global_search=global_search)
+
         def encode() -> tuple[bytes, np.ndarray | None]:
             body, offset = register_body(source, target, profile, refine, solver, source_origin, target_origin,
-                                          self.encoding)
+                                          self.encoding, guess)
             return dumps(body), offset
 
         content, offset = await asyncio.to_thread(encode)

@@ -19,6 +19,7 @@ __all__ = ["RegistrationResponse"]
 _KNOWN_FIELDS = {
     "T_target_source", "rotation_wxyz", "translation", "fitness", "inlier_rmse", "solver",
     "refined", "model", "timings_ms", "profile", "request_id",
+    "information", "covariance", "guess",
 }
 
 
@@ -30,6 +31,14 @@ def _json_float(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
+def _matrix6(v: Any) -> np.ndarray | None:
+    """A 6x6 response matrix as float64, None for null or anything else."""
+    if v is None:
+        return None
+    m = np.asarray(v, dtype=np.float64)
+    return m if m.shape == (6, 6) else None
+
+
 @dataclass(eq=False, repr=False)
 class RegistrationResponse:
     """One registration result, as the service (or ``LocalRegistrar``) returns it.
@@ -39,8 +48,12 @@ class RegistrationResponse:
     ``translation`` its t. ``fitness`` is the share of source points with a target point
     within the profile's tau after alignment, ``inlier_rmse`` their RMSE in metres: the
     confidence to reject a bad match with. ``model`` names the network and the execution
-    provider; ``timings_ms`` are the service's stage times. ``extra`` keeps any response
-    field this client does not know, so a newer service loses nothing.
+    provider; ``timings_ms`` are the service's stage times. ``information`` and
+    ``covariance`` (6, 6) are the pose's uncertainty in GTSAM ``Pose3`` local coordinates
+    (rotation first, right perturbation; None from a service that does not send them, or
+    ``covariance`` None where a direction is unconstrained); ``guess`` says how the pose
+    relates to the request's ``initial_guess``. ``extra`` keeps any response field this
+    client does not know, so a newer service loses nothing.
     """
 
     T_target_source: np.ndarray
@@ -56,6 +69,9 @@ class RegistrationResponse:
     profile: str | None = None
     attempts: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
+    information: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    guess: dict[str, Any] | None = None
 
     @classmethod
     def from_json(cls, body: Mapping[str, Any], request_id: str | None = None, attempts: int = 1) -> RegistrationResponse:
@@ -80,6 +96,8 @@ class RegistrationResponse:
             request_id=body.get("request_id") or request_id, profile=body.get("profile"),
             attempts=attempts,
             extra={k: v for k, v in body.items() if k not in _KNOWN_FIELDS},
+            information=_matrix6(body.get("information")), covariance=_matrix6(body.get("covariance")),
+            guess=dict(body["guess"]) if isinstance(body.get("guess"), Mapping) else None,
         )
 
     @property
@@ -101,6 +119,9 @@ class RegistrationResponse:
             "fitness": _json_float(self.fitness), "inlier_rmse": _json_float(self.inlier_rmse), "solver": self.solver,
             "refined": self.refined, "model": self.model, "timings_ms": self.timings_ms,
             "request_id": self.request_id,
+            "information": None if self.information is None else self.information.tolist(),
+            "covariance": None if self.covariance is None else self.covariance.tolist(),
+            "guess": self.guess,
         }
         if self.profile is not None:
             out["profile"] = self.profile

@@ -14,6 +14,8 @@ from typing import Any, Iterable, Mapping, Sequence
 import httpx
 import numpy as np
 
+from model.registration.information import PoseInformation, in_source_frame
+
 from .client_errors import AuthenticationError, EquiGSPRError, OverloadedError, RequestError, ServerError
 from .client_points import PointsLike, encode_points, load_points64, shared_offset, uncentre
 from .client_response import RegistrationResponse
@@ -30,13 +32,14 @@ class Encoding:
 
 def register_body(
     source: PointsLike, target: PointsLike, profile: str, refine: bool, solver: str | None,
-    source_origin: Any, target_origin: Any, enc: Encoding,
+    source_origin: Any, target_origin: Any, enc: Encoding, guess: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, Any], np.ndarray | None]:
     """The JSON body of one registration, and the shift applied to both clouds (None: none).
 
     A pair far from the origin (map or survey coordinates, ``shared_offset``) is moved
     near it in float64 before the clouds are narrowed to float32; the caller maps the
-    answer back with ``uncentre``.
+    answer back with ``uncentre``. ``guess``: ``initial_guess`` (moved with the clouds),
+    ``max_deviation_deg``, ``max_deviation_m``, ``global_search``; None values are left out.
     """
     src, tgt = load_points64(source), load_points64(target)
     offset = shared_offset(src, tgt)
@@ -57,7 +60,27 @@ def register_body(
     }
     if solver is not None:  # omitted rather than null: the service picks its default
         body["solver"] = solver
+    for name, value in (guess or {}).items():
+        if value is None or (name == "global_search" and not value):
+            continue
+        if name == "initial_guess":
+            value = centre(value, offset)
+        body[name] = value
     return body, offset
+
+
+def centre(T: Any, offset: np.ndarray | None) -> Any:
+    """A caller-frame pose (nested lists) between the clouds once both are shifted by
+    ``-offset`` (``uncentre``'s inverse); a malformed one goes as it is, for the service to
+    name the field."""
+    try:
+        M = np.array(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        return T
+    if offset is not None and M.shape == (4, 4):
+        c = np.asarray(offset, np.float64)
+        M[:3, 3] = M[:3, 3] - c + M[:3, :3] @ c
+    return M.tolist()
 
 
 def _valid_rows(points: np.ndarray) -> np.ndarray:
@@ -88,6 +111,9 @@ def moved_back(res: RegistrationResponse, offset: np.ndarray | None) -> Registra
     if offset is not None:
         res.T_target_source = uncentre(res.T_target_source, offset)
         res.translation = res.T_target_source[:3, 3].copy()
+        if res.information is not None:  # the tangent is the source frame's: it moved too
+            moved = in_source_frame(PoseInformation(res.information, res.covariance, float("nan"), 0), offset)
+            res.information, res.covariance = moved.information, moved.covariance
     return res
 
 

@@ -127,6 +127,10 @@ class LocalRegistrar:
         solver: str | None = None,
         source_origin: Sequence[float] | np.ndarray | None = None,
         target_origin: Sequence[float] | np.ndarray | None = None,
+        initial_guess: Sequence[Sequence[float]] | np.ndarray | None = None,
+        max_deviation_deg: float | None = None,
+        max_deviation_m: float | None = None,
+        global_search: bool = False,
     ) -> RegistrationResponse:
         """See ``service.client.Client.register``."""
         t0 = time.perf_counter()
@@ -140,6 +144,8 @@ class LocalRegistrar:
                 None if source_origin is None else np.asarray(source_origin, np.float64),
                 None if target_origin is None else np.asarray(target_origin, np.float64),
                 config=self.config, min_fitness=self.min_fitness, deadline=Deadline(self.deadline_s),
+                initial_guess=initial_guess, max_deviation_deg=max_deviation_deg, max_deviation_m=max_deviation_m,
+                global_search=global_search,
             )
         except RegistrationError as exc:  # as the service answers it
             raise client_error(exc) from None
@@ -150,6 +156,8 @@ class LocalRegistrar:
             T_target_source=res.T_target_source, rotation_wxyz=res.rotation_wxyz, translation=res.translation,
             fitness=float(res.fitness), inlier_rmse=float(res.inlier_rmse), solver=res.solver,
             refined=bool(res.refined),
+            information=res.information, covariance=res.covariance,
+            guess=None if res.guess is None else res.guess.as_dict(),
             model={"name": info.name, "version": info.version, "execution_provider": info.provider,
                    "profile": info.profile},
             timings_ms=timings, request_id=uuid.uuid4().hex, profile=res.profile,

@@ -33,6 +33,7 @@ from model.geometry.preprocess import N_POINTS
 from model.geometry.profiles import PROFILES
 from model.registration import Deadline, NoPoseError, Options, Pipeline, RegistrationError, RegistrationResult
 from model.registration.frames import LocalFrame
+from model.registration.pair_cache import PairCache
 from model.registration.pipeline import CloudInputs, survey_pair
 from model.registration.solvers import get_solver
 from model.registration.worker_pool import Submit, submitter
@@ -259,9 +260,12 @@ class Registrar:
     _cpu = run_cpu
 
     async def register(self, pair: PairInput, profile: str | None, solver: str, refine_pose: bool,
-                       deadline: Deadline | None = None) -> dict[str, Any]:
+                       deadline: Deadline | None = None, *, initial_guess: Any = None,
+                       max_deviation_deg: float | None = None, max_deviation_m: float | None = None,
+                       global_search: bool = False) -> dict[str, Any]:
         """Register one decoded pair; returns the response fields (less request_id,
-        decode and total timings, which the route adds). ``profile`` None: inferred
+        decode and total timings, which the route adds). ``initial_guess`` and its gate:
+        ``Options`` (the fast path skips the micro-batcher). ``profile`` None: inferred
         from the clouds (``survey_pair``, the pipeline's first stage), else checked.
 
         Raises:
@@ -282,8 +286,10 @@ class Registrar:
         deadline = deadline if deadline is not None else Deadline()
         try:
             get_solver(solver)
-            return await self._register(pair, pipe, info, Options(solver, refine_pose, deadline=deadline), survey.frame,
-                                        time.perf_counter() - t_survey)
+            options = Options(solver, refine_pose, deadline=deadline, initial_guess=initial_guess,
+                              max_deviation_deg=max_deviation_deg, max_deviation_m=max_deviation_m,
+                              global_search=global_search)
+            return await self._register(pair, pipe, info, options, survey.frame, time.perf_counter() - t_survey)
         except NoPoseError as exc:
             self.metrics.pairs.labels(profile, solver, "failed").inc()
             log.warning("registration failed", extra={"profile": profile, "solver": solver, "reason": str(exc)})
@@ -319,6 +325,13 @@ class Registrar:
         t1 = time.perf_counter()
         timings["preprocess"] = (t1 - t0) * 1e3
 
+        cache = None
+        if options.initial_guess is not None:  # a guess that verifies needs no network
+            cache = PairCache(both.pair, self._solver_submit(), options.deadline)  # kept for the solver's path
+            fast = await self.run_cpu(pipe.finish_from_guess, both, options, None, cache)
+            if fast is not None:
+                timings["inference"] = 0.0
+                return self._response(fast, timings, info, 0)
         x = both.inputs
         try:
             batched = await self.batchers[pipe.profile.name].submit(
@@ -331,10 +344,16 @@ class Registrar:
         t2 = time.perf_counter()
         timings["inference"] = (t2 - t1) * 1e3
 
-        result: RegistrationResult = await self.run_cpu(pipe.finish, both, batched.output, options, self._solver_submit())
+        result: RegistrationResult = await self.run_cpu(pipe.finish, both, batched.output, options,
+                                                        self._solver_submit(), cache)
+        return self._response(result, timings, info, batched.batch_size)
+
+    def _response(self, result: RegistrationResult, timings: dict[str, float], info: ModelInfo,
+                  batch_size: int) -> dict[str, Any]:
+        """The response fields of a result (``timings`` holds preprocess and inference)."""
         timings["solve"] = result.timings_ms["solve"]
         timings["refine"] = result.timings_ms["refine"]
-        self.metrics.pairs.labels(pipe.profile.name, result.solver, "ok").inc()
+        self.metrics.pairs.labels(result.profile, result.solver, "ok").inc()
         T = result.T_target_source
         return {
             "T_target_source": T.tolist(),
@@ -347,7 +366,10 @@ class Registrar:
             "refined": result.refined,
             "timings_ms": timings,
             "model": {"name": info.name, "version": info.version, "execution_provider": info.provider},
-            "batch_size": batched.batch_size,
+            "information": None if result.information is None else result.information.tolist(),
+            "covariance": None if result.covariance is None else result.covariance.tolist(),
+            "guess": None if result.guess is None else result.guess.as_dict(),
+            "batch_size": batch_size,
         }
 
     def _solver_submit(self) -> Submit | None:

@@ -21,6 +21,7 @@ __all__ = [
     "PointArray",
     "RegisterRequest",
     "RegisterOptions",
+    "GuessReport",
     "BatchRequest",
     "ModelRef",
     "Timings",
@@ -32,6 +33,8 @@ __all__ = [
 ]
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+Matrix4Row = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
+Matrix6Row = Annotated[list[float], Field(min_length=6, max_length=6)]
 ProfileName = Literal["indoor", "outdoor"]
 SolverName = Literal[SOLVER_NAMES]  # type: ignore[valid-type]  # the solver registry's names
 
@@ -67,6 +70,20 @@ class RegisterOptions(BaseModel):
     solver: Optional[SolverName] = Field(
         None, description="pose solver; default: the server's `default_solver`, else the profile's ("
         + ", ".join(f"`{s}` for {p}" for p, s in DEFAULT_SOLVERS.items()) + ")")
+    initial_guess: Optional[list[Matrix4Row]] = Field(
+        None, min_length=4, max_length=4, description="a guess of `T_target_source` (4x4, row-major, rigid; "
+        "422 `invalid_initial_guess` otherwise): where it verifies (ICP from it, inside the gate, fitness at least "
+        "the server's `guess.accept_fitness`) the pose comes from ICP alone, without the network; otherwise the "
+        "whole pipeline runs and a pose outside the gate is refused (422 `guess_mismatch`) unless `global_search`")
+    max_deviation_deg: Optional[FiniteFloat] = Field(
+        None, gt=0, description="gate of `initial_guess`: the most the pose's rotation may differ from the guess's, "
+        "in degrees; default: the server's `guess.max_deviation_deg`")
+    max_deviation_m: Optional[FiniteFloat] = Field(
+        None, gt=0, description="gate of `initial_guess`: the farthest the pose may put the source's centroid from "
+        "where the guess puts it, in m; default: the server's `guess.max_deviation_m`")
+    global_search: Optional[bool] = Field(
+        None, description="with `initial_guess`: return the pipeline's pose even outside the gate (the guess "
+        "then only offers the fast path); default false")
 
 
 class RegisterRequest(RegisterOptions):
@@ -80,6 +97,16 @@ class BatchRequest(BaseModel):
     """`POST /register/batch`: several registrations in one request (bounded by `max_batch_pairs`)."""
 
     pairs: list[RegisterRequest] = Field(description="the registrations, each as the JSON body of /register")
+
+
+class GuessReport(BaseModel):
+    """How the returned pose relates to the request's ``initial_guess``."""
+
+    verified: bool = Field(description="the guess verified: the pose comes from ICP started at it, without the "
+                           "network or the solver (the fast path)")
+    rotation_deviation_deg: float = Field(description="rotation between the pose and the guess, degrees")
+    translation_deviation_m: float = Field(description="distance between where the pose and the guess put the "
+                                           "source's centroid, m")
 
 
 class ModelRef(BaseModel):
@@ -109,6 +136,17 @@ class RegisterResponse(BaseModel):
                            "profile's tau after alignment (0..1); measured on at most 5000 of them, evenly "
                            "strided (standard error under 0.01)")
     inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
+    information: Optional[list[Matrix6Row]] = Field(
+        None, description="6x6 information matrix of the pose (the inverse of `covariance`), in GTSAM `Pose3` local "
+        "coordinates: a pose near T is T * Exp(xi), xi = (rotation rad, translation m) in the source frame, rotation "
+        "first (right perturbation; g2o orders translation first). From the final ICP's point-to-plane residuals "
+        "(docs/information.md); counts sensor noise, not a wrong match")
+    covariance: Optional[list[Matrix6Row]] = Field(
+        None, description="6x6 covariance of the pose in the same coordinates, for "
+        "`gtsam.noiseModel.Gaussian.Covariance` with `BetweenFactorPose3(target, source, T_target_source, ...)`; "
+        "null where a direction is unconstrained (the information matrix shows which)")
+    guess: Optional[GuessReport] = Field(None, description="with an `initial_guess`: whether it verified and how far "
+                                         "the pose lies from it; null without one")
     solver: SolverName
     profile: Optional[ProfileName] = Field(
         None, description="the profile that ran: the request's, or inferred from the clouds where it named none "

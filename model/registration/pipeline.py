@@ -64,6 +64,8 @@ from .errors import (
     SolverFailedError,
 )
 from .frames import LocalFrame, frame_from_means
+from .guess import GuessCheck, check_gate, deviation, validate_guess
+from .information import PoseInformation, in_source_frame, pose_information
 from .pair_cache import PairCache
 from .refinement import refine
 from .solvers import SolverSpec, default_solver, get_solver
@@ -83,13 +85,26 @@ class Options:
 
     ``solver``: a registered name (None: the profile's default); ``refine``: run ICP;
     ``min_fitness``: the acceptance floor (None: the config's); ``deadline``: the
-    request's time budget (default: none).
+    request's time budget (default: none). ``initial_guess``: a 4x4 ``T_target_source``
+    to start from (``guess``; validated here), ``max_deviation_deg`` / ``max_deviation_m``
+    its gate (None: the config's), ``global_search``: return a pose outside the gate.
+
+    Raises:
+        InvalidGuessError: an ``initial_guess`` that is not a rigid 4x4 transform.
     """
 
     solver: str | None = None
     refine: bool = True
     min_fitness: float | None = None
     deadline: Deadline = field(default_factory=Deadline)
+    initial_guess: np.ndarray | None = None
+    max_deviation_deg: float | None = None
+    max_deviation_m: float | None = None
+    global_search: bool = False
+
+    def __post_init__(self) -> None:
+        if self.initial_guess is not None:
+            object.__setattr__(self, "initial_guess", validate_guess(self.initial_guess))
 
 
 @dataclass(frozen=True)
@@ -122,6 +137,9 @@ class RegistrationResult:
     timings_ms: dict[str, float] = field(default_factory=dict)  #: per stage
     n_correspondences: int = 0  #: matches the pose was estimated from
     inlier_ratio: float = float("nan")  #: share of those that agree with it
+    information: np.ndarray | None = None  #: (6, 6) of the pose, GTSAM Pose3 tangent (``information``)
+    covariance: np.ndarray | None = None  #: (6, 6) its inverse; None where a direction is unconstrained
+    guess: GuessCheck | None = None  #: how the pose relates to ``Options.initial_guess`` (None: none given)
 
     @property
     def rotation_wxyz(self) -> np.ndarray:
@@ -339,11 +357,15 @@ class Pipeline:
             fitness, rmse = score(pair, T, cache, self.config.acceptance)
         t3 = time.perf_counter()
         check_fitness(fitness, min_fitness, pair.profile.tau)
+        guess = self.gate(pair, T, options)
+        t4 = time.perf_counter()
+        info = self.information(pair, T, cache)
         timings = {
             # ICP inside the solver (hybrid) is booked as refinement
             "solve": (t1 - t0) * 1e3 - candidate.refine_ms,
             "refine": (t2 - t1) * 1e3 + candidate.refine_ms,
             "score": (t3 - t2) * 1e3,
+            "information": (time.perf_counter() - t4) * 1e3,
         }
         return RegistrationResult(
             T_target_source=pair.from_local(T),  # the local frame's pose, in the caller's frames
@@ -356,6 +378,68 @@ class Pipeline:
             timings_ms=timings,
             n_correspondences=int(candidate.n_correspondences),
             inlier_ratio=float(candidate.inlier_ratio),
+            information=info.information,
+            covariance=info.covariance,
+            guess=guess,
+        )
+
+    def information(self, pair: PreparedPair, T: np.ndarray, cache: PairCache) -> PoseInformation:
+        """The information of the local pose ``T`` (``information``), on the points and at
+        the radius of ICP's last iterations, carried to the caller's source frame."""
+        radius = self.config.icp.end_voxels * pair.profile.voxel_size
+        local = pose_information(pair.source.local_voxels, cache.target_index, T, radius)
+        return in_source_frame(local, pair.source.frame_origin)
+
+    def gate(self, pair: PreparedPair, T: np.ndarray, options: Options, verified: bool = False) -> GuessCheck | None:
+        """How far the local pose ``T`` lies from the guess (None without one).
+
+        Raises:
+            GuessMismatchError: outside the gate, and no global search was asked for.
+        """
+        if options.initial_guess is None:
+            return None
+        cfg = self.config.guess
+        rot, dist = deviation(T, pair.to_local(options.initial_guess), pair.source.local_centroid)
+        if not options.global_search:
+            check_gate(rot, dist, options.max_deviation_deg or cfg.max_deviation_deg,
+                       options.max_deviation_m or cfg.max_deviation_m)
+        return GuessCheck(rot, dist, verified)
+
+    def finish_from_guess(
+        self, prepared: Prepared | PreparedPair, options: Options, submit: Submit | None = None,
+        cache: PairCache | None = None,
+    ) -> RegistrationResult | None:
+        """The fast path of an initial guess (``guess``): ICP from it, no network, no solver.
+
+        Returns the result when the ICP pose lies inside the gate with at least
+        ``GuessConfig.accept_fitness``, else None: the caller runs ``infer`` and ``finish``.
+        """
+        if options.initial_guess is None:
+            return None
+        pair = prepared.pair if isinstance(prepared, Prepared) else prepared
+        cfg = self.config.guess
+        options.deadline.check("refine (initial guess)")
+        t0 = time.perf_counter()
+        cache = cache if cache is not None else PairCache(pair, submit, options.deadline)
+        start = Candidate(pair.to_local(options.initial_guess), "initial_guess")
+        T, refined = self.refine(pair, start.T, start, cache)
+        t1 = time.perf_counter()
+        fitness, rmse = score(pair, T, cache, self.config.acceptance)
+        rot, dist = deviation(T, start.T, pair.source.local_centroid)
+        max_deg = options.max_deviation_deg or cfg.max_deviation_deg
+        max_m = options.max_deviation_m or cfg.max_deviation_m
+        if not refined or fitness < cfg.accept_fitness or rot > max_deg or dist > max_m:
+            log.info("initial guess did not verify", extra={"fitness": fitness, "rotation_deg": rot, "distance_m": dist})
+            return None
+        t2 = time.perf_counter()
+        info = self.information(pair, T, cache)
+        timings = {"solve": 0.0, "refine": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3,
+                   "information": (time.perf_counter() - t2) * 1e3}
+        return RegistrationResult(
+            T_target_source=pair.from_local(T), fitness=float(fitness), inlier_rmse=float(rmse),
+            solver=options.solver or default_solver(self.profile.name), candidate="initial_guess", refined=True,
+            profile=self.profile.name, timings_ms=timings, information=info.information,
+            covariance=info.covariance, guess=GuessCheck(rot, dist, True),
         )
 
     def solve(self, pair: PreparedPair, outputs: EngineOutput, spec: SolverSpec, cache: PairCache) -> Candidate:
@@ -428,6 +512,10 @@ def register(
     min_fitness: float | None = None,
     deadline: Deadline | None = None,
     n_points: int | None = None,
+    initial_guess: np.ndarray | None = None,
+    max_deviation_deg: float | None = None,
+    max_deviation_m: float | None = None,
+    global_search: bool = False,
 ) -> RegistrationResult:
     """Register ``source`` (n, 3) to ``target`` (m, 3) in this process: the one obvious call.
 
@@ -443,6 +531,10 @@ def register(
         min_fitness: the acceptance floor (None: the config's).
         deadline: the time budget (default: none).
         n_points: the network's N (default: the model's, else 1024).
+        initial_guess: (4, 4) ``T_target_source`` to start from: the fast ICP-only path
+            where it verifies, else the whole pipeline, whose pose must then lie within
+            ``max_deviation_deg`` / ``max_deviation_m`` of it unless ``global_search``
+            (``guess``).
 
     Raises:
         RegistrationError: a refusal (its subclass and ``code`` say which).
@@ -453,7 +545,8 @@ def register(
     t0 = time.perf_counter()  # the survey counts as preprocessing
     survey = survey_pair(source, target, named)
     prof = profile if isinstance(profile, Profile) else _profile(survey.profile)
-    options = Options(solver or default_solver(prof.name), refine_pose, min_fitness, deadline or Deadline())
+    options = Options(solver or default_solver(prof.name), refine_pose, min_fitness, deadline or Deadline(),
+                      initial_guess, max_deviation_deg, max_deviation_m, global_search)
     get_solver(options.solver)  # an unknown solver fails before any work
     info = getattr(engine, "info", None)
     if isinstance(info, ModelInfo) and n_points is None:
@@ -465,10 +558,15 @@ def register(
     prepared = pipe.prepare(source, target, source_origin, target_origin, deadline=options.deadline, submit=submit,
                             frame=survey.frame)
     t1 = time.perf_counter()
-    outputs = pipe.infer(engine, prepared)
-    options.deadline.check("inference")
-    t2 = time.perf_counter()
-    res = pipe.finish(prepared, outputs, options, submit)
-    timings = {"preprocess": (t1 - t0) * 1e3, "inference": (t2 - t1) * 1e3, **res.timings_ms,
+    cache = PairCache(prepared.pair, submit, options.deadline)  # shared by the guess's path and the solver's
+    res = pipe.finish_from_guess(prepared, options, submit, cache)
+    infer_ms = 0.0  # a guess that verifies needs no network
+    if res is None:
+        t_infer = time.perf_counter()
+        outputs = pipe.infer(engine, prepared)
+        options.deadline.check("inference")
+        infer_ms = (time.perf_counter() - t_infer) * 1e3
+        res = pipe.finish(prepared, outputs, options, submit, cache)
+    timings = {"preprocess": (t1 - t0) * 1e3, "inference": infer_ms, **res.timings_ms,
                "total": (time.perf_counter() - t0) * 1e3}
     return dataclasses.replace(res, timings_ms=timings)

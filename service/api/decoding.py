@@ -70,7 +70,7 @@ def parse_json(body: bytes, model: type[BaseModel], pairs: int = 1) -> Any:
 
 def options_of(req: Any) -> RegisterOptions:
     # only the options travel on: the base64 strings are freed as soon as they are decoded
-    return RegisterOptions(profile=req.profile, refine=req.refine, solver=req.solver)
+    return RegisterOptions(**{name: getattr(req, name) for name in RegisterOptions.model_fields})
 
 
 def declared_points(req: RegisterRequest, settings: Settings, prefix: str = "") -> int:

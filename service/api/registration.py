@@ -130,7 +130,9 @@ async def _register_pair(registrar: Registrar, settings: Settings, options: Regi
     profile = options.profile or settings.default_profile
     solver = options.solver or settings.default_solver or default_solver(profile)
     refine = settings.refine_default if options.refine is None else options.refine
-    res = await registrar.register(pair, profile, solver, refine, deadline=deadline)
+    res = await registrar.register(pair, profile, solver, refine, deadline=deadline,
+                                   initial_guess=options.initial_guess, max_deviation_deg=options.max_deviation_deg,
+                                   max_deviation_m=options.max_deviation_m, global_search=bool(options.global_search))
     batch_size = res.pop("batch_size", 1)
     t = res["timings_ms"]
     timings = {"decode": decode_ms, "preprocess": t["preprocess"], "inference": t["inference"],
