@@ -5,7 +5,8 @@ wrong one, a KITTI sweep at 5 cm voxels costs seconds and hundreds of MiB, and a
 fragment at 30 cm voxels has a few hundred voxels. The rule reads two statistics of each
 cloud's valid points (``survey_cloud``), both independent of the caller's frame:
 
-- ``extent_m``: the 90th percentile of the distance from the cloud's median point. RGB-D
+- ``extent_m``: the 90th percentile of the distance from the cloud's median point
+  (both read on an even stride of at most ``SURVEY_ROWS`` rows: a bounded cost). RGB-D
   fragments and rooms measure 1-4 m, a terrestrial scanner in a hall up to about 10 m,
   LiDAR sweeps 8-40 m (a handheld LiDAR in a park at the low end).
 - ``points_per_cell``: valid points per occupied 30 cm cell (the point pattern): fused
@@ -26,6 +27,13 @@ room-sized fragment), or the two clouds clearly of different kinds (a fragment a
 a LiDAR sweep) whatever is named. The margins between the inference thresholds and the
 mismatch ones leave the borderline cases (halls, handheld LiDAR in small places) to the
 caller. The thresholds and their measurements are in ``docs/decisions.md``.
+
+Scale (``run_profile``): an indoor pair whose two clouds both measure at least
+``coarse_extent_m`` (halls, large rooms from a terrestrial scanner) runs at the outdoor
+profile's scale: its voxel size, model and ICP. At 5 cm voxels the network's 1024 points
+lie metres apart in such a scene and its 0.9 m descriptors no longer overlap between
+the scans; at 30 cm they do (measured in ``docs/decisions.md``). A room-sized source
+against a large map keeps the indoor scale (the source decides as much as the target).
 """
 
 from __future__ import annotations
@@ -46,10 +54,13 @@ __all__ = [
     "cloud_profile",
     "infer_profile",
     "check_profile",
+    "run_profile",
 ]
 
 #: the cell of the point-pattern statistic (m)
 PATTERN_CELL_M = 0.3
+#: the statistics read an even stride of at most this many valid rows
+SURVEY_ROWS = 65536
 
 
 @dataclass(frozen=True)
@@ -61,6 +72,7 @@ class ProfileRule:
     dense_points_per_cell: float = 15.0  #: between them, at or above: indoor
     mismatch_outdoor_extent_m: float = 15.0  #: indoor named, at or above and sparse: mismatch
     mismatch_indoor_extent_m: float = 4.0  #: outdoor named, at or below: mismatch
+    coarse_extent_m: float = 5.0  #: indoor, both clouds at or above: run at the outdoor scale (inf: never)
 
 
 @dataclass(frozen=True)
@@ -92,12 +104,14 @@ def survey_cloud(points: np.ndarray, rule: ProfileRule | None = None, pattern: b
     valid = clean_points(points, keep_float64=True)
     if len(valid) == 0:
         return CloudSurvey(0, 0.0, float("nan"), np.zeros(3))
-    mean = np.array([valid[:, k].mean(dtype=np.float64) for k in range(3)])
-    med = np.array([np.median(valid[:, k]) for k in range(3)])
+    mean = np.array([valid[:, k].mean(dtype=np.float64) for k in range(3)])  # all rows: the frame's origin
+    # the statistics on an even stride of at most SURVEY_ROWS rows: a bounded cost per cloud
+    sub = valid[:: -(-len(valid) // SURVEY_ROWS)]
+    med = np.array([np.median(sub[:, k]) for k in range(3)])
     # squared distances from the median, a column at a time (no (n, 3) float64 copy)
-    d2 = np.zeros(len(valid))
+    d2 = np.zeros(len(sub))
     for k in range(3):
-        col = valid[:, k].astype(np.float64) - med[k]
+        col = sub[:, k].astype(np.float64) - med[k]
         d2 += col * col
     del col
     q = min(int(0.9 * (len(d2) - 1)), len(d2) - 1)
@@ -106,7 +120,8 @@ def survey_cloud(points: np.ndarray, rule: ProfileRule | None = None, pattern: b
     del d2
     ppc = float("nan")
     if pattern or (pattern is None and rule.indoor_extent_m < extent < rule.outdoor_extent_m):
-        # the cell grid anchored at the median: independent of the caller's frame
+        # the cell grid anchored at the median: independent of the caller's frame; all
+        # valid points (a stride would miss cells of a sparse cloud and read it denser)
         cells, _ = voxel_downsample(valid, PATTERN_CELL_M, origin=med)
         ppc = len(valid) / max(len(cells), 1)
     return CloudSurvey(len(valid), extent, ppc, mean)
@@ -182,3 +197,12 @@ def check_profile(
                 f"send profile={kind!r} or omit profile to infer it",
                 "profile",
             )
+
+
+def run_profile(profile: str, source: CloudSurvey, target: CloudSurvey, rule: ProfileRule | None = None) -> str:
+    """The profile a pair of ``profile`` runs at: ``outdoor`` for an indoor pair of two
+    clouds of at least ``coarse_extent_m`` (module docstring), else ``profile``."""
+    rule = rule or ProfileRule()
+    if profile == "indoor" and min(source.extent_m, target.extent_m) >= rule.coarse_extent_m:
+        return "outdoor"
+    return profile
