@@ -247,7 +247,7 @@ class Client(_Config):
         self,
         source: PointsLike,
         target: PointsLike,
-        profile: str = "indoor",
+        profile: str | None = None,
         refine: bool = True,
         solver: str | None = None,
         source_origin: Sequence[float] | np.ndarray | None = None,
@@ -258,6 +258,8 @@ class Client(_Config):
         global_search: bool = False,
     ) -> RegistrationResponse:
         """Register ``source`` to ``target`` (arrays (n, 3), file paths or file bytes).
+
+        ``profile`` None: the service infers it from the clouds (the response says which).
 
         ``initial_guess`` (4x4 ``T_target_source``) and its gate (``max_deviation_deg``,
         ``max_deviation_m``, ``global_search``): the HTTP contract's fields of those names.
@@ -272,7 +274,7 @@ class Client(_Config):
     def register_batch(
         self,
         pairs: Iterable[Any],
-        profile: str = "indoor",
+        profile: str | None = None,
         refine: bool = True,
         solver: str | None = None,
     ) -> list[RegistrationResponse | EquiGSPRError]:
@@ -378,7 +380,7 @@ class AsyncClient(_Config):
         self,
         source: PointsLike,
         target: PointsLike,
-        profile: str = "indoor",
+        profile: str | None = None,
         refine: bool = True,
         solver: str | None = None,
         source_origin: Sequence[float] | np.ndarray | None = None,
@@ -404,7 +406,7 @@ class AsyncClient(_Config):
     async def register_batch(
         self,
         pairs: Iterable[Any],
-        profile: str = "indoor",
+        profile: str | None = None,
         refine: bool = True,
         solver: str | None = None,
     ) -> list[RegistrationResponse | EquiGSPRError]:

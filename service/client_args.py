@@ -45,7 +45,7 @@ def add_local_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: onnxruntime's)")
 
 
-def add_pipeline_args(p: argparse.ArgumentParser, profile_default: str, profile_help: str) -> None:
+def add_pipeline_args(p: argparse.ArgumentParser, profile_default: str | None, profile_help: str) -> None:
     # the defaults named in the help are the pipeline's own, so the help cannot drift from them
     from model.registration.solvers import SOLVER_NAMES, default_solver
 

@@ -49,7 +49,7 @@ def add_client_commands(subparsers: Any) -> None:
                     "moved near the origin in float64 before it is sent, and the pose moved back.")
     r.add_argument("source", type=Path, help=f"source cloud ({CLOUD_FORMATS})")
     r.add_argument("target", type=Path, help="target cloud (same formats)")
-    add_pipeline_args(r, "indoor", "sensor profile (default indoor)")
+    add_pipeline_args(r, None, "sensor profile (default: inferred from the clouds)")
     r.add_argument("--source-origin", type=float, nargs=3, metavar=("X", "Y", "Z"), help="sensor position in SRC")
     r.add_argument("--target-origin", type=float, nargs=3, metavar=("X", "Y", "Z"), help="sensor position in TGT")
     r.add_argument("--plot", type=Path, help="write a PNG of the alignment (top and side view)")

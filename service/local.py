@@ -29,6 +29,7 @@ import numpy as np
 from model.geometry.pointio import PointCloudFormatError
 from model.geometry.profiles import PROFILES
 from model.registration import Deadline, RegistrationConfig, RegistrationError, default_solver, register
+from model.registration.survey import survey_pair
 from model.runtime.blas import limit_blas_threads
 
 from .client import PointsLike, RegistrationResponse
@@ -122,7 +123,7 @@ class LocalRegistrar:
         self,
         source: PointsLike,
         target: PointsLike,
-        profile: str = "indoor",
+        profile: str | None = None,
         refine: bool = True,
         solver: str | None = None,
         source_origin: Sequence[float] | np.ndarray | None = None,
@@ -137,6 +138,11 @@ class LocalRegistrar:
         src = self._load(source, "source")
         tgt = self._load(target, "target")
         decode_ms = (time.perf_counter() - t0) * 1e3
+        if profile is None:  # inferred from the clouds, as the service does (the pipeline's survey)
+            try:
+                profile = survey_pair(src, tgt).profile
+            except RegistrationError as exc:
+                raise client_error(exc) from None
         engine = self.engine(profile)
         try:
             res = register(

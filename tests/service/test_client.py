@@ -144,7 +144,7 @@ def make_stub_app(state: StubState) -> FastAPI:
         if len(src) < 3 or len(tgt) < 3:
             which = "source" if len(src) < 3 else "target"
             return None, _error(422, "too_few_points", f"{which} has fewer than 3 points", which), info
-        if body.get("profile") not in ("indoor", "outdoor"):
+        if body.get("profile") not in (None, "indoor", "outdoor"):  # omitted: the service infers it
             return None, _error(422, "invalid_profile", "unknown profile", "profile"), info
         T = centroid_transform(src, tgt)
         res = {
@@ -682,11 +682,17 @@ def _small_pair() -> tuple[np.ndarray, np.ndarray]:
     from model.geometry.transforms import make_transform, transform_points, yaw_rotation
 
     rng = np.random.default_rng(3)
-    # a few planes: enough structure for ICP, small enough to be fast
+    # a few planes and a box off their symmetry: enough structure for ICP, small enough
+    # to be fast (the three planes alone fit a wrong pose too, for some voxel samples)
+    dims = np.array([0.6, 0.4, 0.8])
+    box = rng.uniform(0, 1, (600, 3)) * dims
+    face = rng.integers(0, 3, 600)
+    box[np.arange(600), face] = np.where(rng.random(600) < 0.5, 0.0, dims[face])  # on the box's faces
     pts = np.concatenate([
         np.c_[rng.uniform(-2, 2, 1500), rng.uniform(-2, 2, 1500), np.zeros(1500)],
         np.c_[rng.uniform(-2, 2, 800), np.full(800, 2.0), rng.uniform(0, 1.5, 800)],
         np.c_[np.full(800, -2.0), rng.uniform(-2, 2, 800), rng.uniform(0, 1.5, 800)],
+        box + [0.7, 0.3, 0.0],
     ]).astype(np.float32)
     T = make_transform(yaw_rotation(0.1), [0.1, -0.05, 0.0])
     return pts, transform_points(T, pts).astype(np.float32)
