@@ -164,3 +164,43 @@ def _npy(points: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.asarray(points, np.float32))
     return buf.getvalue()
+
+
+def test_the_client_moves_the_guess_with_a_far_pair_and_carries_the_uncertainty_back() -> None:
+    """The HTTP client shifts a pair far from its origin by ``-offset`` before sending it:
+    the guess must move with it, and the answer's matrices come back in the caller's frame
+    as if computed there."""
+    from model.geometry.icp import TargetIndex
+    from model.registration.information import pose_information
+    from service.client_points import uncentre
+    from service.client_response import RegistrationResponse
+    from service.client_wire import centre, moved_back
+
+    rng = np.random.default_rng(5)
+    tgt = box_scene(rng, 6000).astype(np.float64)
+    T = se3_exp(np.array([0.05, -0.1, 0.3, 0.4, 0.2, -0.1]))
+    src = (box_scene(rng, 6000).astype(np.float64) - T[:3, 3]) @ T[:3, :3]
+    offset = np.array([5.0e5, -3.0e5, 20.0])
+    shift = np.eye(4)
+    shift[:3, 3] = offset
+    T_far = shift @ T @ np.linalg.inv(shift)  # the same pose between the clouds moved by +offset
+
+    np.testing.assert_allclose(centre(T_far.tolist(), offset), T, atol=1e-6)
+    np.testing.assert_allclose(uncentre(np.asarray(centre(T_far.tolist(), offset)), offset), T_far, atol=1e-6)
+
+    near = pose_information(src, TargetIndex(tgt), T, 0.075)  # what the service computes, shifted
+    far = pose_information(src + offset, TargetIndex(tgt + offset), T_far, 0.075)  # in the caller's frame
+    res = RegistrationResponse(
+        T_target_source=T.copy(),
+        rotation_wxyz=np.zeros(4),
+        translation=T[:3, 3].copy(),
+        fitness=1.0,
+        inlier_rmse=0.0,
+        solver="hybrid",
+        refined=True,
+        information=near.information,
+        covariance=near.covariance,
+    )
+    back = moved_back(res, offset)
+    np.testing.assert_allclose(back.T_target_source, T_far, atol=1e-6)
+    np.testing.assert_allclose(back.covariance, far.covariance, rtol=1e-3, atol=1e-12)

@@ -36,7 +36,14 @@ def test_odometry_with_loop_closures_writes_an_optimised_trajectory_and_a_merged
         (scans / f"{k:06d}.bin").symlink_to(SHARED_DATA / "kitti-00" / f"{k:06d}.bin")
     # the verification reports without refusing: this test is about the graph (the
     # verification's refusals are tested with it)
-    monkeypatch.setattr(client_args, "registrar", lambda args: LocalRegistrar(config=REPORTING))
+    guesses: list[bool] = []
+
+    class Recording(LocalRegistrar):
+        def register(self, *a, **kw):
+            guesses.append(kw.get("initial_guess") is not None)
+            return super().register(*a, **kw)
+
+    monkeypatch.setattr(client_args, "registrar", lambda args: Recording(config=REPORTING))
     out = tmp_path / "run" / "poses.txt"
     code = main(
         [
@@ -55,6 +62,8 @@ def test_odometry_with_loop_closures_writes_an_optimised_trajectory_and_a_merged
     text = capsys.readouterr().out
     assert code == 0, text
     assert "1 proposed" in text and "1 accepted" in text, text
+    # step 1 -> 0 has no previous motion; 5 -> 1 gets 1 -> 0's; the loop gets its chained pose
+    assert guesses == [False, True, True]
     by_id = {p["id"]: p["T"] for p in real_pairs}
     truth = np.stack([np.eye(4), by_id["outdoor-1-0"], by_id["outdoor-5-0"]])
     optimised = _read_kitti(out.with_name("poses.optimised.txt"))
