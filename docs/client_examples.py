@@ -59,22 +59,45 @@ def examples() -> list[Example]:
     url = ["--url", SHOWN_URL]
     return [
         Example("python", PYTHON_EXAMPLE, [str(REPO / ".venv/bin/python"), "-c", PYTHON_EXAMPLE], lang="python"),
-        Example("register", f"{EQUIGSPR} register data/3dmatch-redkitchen/cloud_bin_1.ply "
-                            "data/3dmatch-redkitchen/cloud_bin_0.ply --plot overlay.png",
-                eq + ["register", "data/3dmatch-redkitchen/cloud_bin_1.ply", "data/3dmatch-redkitchen/cloud_bin_0.ply",
-                      "--plot", "overlay.png"]),
+        Example(
+            "register",
+            f"{EQUIGSPR} register data/3dmatch-redkitchen/cloud_bin_1.ply "
+            "data/3dmatch-redkitchen/cloud_bin_0.ply --plot overlay.png",
+            eq
+            + [
+                "register",
+                "data/3dmatch-redkitchen/cloud_bin_1.ply",
+                "data/3dmatch-redkitchen/cloud_bin_0.ply",
+                "--plot",
+                "overlay.png",
+            ],
+        ),
         Example("manifest", "cat pairs.csv", ["cat", "pairs.csv"]),
-        Example("batch", f"{EQUIGSPR} batch pairs.csv --url {SHOWN_URL} --concurrency 4 --out results.jsonl",
-                eq + ["batch", "pairs.csv", *url, "--concurrency", "4", "--out", "results.jsonl", "--no-progress"]),
-        Example("batch-again", f"{EQUIGSPR} batch pairs.csv --url {SHOWN_URL} --out results.jsonl; echo \"exit $?\"",
-                ["sh", "-c", f"{eq[0]} batch pairs.csv --url {SHOWN_URL} --out results.jsonl --no-progress; "
-                             "echo \"exit $?\""]),
-        Example("odometry", f"{EQUIGSPR} odometry data/kitti-00 --url {SHOWN_URL} --out poses.txt --plot trajectory.png",
-                eq + ["odometry", "data/kitti-00", *url, "--out", "poses.txt", "--plot", "trajectory.png"]),
-        Example("odometry-bag", f"{EQUIGSPR} odometry kitti_bag --topic /velodyne_points --stride 1 --url {SHOWN_URL} "
-                                "--out bag_poses.txt",
-                eq + ["odometry", "kitti_bag", "--topic", "/velodyne_points", "--stride", "1", *url,
-                      "--out", "bag_poses.txt"]),
+        Example(
+            "batch",
+            f"{EQUIGSPR} batch pairs.csv --url {SHOWN_URL} --concurrency 4 --out results.jsonl",
+            eq + ["batch", "pairs.csv", *url, "--concurrency", "4", "--out", "results.jsonl", "--no-progress"],
+        ),
+        Example(
+            "batch-again",
+            f'{EQUIGSPR} batch pairs.csv --url {SHOWN_URL} --out results.jsonl; echo "exit $?"',
+            [
+                "sh",
+                "-c",
+                f'{eq[0]} batch pairs.csv --url {SHOWN_URL} --out results.jsonl --no-progress; echo "exit $?"',
+            ],
+        ),
+        Example(
+            "odometry",
+            f"{EQUIGSPR} odometry data/kitti-00 --url {SHOWN_URL} --out poses.txt --plot trajectory.png",
+            eq + ["odometry", "data/kitti-00", *url, "--out", "poses.txt", "--plot", "trajectory.png"],
+        ),
+        Example(
+            "odometry-bag",
+            f"{EQUIGSPR} odometry kitti_bag --topic /velodyne_points --stride 1 --url {SHOWN_URL} --out bag_poses.txt",
+            eq
+            + ["odometry", "kitti_bag", "--topic", "/velodyne_points", "--stride", "1", *url, "--out", "bag_poses.txt"],
+        ),
         Example("tum", "head -2 bag_poses.tum", ["head", "-2", "bag_poses.tum"]),
     ]
 
@@ -99,14 +122,24 @@ def _prepare(scratch: Path) -> None:
     rows.append("data/kitti-00/000009.bin,data/kitti-00/000005.bin,outdoor,outdoor-9-5")  # a scan that is not there
     (scratch / "pairs.csv").write_text("source,target,profile,id\n" + "\n".join(rows) + "\n")
     scans = sorted((DATA / "kitti-00").glob("*.bin"))
-    write_bag(scratch / "kitti_bag", [read_points(s) for s in scans],
-              [KITTI_STAMP_0 + 0.1 * int(s.stem) for s in scans], topic="/velodyne_points", storage="mcap")
+    write_bag(
+        scratch / "kitti_bag",
+        [read_points(s) for s in scans],
+        [KITTI_STAMP_0 + 0.1 * int(s.stem) for s in scans],
+        topic="/velodyne_points",
+        storage="mcap",
+    )
 
 
 def _serve(port: int) -> subprocess.Popen:
     env = {**os.environ, "EQUIGSPR_LOG_LEVEL": "WARNING"}
-    proc = subprocess.Popen([str(REPO / EQUIGSPR), "serve", "--port", str(port)], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [str(REPO / EQUIGSPR), "serve", "--port", str(port)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         try:
@@ -119,8 +152,10 @@ def _serve(port: int) -> subprocess.Popen:
     raise RuntimeError("the service did not become ready")
 
 
-def run_all() -> dict[str, str]:
-    """name -> the text between the example's markers."""
+def run_all() -> tuple[dict[str, str], float]:
+    """name -> the text between the example's markers, and the machine's highest 1-minute
+    load average while they ran (the times in them are slower on a shared machine)."""
+    load = os.getloadavg()[0]
     port = _free_port()
     real_url = f"http://127.0.0.1:{port}"
     out: dict[str, str] = {}
@@ -131,8 +166,14 @@ def run_all() -> dict[str, str]:
         try:
             for ex in examples():
                 argv = [a.replace(SHOWN_URL, real_url) for a in ex.argv]
-                r = subprocess.run(argv, cwd=scratch, capture_output=True, text=True, timeout=600,
-                                   env={**os.environ, "PYTHONPATH": str(REPO)})
+                r = subprocess.run(
+                    argv,
+                    cwd=scratch,
+                    capture_output=True,
+                    text=True,
+                    timeout=600,
+                    env={**os.environ, "PYTHONPATH": str(REPO)},
+                )
                 text = r.stdout.replace(real_url, SHOWN_URL).replace(str(scratch) + "/", "").rstrip()
                 if r.returncode not in (0, 1) or (not ex.name.startswith("batch") and r.returncode):
                     raise RuntimeError(f"{ex.name}: exit {r.returncode}\n{r.stdout}\n{r.stderr}")
@@ -142,10 +183,11 @@ def run_all() -> dict[str, str]:
                 else:
                     out[ex.name] = f"```console\n$ {ex.shown}\n{text}\n```"
                 print(f"ran {ex.name}", file=sys.stderr)
+                load = max(load, os.getloadavg()[0])
         finally:
             proc.terminate()
             proc.wait(30)
-    return out
+    return out, load
 
 
 _BLOCK = re.compile(r"(<!-- example: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(\n<!-- /example -->)", re.S)
@@ -163,17 +205,23 @@ def shown_command(body: str) -> str:
     return body.split("\n", 2)[1].removeprefix("$ ")
 
 
-def rewrite(text: str, new: dict[str, str], commit: str) -> str:
+def rewrite(text: str, new: dict[str, str], commit: str, load: float) -> str:
     missing = set(new) - set(blocks(text))
     if missing:
         raise SystemExit(f"docs/client.md has no marker for {sorted(missing)}")
     text = _BLOCK.sub(lambda m: m.group(1) + new.get(m["name"], m["body"]) + m.group(4), text)
+    text = re.sub(r"<!-- examples-load: .*? -->", f"<!-- examples-load: {load:.1f} -->", text)
     return re.sub(r"<!-- examples-made-at: .*? -->", f"<!-- examples-made-at: {commit} -->", text)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="only check that the document shows this script's commands")
+    ap.add_argument(
+        "--commit",
+        help="the commit the code is at, for a tree that is not a git checkout "
+        "(an exported snapshot); default: git rev-parse HEAD",
+    )
     args = ap.parse_args()
     text = DOC.read_text()
     if args.check:
@@ -183,9 +231,15 @@ def main() -> int:
             print(f"docs/client.md examples differ from the script's: {sorted(set(have) ^ set(want)) or 'commands'}")
             return 1
         return 0
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                            text=True).stdout.strip() or "unknown"
-    DOC.write_text(rewrite(text, run_all(), commit))
+    commit = (
+        args.commit
+        or subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
+        ).stdout.strip()
+        or "unknown"
+    )
+    examples_out, load = run_all()
+    DOC.write_text(rewrite(text, examples_out, commit, load))
     print(f"wrote {DOC.relative_to(REPO)}", file=sys.stderr)
     return 0
 

@@ -36,6 +36,7 @@ def test_the_examples_are_the_scripts() -> None:
         assert mod.shown_command(have[e.name]) == e.shown, e.name
         assert len(have[e.name].splitlines()) > 3, f"{e.name}: no output recorded"
     assert re.search(r"<!-- examples-made-at: [0-9a-f]{7,} -->", text), "made by the script at a commit"
+    assert re.search(r"<!-- examples-load: \d+\.\d -->", text), "the load the times were measured under"
 
 
 def test_no_output_outside_the_generated_examples() -> None:
