@@ -272,7 +272,10 @@ class Registrar:
             ApiError: the pipeline's refusals (``service.error_table``), 503 when the
                 service is not ready or shuts down.
         """
-        self.check_ready()
+        if profile is None:
+            self.check_ready()
+        else:  # a named profile this server does not serve: no need to look at the clouds
+            self.check_available(profile)
         fields = (pair.source_field, pair.target_field)
         t_survey = time.perf_counter()
         try:
