@@ -6,6 +6,7 @@
    generator's, and how often naming the right profile would be refused (it must never).
 2. Frame independence: a dev pair moved by common shifts up to 1e6 m, FPFH + ICP in the
    local frame; the pose's change (deg, cm) against the unshifted pair.
+3. How long a KITTI pair named ``indoor`` takes to be refused (``profile_mismatch``).
 
     .venv/bin/python benchmarks/profile_inference.py --seeds 2
 """
@@ -121,6 +122,21 @@ def frame_shift(pair_id: str) -> None:
         print(f"| ({v[0]:g}, {v[1]:g}, {v[2]:g}) | {rotation_error_deg(T[:3, :3], exp[:3, :3]):.2g} | {100 * d:.2g} |")
 
 
+def refusal(pair_id: str = "outdoor-5-0", repeats: int = 5) -> None:
+    """How long a KITTI pair named ``indoor`` takes to be refused (the survey alone)."""
+    pairs = {p["id"]: p for p in json.loads((DATA / "pairs.json").read_text())}
+    p = pairs[pair_id]
+    src, tgt = read_points(DATA / p["source"]), read_points(DATA / p["target"])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        try:
+            survey_pair(src, tgt, "indoor")
+        except ProfileMismatchError:
+            times.append((time.perf_counter() - t0) * 1e3)
+    print(f"\n{pair_id} named indoor: refused {len(times)}/{repeats} times, median {np.median(times):.0f} ms")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=2, help="synthetic pairs per sensor and scene")
@@ -128,6 +144,7 @@ def main() -> None:
     args = ap.parse_args()
     profiles(args.seeds)
     frame_shift(args.shift_pair)
+    refusal()
 
 
 if __name__ == "__main__":
