@@ -41,6 +41,7 @@ import re
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -133,19 +134,27 @@ def normal_body() -> bytes:
 
 
 async def poll_health(url: str, stop: asyncio.Event, worst: list[float]) -> None:
-    """/healthz every 50 ms on a fresh connection; keeps the slowest answer (or timeout)."""
-    async with httpx.AsyncClient(base_url=url, timeout=30, limits=httpx.Limits(max_keepalive_connections=0)) as c:
-        while not stop.is_set():
-            t0 = time.perf_counter()
-            try:
-                await c.get("/healthz")
-            except httpx.HTTPError:
-                pass
-            worst[0] = max(worst[0], time.perf_counter() - t0)
-            try:
-                await asyncio.wait_for(stop.wait(), 0.05)
-            except asyncio.TimeoutError:
-                pass
+    """/healthz every 50 ms on a fresh connection until ``stop``; keeps the slowest answer
+    (or timeout). The polls run in a thread of their own: on the caller's event loop they
+    would also wait for the client's own work (sending a 64 MB body), not only the server's."""
+    done = threading.Event()
+
+    def run() -> None:
+        with httpx.Client(base_url=url, timeout=30, limits=httpx.Limits(max_keepalive_connections=0)) as c:
+            while not done.is_set():
+                t0 = time.perf_counter()
+                try:
+                    c.get("/healthz")
+                except httpx.HTTPError:
+                    pass
+                worst[0] = max(worst[0], time.perf_counter() - t0)
+                done.wait(0.05)
+
+    poller = threading.Thread(target=run, daemon=True)
+    poller.start()
+    await stop.wait()
+    done.set()
+    await asyncio.to_thread(poller.join)
 
 
 # ------------------------------------------------------------------------------------
