@@ -5,6 +5,8 @@ what the later stages need before any voxel grid is built:
 
 - the profile: inferred when the request names none, else checked against the clouds
   (``profile_inference``: ``profile_mismatch`` for a profile that clearly does not fit);
+  for an indoor pair of two large clouds, the outdoor scale (``run_profile``), which the
+  drivers that hold both models run;
 - the local frame (``frames``): the origins both clouds are voxelised and solved in.
 
 Every driver runs it first: ``pipeline.register``, the service's registrar and the
@@ -19,7 +21,15 @@ import numpy as np
 
 from .errors import InvalidPointsError
 from .frames import LocalFrame, frame_from_means
-from .profile_inference import CloudSurvey, ProfileRule, check_profile, cloud_profile, needs_pattern, survey_cloud
+from .profile_inference import (
+    CloudSurvey,
+    ProfileRule,
+    check_profile,
+    cloud_profile,
+    needs_pattern,
+    run_profile,
+    survey_cloud,
+)
 
 __all__ = ["PairSurvey", "survey_pair"]
 
@@ -33,6 +43,13 @@ class PairSurvey:
     frame: LocalFrame  #: the local frame of the pair
     source: CloudSurvey
     target: CloudSurvey
+    scale: str = ""  #: the profile whose scale (voxels, model) fits the pair (``run_profile``)
+
+    @property
+    def coarsened(self) -> bool:
+        """Whether an indoor pair is better run at the outdoor scale (``run_profile``);
+        drivers that hold both models run it there."""
+        return bool(self.scale) and self.scale != self.profile
 
 
 def survey_pair(
@@ -70,4 +87,4 @@ def survey_pair(
         t = survey_cloud(tp, rule, pattern=True)
     check_profile(profile, s, t, rule)
     name = profile if profile is not None else cloud_profile(t, rule)
-    return PairSurvey(name, profile is None, frame_from_means(s.mean, t.mean), s, t)
+    return PairSurvey(name, profile is None, frame_from_means(s.mean, t.mean), s, t, run_profile(name, s, t, rule))
