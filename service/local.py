@@ -138,11 +138,11 @@ class LocalRegistrar:
         src = self._load(source, "source")
         tgt = self._load(target, "target")
         decode_ms = (time.perf_counter() - t0) * 1e3
-        if profile is None:  # inferred from the clouds, as the service does (the pipeline's survey)
-            try:
-                profile = survey_pair(src, tgt).profile
-            except RegistrationError as exc:
-                raise client_error(exc) from None
+        try:  # the pipeline's survey, as the service runs it: the profile (inferred where none is named), its scale
+            survey = survey_pair(src, tgt, profile)
+        except RegistrationError as exc:
+            raise client_error(exc) from None
+        profile = survey.scale or survey.profile  # an indoor hall runs at the outdoor scale (run_profile)
         engine = self.engine(profile)
         try:
             res = register(

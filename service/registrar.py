@@ -282,7 +282,8 @@ class Registrar:
             survey = await self.run_cpu(lambda: survey_pair(pair.source, pair.target, profile, fields=fields))
         except RegistrationError as exc:
             raise from_registration_error(exc) from None
-        profile = survey.profile
+        # an indoor hall runs at the outdoor scale where that model is served (run_profile)
+        profile = survey.scale if survey.scale in self.pipelines else survey.profile
         self.check_available(profile)
         pipe = self.pipelines[profile]
         info = self.infos[profile]
