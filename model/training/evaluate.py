@@ -25,9 +25,12 @@ from scipy.spatial import cKDTree
 from model.data.cases import Case, real_cases
 from model.engine.contract import EngineOutput, ModelInfo, needs_descriptors
 from model.geometry.metrics import PairMetrics, evaluate_pair
+from model.geometry.profiles import get_profile
 from model.registration import NoPoseError, Options, Pipeline
+from model.registration.errors import RegistrationError
 from model.registration.pair_cache import PairCache
 from model.registration.solvers import SOLVER_NAMES
+from model.registration.survey import survey_pair
 from model.registration.worker_pool import geometry_pool, submitter
 from model.runtime.blas import limit_blas_threads
 
@@ -90,13 +93,14 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
     pipes = {p: pipeline_for(p, e) for p, e in engines.items()}
     submit = submitter(geometry_pool())  # the pool as in the service
     for case in it:
-        pipe = pipes[case.profile]
-        prof = pipe.profile
         src, tgt, origin = case.load()
-        t0 = time.perf_counter()
+        t0 = time.perf_counter()  # the survey counts as preprocessing, as in the service
+        scale = _scale(case.profile, src, tgt, engines)
+        pipe = pipes[scale]
+        prof = get_profile(case.profile)  # success and F1 by the case's own profile
         prepared = pipe.prepare(src, tgt, origin, submit=submit)
         t1 = time.perf_counter()
-        out = pipe.infer(engines[case.profile], prepared)
+        out = pipe.infer(engines[scale], prepared)
         t2 = time.perf_counter()
         pair = prepared.pair
         tree = cKDTree(pair.target.voxels)  # the metrics' (caller's frame)
@@ -122,8 +126,19 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
                 "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
                 "time_ms": (t2 - t0) * 1e3 + solve_ms + icp_ms,
                 "network_ms": (t2 - t1) * 1e3, "solve_ms": solve_ms, "icp_ms": icp_ms, "candidate": candidate,
+                "scale": scale,
             })
     return rows
+
+
+def _scale(profile: str, source: np.ndarray, target: np.ndarray, engines: dict) -> str:
+    """The profile a case runs at: the survey's scale (``profile_inference.run_profile``)
+    where its model is loaded, as the service runs it, else the case's profile."""
+    try:
+        scale = survey_pair(source, target, profile).scale
+    except RegistrationError:  # a case the service would refuse is still scored at its own profile
+        return profile
+    return scale if scale in engines else profile
 
 
 def _refused(T_gt: np.ndarray, pair, prof, tree: cKDTree) -> PairMetrics:

@@ -42,3 +42,23 @@ async def test_real_pairs_with_the_shipped_models(real_pairs) -> None:
             if not (re_deg < prof.max_re_deg and te_m < prof.max_te_m):
                 failures.append((pair["id"], round(re_deg, 2), round(te_m, 3), res["fitness"]))
     assert not failures, failures
+
+
+async def test_a_scanned_hall_named_indoor_runs_at_the_outdoor_scale() -> None:
+    """A terrestrial scan pair of a hall (both clouds over 5 m across): the service runs it
+    with the outdoor model and voxels (``profile_inference.run_profile``), says so in
+    ``profile``, and the pose is right by the indoor thresholds."""
+    from model.data.synthetic import make_pair
+
+    p = make_pair("indoor", 1_000_123, scene="hall")
+    indoor = PROFILES["indoor"]
+    body = {"source": encode_point_array(p.source.astype(np.float32), compression="zstd"),
+            "target": encode_point_array(p.target.astype(np.float32), compression="zstd"), "profile": "indoor"}
+    async with running_app(make_settings(providers=["cpu"]), engines=None) as (client, _app):
+        r = await client.post("/register", json=body)
+    assert r.status_code == 200, r.text
+    res = r.json()
+    assert res["profile"] == "outdoor"
+    T = np.asarray(res["T_target_source"])
+    assert rotation_error_deg(T, p.T_target_source) < indoor.max_re_deg
+    assert translation_error_m(T, p.T_target_source) < indoor.max_te_m
