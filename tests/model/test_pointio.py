@@ -41,7 +41,7 @@ needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"shared data folder {
 def _cloud(n: int = 500, seed: int = 0) -> np.ndarray:
     """float32 points with awkward values: many digits, extremes, subnormals, NaN, Inf."""
     rng = np.random.default_rng(seed)
-    pts = (rng.standard_normal((n, 3)) * rng.choice([1e-3, 1.0, 50.0, 1e4], (n, 1)))
+    pts = rng.standard_normal((n, 3)) * rng.choice([1e-3, 1.0, 50.0, 1e4], (n, 1))
     pts = pts.astype(np.float32)
     pts[0] = [np.finfo(np.float32).max, -np.finfo(np.float32).tiny, 1e-45]  # 1e-45: subnormal
     pts[1] = [0.1, -1.0 / 3.0, 16777217.0]
@@ -209,8 +209,10 @@ def _ply_bytes(elements: list[PlyElement], text: bool, byte_order: str = "<") ->
 
 def _rich_vertex(pts: np.ndarray, xyz_dtype: str = "f8") -> np.ndarray:
     """Vertex records with x, y, z not first and extra colour/int fields."""
-    v = np.empty(len(pts), dtype=[("red", "u1"), ("z", xyz_dtype), ("y", xyz_dtype),
-                                  ("intensity", "i4"), ("x", xyz_dtype), ("nx", "f4")])
+    v = np.empty(
+        len(pts),
+        dtype=[("red", "u1"), ("z", xyz_dtype), ("y", xyz_dtype), ("intensity", "i4"), ("x", xyz_dtype), ("nx", "f4")],
+    )
     v["red"], v["intensity"], v["nx"] = 7, -3, 0.5
     v["x"], v["y"], v["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     return v
@@ -219,8 +221,9 @@ def _rich_vertex(pts: np.ndarray, xyz_dtype: str = "f8") -> np.ndarray:
 FACES = np.array([([0, 1, 2],), ([2, 3, 0],)], dtype=[("vertex_indices", "i4", (3,))])
 
 
-@pytest.mark.parametrize("text,order", [(False, "<"), (False, ">"), (True, "=")],
-                         ids=["binary_little_endian", "binary_big_endian", "ascii"])
+@pytest.mark.parametrize(
+    "text,order", [(False, "<"), (False, ">"), (True, "=")], ids=["binary_little_endian", "binary_big_endian", "ascii"]
+)
 def test_ply_encodings_with_extra_fields_and_faces(text: bool, order: str) -> None:
     pts = _cloud(60)
     faces = PlyElement.describe(FACES, "face")
@@ -246,8 +249,7 @@ def test_ply_vertex_after_another_element_and_with_list_property(text: bool) -> 
     v = np.empty(len(pts), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("tags", "O")])
     v["x"], v["y"], v["z"] = pts.T
     v["tags"] = [np.arange(i % 3, dtype=np.int32) for i in range(len(pts))]
-    data = _ply_bytes([PlyElement.describe(cams, "camera"), PlyElement.describe(v, "vertex")],
-                      text)
+    data = _ply_bytes([PlyElement.describe(cams, "camera"), PlyElement.describe(v, "vertex")], text)
     if text:
         assert _equal(read_points(data), pts)
     else:
@@ -259,15 +261,16 @@ def test_ply_vertex_after_another_element_and_with_list_property(text: bool) -> 
     # Element before the vertex without lists: binary takes the offset, ascii skips its lines.
     plain = np.empty(len(pts), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
     plain["x"], plain["y"], plain["z"] = pts.T
-    data = _ply_bytes([PlyElement.describe(cams, "camera"),
-                       PlyElement.describe(plain, "vertex")], text)
+    data = _ply_bytes([PlyElement.describe(cams, "camera"), PlyElement.describe(plain, "vertex")], text)
     assert _equal(read_points(data), pts)
 
 
 def test_ply_crlf_header() -> None:
     pts = np.array([[1.5, 2.5, 3.5], [4, 5, 6]], dtype=np.float32)
-    head = b"ply\r\nformat ascii 1.0\r\nelement vertex 2\r\nproperty float x\r\n" \
-           b"property float y\r\nproperty float z\r\nend_header\r\n"
+    head = (
+        b"ply\r\nformat ascii 1.0\r\nelement vertex 2\r\nproperty float x\r\n"
+        b"property float y\r\nproperty float z\r\nend_header\r\n"
+    )
     assert _equal(read_points(head + b"1.5 2.5 3.5\r\n4 5 6\r\n"), pts)
 
 
@@ -280,8 +283,7 @@ def test_ply_crlf_header() -> None:
 def test_pcd_written_by_pypcd4(tmp_path: Path, encoding: Encoding) -> None:
     pts = _cloud(300)
     inten = np.arange(300, dtype=np.float32)
-    PointCloud.from_xyzi_points(np.column_stack([pts, inten])).save(tmp_path / "a.pcd",
-                                                                     encoding=encoding)
+    PointCloud.from_xyzi_points(np.column_stack([pts, inten])).save(tmp_path / "a.pcd", encoding=encoding)
     assert _equal(read_points(tmp_path / "a.pcd"), pts)
 
 
@@ -301,8 +303,16 @@ def test_pcd_we_write_pypcd4_reads(tmp_path: Path, encoding: str) -> None:
 
 
 # Fields in an awkward order: COUNT > 1, mixed types, a padding field, x/y/z not first.
-PCD_FIELDS = [("normal", "F", 4, 3), ("z", "F", 8, 1), ("_", "U", 1, 2), ("label", "U", 4, 1),
-              ("x", "F", 4, 1), ("fpfh", "F", 4, 5), ("y", "I", 2, 1), ("rgb", "U", 4, 1)]
+PCD_FIELDS = [
+    ("normal", "F", 4, 3),
+    ("z", "F", 8, 1),
+    ("_", "U", 1, 2),
+    ("label", "U", 4, 1),
+    ("x", "F", 4, 1),
+    ("fpfh", "F", 4, 5),
+    ("y", "I", 2, 1),
+    ("rgb", "U", 4, 1),
+]
 
 
 def _pcd_columns(n: int) -> dict[str, np.ndarray]:
@@ -319,18 +329,21 @@ def _pcd_columns(n: int) -> dict[str, np.ndarray]:
     }
 
 
-def _pcd_bytes(encoding: str, n: int = 50, *, pad_in_body: bool = True,
-               count_line: bool = True, crlf: bool = False) -> tuple[bytes, np.ndarray]:
+def _pcd_bytes(
+    encoding: str, n: int = 50, *, pad_in_body: bool = True, count_line: bool = True, crlf: bool = False
+) -> tuple[bytes, np.ndarray]:
     cols = _pcd_columns(n)
     fields = PCD_FIELDS
-    header = ["# .PCD v0.7 - Point Cloud Data file format", "VERSION .7",
-              "FIELDS " + " ".join(f[0] for f in fields),
-              "SIZE " + " ".join(str(f[2]) for f in fields),
-              "TYPE " + " ".join(f[1] for f in fields)]
+    header = [
+        "# .PCD v0.7 - Point Cloud Data file format",
+        "VERSION .7",
+        "FIELDS " + " ".join(f[0] for f in fields),
+        "SIZE " + " ".join(str(f[2]) for f in fields),
+        "TYPE " + " ".join(f[1] for f in fields),
+    ]
     if count_line:
         header.append("COUNT " + " ".join(str(f[3]) for f in fields))
-    header += [f"WIDTH {n}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {n}",
-               f"DATA {encoding}"]
+    header += [f"WIDTH {n}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {n}", f"DATA {encoding}"]
     nl = "\r\n" if crlf else "\n"
     head = (nl.join(header) + nl).encode()
     np_type = {"F": "f", "U": "u", "I": "i"}
@@ -352,8 +365,11 @@ def _pcd_bytes(encoding: str, n: int = 50, *, pad_in_body: bool = True,
             rec[f"f{i}"] = cols[f[0]].reshape(n, f[3])
         body = rec.tobytes()
     else:
-        raw = b"".join(np.ascontiguousarray(cols[f[0]].reshape(n, f[3]), dtype=dt).tobytes()
-                       for f, dt in zip(fields, dts) if pad_in_body or f[0] != "_")
+        raw = b"".join(
+            np.ascontiguousarray(cols[f[0]].reshape(n, f[3]), dtype=dt).tobytes()
+            for f, dt in zip(fields, dts)
+            if pad_in_body or f[0] != "_"
+        )
         comp = lzf.compress(raw, 2 * len(raw) + 16)
         body = struct.pack("<II", len(comp), len(raw)) + comp
     xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float32)
@@ -366,8 +382,10 @@ def test_pcd_count_gt1_xyz_not_first(encoding: str) -> None:
     assert _equal(read_points(data), xyz)
     # Without the optional COUNT line, every COUNT defaults to 1: a different layout,
     # so rebuild a file whose fields all have COUNT 1.
-    simple = (b"VERSION 0.7\nFIELDS i x y z\nSIZE 4 4 4 4\nTYPE F F F F\n"
-              b"WIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n9 1 2 3\n9 4 5 6\n")
+    simple = (
+        b"VERSION 0.7\nFIELDS i x y z\nSIZE 4 4 4 4\nTYPE F F F F\n"
+        b"WIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n9 1 2 3\n9 4 5 6\n"
+    )
     assert _equal(read_points(simple), np.array([[1, 2, 3], [4, 5, 6]], np.float32))
 
 
@@ -388,8 +406,9 @@ def test_pcd_legacy_header_defaults() -> None:
 def test_pcd_crlf_header_and_organised_cloud() -> None:
     data, xyz = _pcd_bytes("binary", crlf=True)
     assert _equal(read_points(data), xyz)
-    org = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\n"
-           b"HEIGHT 2\nPOINTS 4\nDATA binary\n") + np.arange(12, dtype="<f4").tobytes()
+    org = (
+        b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 2\nPOINTS 4\nDATA binary\n"
+    ) + np.arange(12, dtype="<f4").tobytes()
     assert _equal(read_points(org), np.arange(12, dtype=np.float32).reshape(4, 3))
 
 
@@ -546,25 +565,33 @@ def test_ply_huge_count_is_format_error_not_memory_error() -> None:
     for fmt in ("binary_little_endian", "binary_big_endian", "ascii"):
         _raises(_ply_header(10**12, fmt) + b"\x00" * 64, "truncated body.*1000000000000")
     # Huge count on a later element forces the plyfile path: still checked up front.
-    head = (b"ply\nformat ascii 1.0\nelement cam 1\nproperty float u\nelement vertex 1\n"
-            b"property float x\nproperty float y\nproperty float z\nelement face 1000000000000\n"
-            b"property list uchar int vertex_indices\nend_header\n1\n1 2 3\n")
+    head = (
+        b"ply\nformat ascii 1.0\nelement cam 1\nproperty float u\nelement vertex 1\n"
+        b"property float x\nproperty float y\nproperty float z\nelement face 1000000000000\n"
+        b"property list uchar int vertex_indices\nend_header\n1\n1 2 3\n"
+    )
     _raises(head, "truncated body")
 
 
 def test_ply_missing_properties_and_bad_headers() -> None:
     _raises(_ply_header(1, props="xy") + b"\x00" * 12, "vertex element has no z property")
     _raises(_ply_header(1, props="ab") + b"\x00" * 12, "no x/y/z properties")
-    _raises(b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty float a\n"
-            b"end_header\n\x00\x00\x00\x00", "no 'vertex' element .*face")
+    _raises(
+        b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty float a\nend_header\n\x00\x00\x00\x00",
+        "no 'vertex' element .*face",
+    )
     _raises(b"ply\nformat foo 1.0\nend_header\n", "bad header")
-    _raises(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty floaty x\nend_header\n",
-            "bad header")
+    _raises(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty floaty x\nend_header\n", "bad header")
     _raises(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n", "truncated header")
-    _raises(b"ply\nformat ascii 1.0\nelement vertex -2\nproperty float x\nproperty float y\n"
-            b"property float z\nend_header\n", "negative count")
-    _raises(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar float x\n"
-            b"property float y\nproperty float z\nend_header\n1 0 0 0\n", "list properties")
+    _raises(
+        b"ply\nformat ascii 1.0\nelement vertex -2\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+        "negative count",
+    )
+    _raises(
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar float x\n"
+        b"property float y\nproperty float z\nend_header\n1 0 0 0\n",
+        "list properties",
+    )
     _raises(b"ply\nformat ascii 1.0\ncomment caf\xc3\xa9\nend_header\n", "non-ASCII")
 
 
@@ -577,26 +604,31 @@ def test_ply_malformed_ascii_rows() -> None:
     _raises(head + b"1.0 2.0 3.0\n4.0 5.", "truncated ascii body: .* 2 vertex rows but only 1")
 
 
-PCD_HEAD = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\n"
-            "HEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {enc}\n")
+PCD_HEAD = (
+    "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\n"
+    "HEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {enc}\n"
+)
 
 
-@pytest.mark.parametrize("header,match", [
-    ("VERSION 0.7\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "FIELDS line is missing"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nDATA ascii\n", "neither WIDTH nor POINTS"),
-    ("FIELDS x y z\nWIDTH 1\nPOINTS -1\nDATA ascii\n", "POINTS must be a non-negative"),
-    ("FIELDS x y z\nSIZE 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "same number of entries"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F Q\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "unsupported TYPE Q"),
-    ("FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "unsupported TYPE F SIZE 3"),
-    ("FIELDS x y w\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "'z' is missing"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 2 1 1\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "COUNT 2"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 2\nPOINTS 3\nDATA ascii\n", "WIDTH x HEIGHT"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH two\nPOINTS 2\nDATA ascii\n", "WIDTH must be integers"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA zip\n", "DATA 'zip'"),
-    ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nBOGUS 1\nDATA ascii\n", "unknown line 'BOGUS 1'"),
-    ("FIELDS x y z\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nDATA ascii\n", "FIELDS appears twice"),
-    ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\n", "no 'DATA' line"),
-])
+@pytest.mark.parametrize(
+    "header,match",
+    [
+        ("VERSION 0.7\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "FIELDS line is missing"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nDATA ascii\n", "neither WIDTH nor POINTS"),
+        ("FIELDS x y z\nWIDTH 1\nPOINTS -1\nDATA ascii\n", "POINTS must be a non-negative"),
+        ("FIELDS x y z\nSIZE 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "same number of entries"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F Q\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "unsupported TYPE Q"),
+        ("FIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "unsupported TYPE F SIZE 3"),
+        ("FIELDS x y w\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "'z' is missing"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 2 1 1\nWIDTH 1\nPOINTS 1\nDATA ascii\n", "COUNT 2"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 2\nPOINTS 3\nDATA ascii\n", "WIDTH x HEIGHT"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH two\nPOINTS 2\nDATA ascii\n", "WIDTH must be integers"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA zip\n", "DATA 'zip'"),
+        ("FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nBOGUS 1\nDATA ascii\n", "unknown line 'BOGUS 1'"),
+        ("FIELDS x y z\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nDATA ascii\n", "FIELDS appears twice"),
+        ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\n", "no 'DATA' line"),
+    ],
+)
 def test_pcd_bad_header(header: str, match: str) -> None:
     body = b"1 2 3\n" if "DATA" in header else b""
     err = _raises(header.encode() + body, match)
@@ -615,12 +647,11 @@ def test_pcd_truncated_and_corrupt_bodies(tmp_path: Path) -> None:
     head_len = comp.index(b"DATA binary_compressed\n") + len("DATA binary_compressed\n")
     _raises(comp[: head_len + 4], "size prefix is missing")
     flipped = bytearray(comp)
-    flipped[head_len + 8:] = bytes(len(comp) - head_len - 8)  # zeroed LZF stream
+    flipped[head_len + 8 :] = bytes(len(comp) - head_len - 8)  # zeroed LZF stream
     _raises(bytes(flipped), "corrupt binary_compressed body")
     ascii_ = (tmp_path / "ascii.pcd").read_bytes()
     _raises(ascii_[: len(ascii_) // 2], "truncated ascii body")
-    _raises(PCD_HEAD.format(n=2, enc="ascii").encode() + b"1.0 2.0 3.0\n4.0 5.0\n",
-            "malformed ascii")
+    _raises(PCD_HEAD.format(n=2, enc="ascii").encode() + b"1.0 2.0 3.0\n4.0 5.0\n", "malformed ascii")
 
 
 def test_pcd_huge_counts_are_format_errors() -> None:
@@ -640,6 +671,45 @@ def test_bin_length_not_multiple_of_16(tmp_path: Path) -> None:
     (tmp_path / "scan.bin").write_bytes(data[:-1])
     with pytest.raises(PointCloudFormatError, match=r"scan\.bin.*not a multiple of 16"):
         read_points(tmp_path / "scan.bin")
+
+
+def test_npy_headers_are_parsed_one_thread_at_a_time(monkeypatch) -> None:
+    """numpy parses NPY headers with ast.literal_eval, which CPython 3.11 cannot run in two
+    threads at once (gh-106905: SystemError "AST constructor recursion depth mismatch", as
+    equigspr batch once recorded for a pair): readers in several threads take turns at the
+    header, and every read is right."""
+    import threading
+    import time
+
+    real = np.lib.format.read_array_header_1_0
+    guard, inside, most = threading.Lock(), [0], [0]
+
+    def slow_header(stream, *args, **kwargs):
+        with guard:
+            inside[0] += 1
+            most[0] = max(most[0], inside[0])
+        time.sleep(0.002)  # widen the window that two threads would share
+        try:
+            return real(stream, *args, **kwargs)
+        finally:
+            with guard:
+                inside[0] -= 1
+
+    monkeypatch.setattr(np.lib.format, "read_array_header_1_0", slow_header)
+    rng = np.random.default_rng(3)
+    clouds = [rng.normal(size=(50 + k, 3)).astype(np.float32) for k in range(6)]
+    got: dict[int, list[np.ndarray]] = {}
+
+    def read(k: int) -> None:
+        got[k] = [read_points(_npy_bytes(clouds[k]), fmt="npy") for _ in range(5)]
+
+    threads = [threading.Thread(target=read, args=(k,)) for k in range(len(clouds))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert most[0] == 1
+    assert all(np.array_equal(a, clouds[k]) for k, arrays in got.items() for a in arrays) and len(got) == 6
 
 
 def test_npy_errors() -> None:
