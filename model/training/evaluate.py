@@ -98,7 +98,16 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
         scale = _scale(case.profile, src, tgt, engines)
         pipe = pipes[scale]
         prof = get_profile(case.profile)  # success and F1 by the case's own profile
-        prepared = pipe.prepare(src, tgt, origin, submit=submit)
+        try:
+            prepared = pipe.prepare(src, tgt, origin, submit=submit)
+        except RegistrationError as exc:  # refused before the network (e.g. degenerate_geometry): no method answers
+            ms = (time.perf_counter() - t0) * 1e3
+            nan = float("nan")
+            rows += [{"case": case.id, "profile": case.profile, "method": method, "re_deg": nan, "te_m": nan,
+                      "success": False, "rmse_m": nan, "precision": 0.0, "recall": 0.0, "f1": 0.0,
+                      "n_gt_correspondences": 0, "fitness": nan, "time_ms": ms, "network_ms": 0.0, "solve_ms": 0.0,
+                      "icp_ms": 0.0, "candidate": "", "scale": scale, "refused": exc.code} for method in methods]
+            continue
         t1 = time.perf_counter()
         out = pipe.infer(engines[scale], prepared)
         t2 = time.perf_counter()
