@@ -83,6 +83,10 @@ def centre(T: Any, offset: np.ndarray | None) -> Any:
     return M.tolist()
 
 
+#: the request fields of an initial guess, as ``register()`` and a batch item name them
+GUESS_FIELDS = ("initial_guess", "max_deviation_deg", "max_deviation_m", "global_search")
+
+
 def _valid_rows(points: np.ndarray) -> np.ndarray:
     keep = np.isfinite(points).all(axis=1) & (points != 0).any(axis=1)
     return points if keep.all() else points[keep]
@@ -95,6 +99,7 @@ def _pair_body(item: Any, profile: str, refine: bool, solver: str | None, enc: E
         return register_body(
             item["source"], item["target"], item.get("profile", profile), item.get("refine", refine),
             item.get("solver", solver), item.get("source_origin"), item.get("target_origin"), enc,
+            {k: item.get(k) for k in GUESS_FIELDS},
         )
     src, tgt = item
     return register_body(src, tgt, profile, refine, solver, None, None, enc)

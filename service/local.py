@@ -35,6 +35,7 @@ from model.runtime.blas import limit_blas_threads
 from .client import PointsLike, RegistrationResponse
 from .client_errors import EquiGSPRError, RequestError, ServerError
 from .client_points import load_points_exact
+from .client_wire import GUESS_FIELDS
 from .error_table import status_of
 
 __all__ = ["LocalRegistrar", "DEFAULT_MODELS_DIR", "client_error"]
@@ -184,7 +185,8 @@ class LocalRegistrar:
             if isinstance(item, Mapping):
                 kw = dict(profile=item.get("profile", profile), refine=item.get("refine", refine),
                           solver=item.get("solver", solver), source_origin=item.get("source_origin"),
-                          target_origin=item.get("target_origin"))
+                          target_origin=item.get("target_origin"),
+                          **{k: item[k] for k in GUESS_FIELDS if item.get(k) is not None})
                 src, tgt = item["source"], item["target"]
             else:
                 (src, tgt), kw = item, dict(profile=profile, refine=refine, solver=solver)

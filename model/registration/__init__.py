@@ -12,12 +12,16 @@ Modules, one concept each:
 - ``worker_pool``: threads for the independent halves of one pair's work;
 - ``deadline``: a request's time budget and cancel flag;
 - ``errors``: the typed refusals, each with a stable code;
-- ``config``: ``RegistrationConfig``, the tunables by section.
+- ``config``: ``RegistrationConfig``, the tunables by section;
+- ``information``: the 6x6 information and covariance of a final alignment (GTSAM
+  ``Pose3`` tangent), and the SE(3) maps it is written in;
+- ``guess``: the initial guess's validation, deviation and gate (its fast path is
+  ``Pipeline.finish_from_guess``).
 
 The engine (the network behind ``infer``) is ``model.engine``.
 """
 
-from .config import AcceptanceConfig, FpfhConfig, IcpConfig, RegistrationConfig
+from .config import AcceptanceConfig, FpfhConfig, GuessConfig, IcpConfig, RegistrationConfig
 from .deadline import Deadline
 from .errors import (
     AmbiguousPoseError,
@@ -37,6 +41,7 @@ from .solvers import DEFAULT_SOLVERS, SOLVER_NAMES, default_solver
 
 __all__ = [
     "AcceptanceConfig",
+    "GuessConfig",
     "FpfhConfig",
     "IcpConfig",
     "RegistrationConfig",

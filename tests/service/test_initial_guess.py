@@ -204,3 +204,19 @@ def test_the_client_moves_the_guess_with_a_far_pair_and_carries_the_uncertainty_
     back = moved_back(res, offset)
     np.testing.assert_allclose(back.T_target_source, T_far, atol=1e-6)
     np.testing.assert_allclose(back.covariance, far.covariance, rtol=1e-3, atol=1e-12)
+
+
+async def test_a_batch_item_takes_its_own_guess_and_fails_alone() -> None:
+    engines = oracle_engines()
+    src, tgt, T_gt = _pair(6)
+    async with running_app(_settings(), engines) as (client, _):
+        pairs = [
+            _body(src, tgt, initial_guess=T_gt.tolist()),
+            _body(src, tgt, initial_guess=np.diag([1, 1, 1, 3.0]).tolist()),
+        ]
+        r = await client.post("/register/batch", json={"pairs": pairs})
+        assert r.status_code == 200, r.text
+        ok, bad = r.json()["results"]
+        assert ok["status"] == 200 and ok["result"]["guess"]["verified"] is True
+        assert bad["status"] == 422 and bad["error"]["code"] == "invalid_initial_guess"
+        assert bad["error"]["field"] == "pairs[1].initial_guess"
