@@ -130,6 +130,30 @@ def valid_mean(points: np.ndarray) -> np.ndarray:
     return _mean_of(clean_points(points, keep_float64=True))
 
 
+#: segments summed per ``np.add.reduceat`` call in ``_segment_sums``
+_SEGMENT_BLOCK = 65536
+
+
+def _segment_sums(values: np.ndarray, starts: np.ndarray, block: int = _SEGMENT_BLOCK) -> np.ndarray:
+    """``np.add.reduceat(values, starts, axis=0)``, bit for bit, in blocks of ``block`` segments.
+
+    Why: one ``reduceat`` call holds the GIL for its whole run, and a cloud whose points
+    are each their own voxel has as many segments as points (issue 15: the service's
+    event loop waited for it). Each segment is still summed alone and in the same order,
+    so the sums, hence training's cached pool and descriptors, do not change.
+
+    Shapes: values (n, 3), starts (m,) strictly increasing from 0 -> (m, 3).
+    """
+    if len(starts) <= block:
+        return np.add.reduceat(values, starts, axis=0)
+    out = np.empty((len(starts),) + values.shape[1:], values.dtype)
+    for i in range(0, len(starts), block):
+        s0 = int(starts[i])
+        s1 = int(starts[i + block]) if i + block < len(starts) else len(values)
+        np.add.reduceat(values[s0:s1], starts[i : i + block] - s0, axis=0, out=out[i : i + block])  # no temporary
+    return out
+
+
 def voxel_downsample(
     points: np.ndarray, voxel_size: float, origin: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -199,7 +223,7 @@ def voxel_downsample(
     counts = np.diff(np.r_[starts, len(order)]).astype(np.float64)
     gathered = np.take(points, order, axis=0)
     del order
-    sums = np.add.reduceat(gathered.astype(np.float64, copy=False), starts, axis=0)  # (m, 3)
+    sums = _segment_sums(gathered.astype(np.float64, copy=False), starts)  # (m, 3)
     del gathered
     sums /= counts[:, None]
     if o is not None:
