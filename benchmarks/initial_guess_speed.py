@@ -27,6 +27,10 @@ from model.registration import RegistrationConfig, RegistrationError, register
 from model.registration.information import se3_exp
 from service.client_points import load_points
 
+#: the verification (where the pipeline has it) reports its confidence without refusing
+REPORTING = RegistrationConfig(
+    **({"verification": {"refuse": False}} if "verification" in RegistrationConfig.model_fields else {})
+)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MODELS = Path(__file__).resolve().parents[1] / "service" / "models"
 
@@ -44,7 +48,7 @@ def main() -> None:
     ap.add_argument("--guess-m", type=float, default=0.1)
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
     args = ap.parse_args()
-    config = RegistrationConfig(verification={"refuse": False})
+    config = REPORTING
     rng = np.random.default_rng(0)
     engines = {
         p: OnnxEngine(MODELS / f"{p}.onnx", providers=["CPUExecutionProvider"], threads=args.threads)

@@ -28,6 +28,10 @@ from service.client import load_points
 from service.client_errors import RequestError
 from service.local import LocalRegistrar
 
+#: the verification (where the pipeline has it) reports its confidence without refusing
+REPORTING = RegistrationConfig(
+    **({"verification": {"refuse": False}} if "verification" in RegistrationConfig.model_fields else {})
+)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
@@ -41,7 +45,7 @@ def main() -> None:
     gt = {p["id"]: np.asarray(p["T_target_source"]) for p in json.loads((DATA / "pairs.json").read_text())}
     truth = np.stack([np.eye(4), gt["outdoor-1-0"], gt["outdoor-5-0"]])
     clouds = [load_points(DATA / "kitti-00" / f"{k:06d}.bin") for k in (0, 1, 5)]
-    with LocalRegistrar(config=RegistrationConfig(verification={"refuse": False})) as reg:
+    with LocalRegistrar(config=REPORTING) as reg:
         r01 = reg.register(clouds[1], clouds[0], profile="outdoor")
         r12 = reg.register(
             clouds[2], clouds[1], profile="outdoor", initial_guess=r01.T_target_source, global_search=True
