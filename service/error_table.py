@@ -13,6 +13,7 @@ the same way.
 | ``NotEnoughPointsError`` | 422 | ``too_few_points`` |
 | ``ProfileMismatchError`` | 422 | ``profile_mismatch`` |
 | ``DegenerateGeometryError`` | 422 | ``degenerate_geometry`` |
+| ``NoSurfaceError`` | 422 | ``no_surface`` (field ``source`` or ``target``: scattered points that no coarser grid merges) |
 | ``GuessMismatchError`` | 422 | ``guess_mismatch`` (the pose is outside the initial guess's gate; no global search asked) |
 | ``NoPoseError`` (and its kinds) | 422 | ``registration_failed`` |
 | ``DeadlineExceeded`` | 504 | ``deadline_exceeded`` |
@@ -29,6 +30,7 @@ from model.registration.errors import (
     InvalidOptionError,
     InvalidPointsError,
     NoPoseError,
+    NoSurfaceError,
     NotEnoughPointsError,
     ProfileMismatchError,
     RegistrationError,
@@ -45,6 +47,7 @@ STATUS: dict[type[RegistrationError], int] = {
     NotEnoughPointsError: 422,
     ProfileMismatchError: 422,
     DegenerateGeometryError: 422,
+    NoSurfaceError: 422,
     NoPoseError: 422,
     DeadlineExceeded: 504,
     RequestCancelled: 499,

@@ -12,6 +12,7 @@ registrar to the client's error types with the same codes.
     +-- NotEnoughPointsError   too few valid voxels in a cloud      (too_few_points)
     +-- ProfileMismatchError   the profile does not fit the clouds  (profile_mismatch)
     +-- DegenerateGeometryError  a line, a plane: pose not determined (degenerate_geometry)
+    +-- NoSurfaceError         scattered points, no surface to match  (no_surface)
     +-- NoPoseError            no trustworthy pose                  (registration_failed)
     |   +-- NonFiniteOutputError, SolverFailedError, AmbiguousPoseError, LowFitnessError
     |   +-- GuessMismatchError the pose is far from the initial guess (guess_mismatch)
@@ -34,6 +35,7 @@ __all__ = [
     "NotEnoughPointsError",
     "ProfileMismatchError",
     "DegenerateGeometryError",
+    "NoSurfaceError",
     "NoPoseError",
     "NonFiniteOutputError",
     "SolverFailedError",
@@ -101,6 +103,14 @@ class DegenerateGeometryError(RegistrationError, ValueError):
         super().__init__(message, field)
         self.cloud = cloud
         self.free_directions = free_directions
+
+
+class NoSurfaceError(RegistrationError, ValueError):
+    """A cloud whose voxels do not merge on coarser grids: scattered points, not a scanned
+    surface, so no descriptor can match them (``model.registration.fpfh_solver.
+    check_surface``). ``field``: ``source`` or ``target``; the message has the counts."""
+
+    code = "no_surface"
 
 
 class NoPoseError(RegistrationError):

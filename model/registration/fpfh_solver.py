@@ -1,5 +1,9 @@
 """The classical candidate: FPFH descriptors of the voxelised clouds, no network.
 
+0. ``check_surface``: a cloud too large to describe on the profile's voxels must merge
+   when coarsened, as a scanned surface does; scattered points that stay one voxel each
+   even 16 voxels apart are refused (422 ``no_surface``) before the grid search, whose
+   work on them only the request's deadline bounded (issue 15).
 1. ``description_grid``: one grid for both clouds (descriptors at different scales do
    not match): the profile's voxel, coarsened by ``grid_step`` until each cloud, counted
    on the grid, has at most ``max_described`` points. Counted, not predicted: scattered
@@ -28,12 +32,65 @@ from model.geometry.preprocess import PreparedPair, voxel_downsample
 
 from .candidate import Candidate
 from .config import FpfhConfig
+from .errors import NoSurfaceError
 from .pair_cache import PairCache
 
-__all__ = ["description_grid", "describe", "fpfh_pose"]
+__all__ = ["check_surface", "surface_shrink", "description_grid", "describe", "fpfh_pose"]
 
 #: the coarsening step grows to at most this factor per pass (bounds the overshoot)
 _MAX_STEP = 16.0
+#: ``check_surface``: voxels counted on at most this many (an even stride), and the share of
+#: them that may stay apart on a grid ``_MAX_STEP`` profile voxels wide
+_SURVEY_VOXELS = 65536
+_MAX_KEPT = 0.5
+
+
+def surface_shrink(voxels: np.ndarray, voxel_size: float) -> float:
+    """Share of a cloud's voxels (m, 3) still apart on a grid ``_MAX_STEP`` x ``voxel_size``.
+
+    Counted on an even stride of at most ``_SURVEY_VOXELS`` of them, so the cost is bounded
+    whatever the cloud's size (a stride thins a surface, which only raises the share: the
+    test errs towards keeping a cloud). A surface's voxels merge about as the square of the
+    coarsening (the dev scans and every synthetic sensor keep at most a few per cent,
+    ``tests/model/registration/test_no_surface.py``); points scattered further apart than
+    the coarse cells keep nearly all.
+    """
+    v = np.asarray(voxels)
+    if len(v) == 0:
+        return 0.0
+    if len(v) > _SURVEY_VOXELS:
+        v = v[np.linspace(0, len(v) - 1, _SURVEY_VOXELS).astype(np.int64)]
+    return len(voxel_downsample(v, _MAX_STEP * voxel_size)[0]) / len(v)
+
+
+def check_surface(
+    voxels: tuple[np.ndarray, ...],
+    voxel_size: float,
+    config: FpfhConfig,
+    fields: tuple[str, ...] = ("source", "target"),
+) -> None:
+    """Refuse a cloud the FPFH grid search would have to coarsen but that does not merge.
+
+    Only clouds over ``max_described`` voxels are looked at (the others are described on
+    the profile's voxels, at a cost bounded by that size). Why refuse: such points have no
+    surface at any scale the descriptors work at (their normals and histograms are noise),
+    and the grid search, description and matching of hundreds of thousands of them took
+    tens of seconds of CPU before the deadline cut them.
+
+    Raises:
+        NoSurfaceError: ``field`` names the first such cloud.
+    """
+    for v, name in zip(voxels, fields):
+        if len(v) <= config.max_described:
+            continue
+        kept = surface_shrink(v, voxel_size)
+        if kept > _MAX_KEPT:
+            raise NoSurfaceError(
+                f"no_surface: the {name} cloud's {len(v)} voxels of {voxel_size:g} m do not merge on a grid "
+                f"{_MAX_STEP:g} times coarser ({kept:.0%} of them stay apart; a scanned surface keeps a few per "
+                f"cent): scattered points, nothing to register",
+                name,
+            )
 
 
 def _on_grid(voxels: tuple[np.ndarray, ...], grid: float) -> list[np.ndarray]:
@@ -96,6 +153,7 @@ def fpfh_pose(pair: PreparedPair, cache: PairCache, config: FpfhConfig) -> Candi
     """The FPFH candidate of a pair (module docstring), in the caller's frames."""
     vs = pair.profile.voxel_size
     check = cache.deadline.checker("solve (FPFH)")
+    check_surface((pair.source.local_voxels, pair.target.local_voxels), vs, config)
     grid, (S, T) = description_grid((pair.source.local_voxels, pair.target.local_voxels), vs, config, check)
     on_voxels = grid == vs
     # the two clouds are independent: describe the source in the pool meanwhile
