@@ -129,3 +129,35 @@ def test_poses_go_between_the_caller_local_and_canonical_frames_exactly():
     np.testing.assert_allclose(pair.from_local(pair.to_local(T)), T, atol=1e-9)
     T_can = pair.to_canonical(T)
     np.testing.assert_allclose(pair.from_local(pair.local_from_canonical(T_can)), T, atol=1e-6)
+
+
+@needs_data
+@pytest.mark.parametrize(
+    "pair_id,shift", [("indoor-1-0", (1000.0, -700.0, 50.0)), ("outdoor-1-0", (-6.5e5, 9.2e5, 120.0))]
+)
+def test_the_whole_pipeline_with_the_shipped_model_answers_the_same_for_shifted_clouds(pair_id, shift):
+    """``register`` end to end (survey, network, solver, verification, ICP): the same
+    answer, pose or refusal, for the pair and for the pair moved far away."""
+    from model.registration import RegistrationError, register
+
+    from .engines import shipped_engine
+
+    p = next(p for p in PAIRS if p["id"] == pair_id)
+    src, tgt = clouds(pair_id)
+    v = np.asarray(shift)
+    engine = shipped_engine(p["profile"])
+    answers = []
+    for a, b in ((src, tgt), (src + v, tgt + v)):
+        try:
+            answers.append(register(a, b, engine))
+        except RegistrationError as exc:
+            answers.append(exc.code)
+    near, far = answers
+    if isinstance(near, str) or isinstance(far, str):
+        assert near == far  # the same refusal
+        return
+    assert near.profile == far.profile == p["profile"]  # inferred, and frame-independently
+    expected = make_transform(np.eye(3), v) @ near.T_target_source @ make_transform(np.eye(3), -v)
+    deg, m = apart(far.T_target_source, expected, src.mean(axis=0) + v)
+    assert deg < 0.05 and m < 0.01, (deg, m)
+    assert abs(far.fitness - near.fitness) < 1e-6
