@@ -61,7 +61,14 @@ from model.registration.pair_cache import PairCache  # noqa: E402
 from model.registration.pipeline import Pipeline  # noqa: E402
 from model.registration.refinement import refine  # noqa: E402
 from model.registration.solvers import SOLVERS  # noqa: E402
-from model.registration.verification import CALIBRATION_PATH, FEATURES, Calibration, ProfileModel, fit_logistic  # noqa: E402
+from model.registration.verification import (  # noqa: E402
+    CALIBRATION_PATH,
+    FEATURES,
+    SIGNS,
+    Calibration,
+    ProfileModel,
+    fit_logistic,
+)
 from model.registration.verification.cues import measure  # noqa: E402
 
 MODELS = REPO / "service" / "models"
@@ -318,8 +325,8 @@ def fit(args: argparse.Namespace) -> None:
         if not rs:
             raise SystemExit(f"no {prof} rows in {args.rows}")
         X, y = design(rs)
-        mean, scale, coef, b = fit_logistic(X, y, l2=args.l2)
-        model = ProfileModel(FEATURES, mean, scale, coef, b, 0.5)
+        mean, scale, coef, b = fit_logistic(X, y, l2=args.l2, signs=SIGNS)
+        model = ProfileModel(FEATURES, mean, scale, coef, b, 0.5, X.min(axis=0), X.max(axis=0))
         # the threshold: keep --keep of today's right answers (the picked candidate, over the floor)
         today = [r for r in rs if r["picked"] and r["passes_floor"]]
         conf = np.array([model.confidence(np.asarray(r["features"])) for r in today])

@@ -16,7 +16,7 @@ Three parts, printed as markdown tables (docs/verification.md):
    - ``cross-domain``: each 3DMatch fragment against KITTI scan 0 and the small_gicp
      scan (``profile=outdoor``): no right pose exists; also through the stages without
      ``register``'s profile check (``survey_pair``), so that the verification alone is
-     measured on them;
+     measured on them, without and with the scan's sensor origin;
    - ``degenerate``: 20k points on a line, and on a plane, against a dev target.
    Today's answers (every pose returned) against the answers at each threshold.
 3. A reliability diagram (``--plot``, PNG): the confidence against the observed share
@@ -44,7 +44,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.verification_calibrate import DEFAULT_ROWS, design, load_rows, model_digest  # noqa: E402
-from model.registration.verification import FEATURES, ProfileModel, fit_logistic, load_calibration  # noqa: E402
+from model.registration.verification import FEATURES, SIGNS, ProfileModel, fit_logistic, load_calibration  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
 THRESHOLDS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
@@ -76,8 +76,8 @@ def cross_validated(rows: list[dict], folds: int = 5, l2: float = 1.0) -> np.nda
         if not train:
             continue
         X, y = design(train)
-        mean, scale, coef, b = fit_logistic(X, y, l2=l2)
-        m = ProfileModel(FEATURES, mean, scale, coef, b, 0.5)
+        mean, scale, coef, b = fit_logistic(X, y, l2=l2, signs=SIGNS)
+        m = ProfileModel(FEATURES, mean, scale, coef, b, 0.5, X.min(axis=0), X.max(axis=0))
         for i in np.flatnonzero(fold == k):
             conf[i] = m.confidence(np.asarray(rows[i]["features"]))
     return conf
@@ -162,8 +162,9 @@ def synthetic_part(paths: list[str]) -> tuple[np.ndarray, np.ndarray, list[str]]
     )
 
 
-def dev_runs(motions: int, seed: int) -> list[dict]:
-    """Register every dev case (module docstring); one dict per case."""
+def dev_runs(motions: int, seed: int, only: set[str] | None = None) -> list[dict]:
+    """Register every dev case (module docstring), or those of the groups ``only``; one
+    dict per case (the motions are drawn alike either way)."""
     from model.engine.onnx_engine import OnnxEngine
     from model.geometry.metrics import rotation_error_deg, translation_error_m
     from model.geometry.pointio import read_points
@@ -191,6 +192,8 @@ def dev_runs(motions: int, seed: int) -> list[dict]:
         return pipe.finish(prepared, pipe.infer(engines[prof], prepared), Options())
 
     def run(group, case, prof, src, tgt, T_true, o_src=None, o_tgt=None, survey=True):
+        if only and group not in only:
+            return
         rec = {"group": group, "case": case, "profile": prof}
         try:
             if survey:
@@ -257,6 +260,16 @@ def dev_runs(motions: int, seed: int) -> list[dict]:
                     moved,
                     tgt,
                     None,
+                    survey=False,
+                )
+                run(  # a LiDAR scan in its sensor frame: its origin is known, the fragment's is not
+                    "cross-domain, no profile check, scan origin",
+                    f"{Path(f).stem} on {name}#{m}",
+                    "outdoor",
+                    moved,
+                    tgt,
+                    None,
+                    o_tgt=np.zeros(3),
                     survey=False,
                 )
     line = np.c_[np.linspace(0, 20, 20000), np.zeros(20000), np.zeros(20000)].astype(np.float32)
@@ -377,6 +390,7 @@ def main() -> None:
     ap.add_argument("--dev-cache", default=str(DEFAULT_ROWS.with_name("dev.jsonl")))
     ap.add_argument("--reuse-dev", action="store_true", help="reprint from --dev-cache without registering")
     ap.add_argument("--no-dev", action="store_true")
+    ap.add_argument("--only", nargs="+", default=[], help="rerun only these dev groups (the rest from --dev-cache)")
     ap.add_argument("--plot", default="", help="write the reliability diagram here (PNG)")
     args = ap.parse_args()
     print(f"calibration: {json.dumps(load_calibration().provenance)}")
@@ -390,6 +404,10 @@ def main() -> None:
             for r in runs:  # the confidence of the shipped calibration, from the stored cues
                 if r["returned"]:
                     r["confidence"] = cal.model(r["profile"]).confidence(np.asarray(r["features"]))
+        elif args.only:  # rerun these groups, keep the others' cached records
+            old = [json.loads(line) for line in cache.read_text().splitlines() if line.strip()]
+            runs = [r for r in old if r["group"] not in args.only] + dev_runs(args.motions, args.seed, set(args.only))
+            cache.write_text("".join(json.dumps(r) + "\n" for r in runs))
         else:
             runs = dev_runs(args.motions, args.seed)
             cache.write_text("".join(json.dumps(r) + "\n" for r in runs))

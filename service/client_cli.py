@@ -84,6 +84,7 @@ def format_result(res: Any) -> str:
         "T_target_source =",
         T,
         f"fitness      {res.fitness:.4f}    inlier_rmse {res.inlier_rmse:.4f} m",
+        f"confidence   {res.confidence:.3f}    winner {res.winner or '?'}",
         f"rotation     {res.rotation_deg:.3f} deg    translation [{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m",
         f"solver       {res.solver}{' + refine' if res.refined else ''}",
         f"model        {m.get('name', '?')} {m.get('version', '?')} on "

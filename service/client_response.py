@@ -18,7 +18,7 @@ __all__ = ["RegistrationResponse"]
 
 _KNOWN_FIELDS = {
     "T_target_source", "rotation_wxyz", "translation", "fitness", "inlier_rmse", "solver",
-    "refined", "model", "timings_ms", "profile", "request_id",
+    "refined", "model", "timings_ms", "profile", "request_id", "confidence", "winner",
     "information", "covariance", "guess",
 }
 
@@ -46,8 +46,10 @@ class RegistrationResponse:
     ``T_target_source`` (4, 4) float64 maps source points into the target frame
     (``y = R x + t``); ``rotation_wxyz`` is its unit quaternion (Hamilton, w >= 0) and
     ``translation`` its t. ``fitness`` is the share of source points with a target point
-    within the profile's tau after alignment, ``inlier_rmse`` their RMSE in metres: the
-    confidence to reject a bad match with. ``model`` names the network and the execution
+    within the profile's tau after alignment, ``inlier_rmse`` their RMSE in metres.
+    ``confidence`` is the calibrated probability in [0, 1] that the pose is right (NaN
+    from a service that does not send it), ``winner`` the candidate it came from
+    (``network`` or ``classical``). ``model`` names the network and the execution
     provider; ``timings_ms`` are the service's stage times. ``information`` and
     ``covariance`` (6, 6) are the pose's uncertainty in GTSAM ``Pose3`` local coordinates
     (rotation first, right perturbation; None from a service that does not send them, or
@@ -69,6 +71,8 @@ class RegistrationResponse:
     profile: str | None = None
     attempts: int = 1
     extra: dict[str, Any] = field(default_factory=dict)
+    confidence: float = float("nan")
+    winner: str = ""
     information: np.ndarray | None = None
     covariance: np.ndarray | None = None
     guess: dict[str, Any] | None = None
@@ -96,6 +100,7 @@ class RegistrationResponse:
             request_id=body.get("request_id") or request_id, profile=body.get("profile"),
             attempts=attempts,
             extra={k: v for k, v in body.items() if k not in _KNOWN_FIELDS},
+            confidence=_float(body.get("confidence")), winner=str(body.get("winner") or ""),
             information=_matrix6(body.get("information")), covariance=_matrix6(body.get("covariance")),
             guess=dict(body["guess"]) if isinstance(body.get("guess"), Mapping) else None,
         )
@@ -118,7 +123,7 @@ class RegistrationResponse:
             # NaN is not JSON: an unknown value goes out as null, as the service sends it
             "fitness": _json_float(self.fitness), "inlier_rmse": _json_float(self.inlier_rmse), "solver": self.solver,
             "refined": self.refined, "model": self.model, "timings_ms": self.timings_ms,
-            "request_id": self.request_id,
+            "request_id": self.request_id, "confidence": _json_float(self.confidence), "winner": self.winner,
             "information": None if self.information is None else self.information.tolist(),
             "covariance": None if self.covariance is None else self.covariance.tolist(),
             "guess": self.guess,
@@ -134,7 +139,7 @@ class RegistrationResponse:
         model = self.model.get("version") or self.model.get("name") or "?"
         return (
             f"RegistrationResponse(solver={self.solver}{'+icp' if self.refined else ''}, "
-            f"fitness={self.fitness:.3f}, inlier_rmse={self.inlier_rmse:.4f} m, "
-            f"rotation={self.rotation_deg:.2f} deg, translation=[{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, "
+            f"fitness={self.fitness:.3f}, confidence={self.confidence:.3f} ({self.winner or '?'}), "
+            f"inlier_rmse={self.inlier_rmse:.4f} m, rotation={self.rotation_deg:.2f} deg, translation=[{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, "
             f"model={model}, total={total:.1f} ms, request_id={self.request_id})"
         )

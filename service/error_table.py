@@ -14,8 +14,10 @@ the same way.
 | ``ProfileMismatchError`` | 422 | ``profile_mismatch`` |
 | ``DegenerateGeometryError`` | 422 | ``degenerate_geometry`` |
 | ``NoSurfaceError`` | 422 | ``no_surface`` (field ``source`` or ``target``: scattered points that no coarser grid merges) |
+| ``AmbiguousPoseError`` | 422 | ``ambiguous`` (two poses fit alike; the message has the numbers) |
 | ``GuessMismatchError`` | 422 | ``guess_mismatch`` (the pose is outside the initial guess's gate; no global search asked) |
-| ``NoPoseError`` (and its kinds) | 422 | ``registration_failed`` |
+| ``NoOverlapError`` (``LowFitnessError``) | 422 | ``no_overlap`` (the pose does not verify: fitness, reverse overlap, confidence) |
+| ``NoPoseError`` (its other kinds) | 422 | ``registration_failed`` |
 | ``DeadlineExceeded`` | 504 | ``deadline_exceeded`` |
 | ``RequestCancelled`` | 499 | ``client_closed`` (the client is gone: for logs and metrics) |
 """
@@ -23,12 +25,14 @@ the same way.
 from __future__ import annotations
 
 from model.registration.errors import (
+    AmbiguousPoseError,
     DeadlineExceeded,
     DegenerateGeometryError,
     GuessMismatchError,
     InvalidGuessError,
     InvalidOptionError,
     InvalidPointsError,
+    NoOverlapError,
     NoPoseError,
     NoSurfaceError,
     NotEnoughPointsError,
@@ -48,6 +52,8 @@ STATUS: dict[type[RegistrationError], int] = {
     ProfileMismatchError: 422,
     DegenerateGeometryError: 422,
     NoSurfaceError: 422,
+    AmbiguousPoseError: 422,
+    NoOverlapError: 422,
     NoPoseError: 422,
     DeadlineExceeded: 504,
     RequestCancelled: 499,

@@ -162,7 +162,7 @@ class LocalRegistrar:
         return RegistrationResponse(
             T_target_source=res.T_target_source, rotation_wxyz=res.rotation_wxyz, translation=res.translation,
             fitness=float(res.fitness), inlier_rmse=float(res.inlier_rmse), solver=res.solver,
-            refined=bool(res.refined),
+            refined=bool(res.refined), confidence=float(res.confidence), winner=res.winner,
             information=res.information, covariance=res.covariance,
             guess=None if res.guess is None else res.guess.as_dict(),
             model={"name": info.name, "version": info.version, "execution_provider": info.provider,

@@ -365,6 +365,8 @@ class Registrar:
             "translation": T[:3, 3].tolist(),
             "fitness": result.fitness,
             "inlier_rmse": result.inlier_rmse if math.isfinite(result.inlier_rmse) else None,
+            "confidence": result.confidence,
+            "winner": result.winner,
             "solver": result.solver,
             "profile": result.profile,
             "refined": result.refined,

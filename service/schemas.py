@@ -136,6 +136,12 @@ class RegisterResponse(BaseModel):
                            "profile's tau after alignment (0..1); measured on at most 5000 of them, evenly "
                            "strided (standard error under 0.01)")
     inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
+    confidence: float = Field(ge=0.0, le=1.0, description="calibrated probability that the pose is right "
+                              "(the verification stage: docs/verification.md); under its threshold no pose "
+                              "is returned (422 no_overlap / ambiguous)")
+    winner: Literal["network", "classical", "initial_guess"] = Field(
+        description="which candidate the pose is: the network's correspondences, the classical FPFH candidate, "
+        "or ICP from the request's `initial_guess`")
     information: Optional[list[Matrix6Row]] = Field(
         None, description="6x6 information matrix of the pose (the inverse of `covariance`), in GTSAM `Pose3` local "
         "coordinates: a pose near T is T * Exp(xi), xi = (rotation rad, translation m) in the source frame, rotation "

@@ -163,6 +163,9 @@ class PoseEstimate:
     T: np.ndarray  # (4, 4) target <- source
     inliers: np.ndarray  # (K,) bool over the input correspondences
     n_correspondences: int
+    #: inliers of the best hypothesis that lies apart from the chosen one (more than
+    #: 10 deg, or 3 inlier thresholds at the matches' centroid): the runner-up pose
+    second_inliers: int = 0
 
     @property
     def inlier_ratio(self) -> float:
@@ -239,6 +242,7 @@ def consistent_pose(
     best = int(np.argmax((inl * w[None]).sum(axis=1)))
     T = T_all[best]
     mask = inl[best]
+    second = _runner_up(T_all, best, inl.sum(axis=1), src.mean(axis=0), 3.0 * inlier_threshold)
     # local optimisation: re-fit on inliers with a shrinking Cauchy-like weight
     for it in range(refine_iterations):
         if mask.sum() < 3:
@@ -251,7 +255,19 @@ def consistent_pose(
         if mask_new.sum() < mask.sum():
             break
         T, mask = T_new, mask_new
-    return PoseEstimate(T, mask, K)
+    return PoseEstimate(T, mask, K, second)
+
+
+def _runner_up(T_all: np.ndarray, best: int, counts: np.ndarray, at: np.ndarray, apart_m: float) -> int:
+    """Most inliers among the hypotheses (M, 4, 4) that lie apart from ``T_all[best]``:
+    rotated more than 10 deg from it, or moving the point ``at`` more than ``apart_m``
+    away from where it puts it (0 when every hypothesis agrees with the best)."""
+    Rb = T_all[best, :3, :3]
+    cos = (np.einsum("mij,ij->m", T_all[:, :3, :3], Rb) - 1.0) / 2.0  # trace(R_m^T R_b) form
+    moved = T_all[:, :3, :3] @ at + T_all[:, :3, 3]
+    shift = np.linalg.norm(moved - moved[best], axis=1)
+    apart = (cos < np.cos(np.radians(10.0))) | (shift > apart_m)
+    return int(counts[apart].max()) if apart.any() else 0
 
 
 def sample_spacing(points: np.ndarray) -> float:
@@ -285,11 +301,12 @@ def correspondence_pose(
         spacing: the source's sample spacing, if known (else computed here).
 
     Returns:
-        (T_target_source (4, 4), {"n_correspondences", "inlier_ratio"}).
+        (T_target_source (4, 4), {"n_correspondences", "inlier_ratio", "second_inliers"}).
     """
     i, j, sim = mutual_matches(source_features, target_features)
     spacing = max(sample_spacing(source_points) if spacing is None else spacing, voxel_size)
     est = consistent_pose(
         source_points[i], target_points[j], inlier_threshold=1.5 * spacing, weights=np.maximum(sim, 1e-3)
     )
-    return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio}
+    return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio,
+                   "second_inliers": est.second_inliers}

@@ -21,6 +21,9 @@ class Candidate:
     refined and scored the pose (``hybrid`` verifies its candidates after ICP).
     ``refine_ms``: time the solver spent in ICP (booked as refinement, not solving).
     ``ambiguity``: set where two candidates fit alike; ``T`` is then NaN.
+    ``second_inliers``: inliers of the solver's best hypothesis apart from ``T`` (its
+    runner-up; ``model.geometry.correspondence.PoseEstimate``).
+    ``others``: the refined fitness of the candidates that lost (``hybrid``).
     """
 
     T: np.ndarray
@@ -32,6 +35,14 @@ class Candidate:
     rmse_refined: float | None = None
     refine_ms: float = 0.0
     ambiguity: Ambiguity | None = None
+    second_inliers: int = 0
+    others: tuple[float, ...] = ()
+
+    @property
+    def n_inliers(self) -> int:
+        """Correspondences that agree with the pose."""
+        ratio = self.inlier_ratio if np.isfinite(self.inlier_ratio) else 0.0
+        return int(round(self.n_correspondences * ratio))
 
     @property
     def has_pose(self) -> bool:

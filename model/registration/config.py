@@ -1,6 +1,6 @@
 """Tunables of the registration pipeline, by section (one line of description each).
 
-``RegistrationConfig`` (sections ``fpfh``, ``icp``, ``acceptance``) is a frozen pydantic
+``RegistrationConfig`` (sections ``fpfh``, ``icp``, ``acceptance``, ``verification``) is a frozen pydantic
 model: the in-process call takes it as an argument and the service reads it from its
 settings (``EQUIGSPR_REGISTRATION__<SECTION>__<FIELD>``). Why each default has its value,
 and the command that measured it, is in ``docs/decisions.md``.
@@ -8,9 +8,11 @@ and the command that measured it, is in ``docs/decisions.md``.
 
 from __future__ import annotations
 
+from typing import Optional
+
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["FpfhConfig", "IcpConfig", "AcceptanceConfig", "GuessConfig", "RegistrationConfig"]
+__all__ = ["FpfhConfig", "IcpConfig", "AcceptanceConfig", "VerificationConfig", "GuessConfig", "RegistrationConfig"]
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
@@ -48,6 +50,17 @@ class AcceptanceConfig(BaseModel):
     fitness_max_points: int = Field(5000, ge=100, description="Fitness is scored on at most this many source voxels, an even stride over them.")
 
 
+class VerificationConfig(BaseModel):
+    """The verification stage: the calibrated confidence of the final pose (docs/verification.md)."""
+
+    model_config = _FROZEN
+
+    refuse: bool = Field(True, description="Return no pose (422 no_overlap / ambiguous) under the confidence threshold; false only reports the confidence.")
+    min_confidence: Optional[float] = Field(None, ge=0.0, le=1.0, description="Confidence below which no pose is returned; unset: the calibration's threshold.")
+    max_points: int = Field(3000, ge=100, description="Voxels asked per direction by the overlap and free-space cues (an even stride).")
+    calibration: Optional[str] = Field(None, description="Path of a calibration table (JSON); unset: the shipped model/registration/verification/calibration.json.")
+
+
 class GuessConfig(BaseModel):
     """An initial guess (``Options.initial_guess``): its fast ICP-only path and its gate."""
 
@@ -66,4 +79,5 @@ class RegistrationConfig(BaseModel):
     fpfh: FpfhConfig = Field(default_factory=FpfhConfig, description="The classical FPFH candidate.")
     icp: IcpConfig = Field(default_factory=IcpConfig, description="ICP refinement.")
     acceptance: AcceptanceConfig = Field(default_factory=AcceptanceConfig, description="Acceptance and candidate choice.")
+    verification: VerificationConfig = Field(default_factory=VerificationConfig, description="Verification and the calibrated confidence.")
     guess: GuessConfig = Field(default_factory=GuessConfig, description="The initial guess: fast path and gate.")

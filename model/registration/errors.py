@@ -14,8 +14,11 @@ registrar to the client's error types with the same codes.
     +-- DegenerateGeometryError  a line, a plane: pose not determined (degenerate_geometry)
     +-- NoSurfaceError         scattered points, no surface to match  (no_surface)
     +-- NoPoseError            no trustworthy pose                  (registration_failed)
-    |   +-- NonFiniteOutputError, SolverFailedError, AmbiguousPoseError, LowFitnessError
+    |   +-- NonFiniteOutputError, SolverFailedError
+    |   +-- AmbiguousPoseError two poses fit alike                  (ambiguous)
     |   +-- GuessMismatchError the pose is far from the initial guess (guess_mismatch)
+    |   +-- NoOverlapError     the pose does not verify             (no_overlap)
+    |       +-- LowFitnessError  under the fitness floor
     +-- DeadlineExceeded       the request's time budget ran out    (deadline_exceeded)
     +-- RequestCancelled       the caller went away                 (client_closed)
 """
@@ -40,6 +43,7 @@ __all__ = [
     "NonFiniteOutputError",
     "SolverFailedError",
     "AmbiguousPoseError",
+    "NoOverlapError",
     "GuessMismatchError",
     "LowFitnessError",
     "DeadlineExceeded",
@@ -128,14 +132,22 @@ class SolverFailedError(NoPoseError):
 
 
 class AmbiguousPoseError(NoPoseError):
-    """Two distinct poses fit about equally well (``hybrid``); neither is returned.
+    """Two distinct poses fit about equally well; neither is returned.
 
-    ``ambiguity`` says how far apart they lie and how well each fits.
+    ``ambiguity``: ``hybrid``'s two candidates, how far apart and how well each fits;
+    or (``ambiguity`` None) the verification's: the solver's best hypothesis barely
+    beats a runner-up apart from it (the message has the numbers, ``confidence`` its
+    calibrated confidence).
     """
 
-    def __init__(self, ambiguity: Ambiguity):
-        super().__init__(ambiguity.message())
+    code = "ambiguous"
+
+    def __init__(
+        self, ambiguity: Ambiguity | None = None, *, message: str | None = None, confidence: float | None = None
+    ):
+        super().__init__(message if message is not None else ambiguity.message())  # type: ignore[union-attr]
         self.ambiguity = ambiguity
+        self.confidence = confidence
 
 
 class GuessMismatchError(NoPoseError):
@@ -150,7 +162,18 @@ class GuessMismatchError(NoPoseError):
         self.translation_m = translation_m
 
 
-class LowFitnessError(NoPoseError):
+class NoOverlapError(NoPoseError):
+    """The pose does not verify as an overlap of the two scans (the verification's
+    calibrated ``confidence`` is under its threshold); the message has the cues."""
+
+    code = "no_overlap"
+
+    def __init__(self, message: str, confidence: float | None = None):
+        super().__init__(message)
+        self.confidence = confidence
+
+
+class LowFitnessError(NoOverlapError):
     """The best pose's fitness is below the acceptance floor (``min_fitness``)."""
 
     def __init__(self, message: str, fitness: float, min_fitness: float):

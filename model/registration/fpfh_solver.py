@@ -177,4 +177,5 @@ def fpfh_pose(pair: PreparedPair, cache: PairCache, config: FpfhConfig) -> Candi
     # plus the noise of the centroids
     est = consistent_pose(S[i], T[j], inlier_threshold=2.25 * grid, weights=np.maximum(sim, 1e-3), n_seeds=128,
                           n_random=512)
-    return Candidate(est.T, "fpfh", n_correspondences=est.n_correspondences, inlier_ratio=est.inlier_ratio)
+    return Candidate(est.T, "fpfh", n_correspondences=est.n_correspondences, inlier_ratio=est.inlier_ratio,
+                     second_inliers=est.second_inliers)

@@ -18,7 +18,9 @@ Stages, per pair (``Pipeline``):
      finite; the rotation projected onto SO(3) (``acceptance``);
    - ``refine``: ICP (``refinement``), unless the solver already refined the pose; a
      diverged ICP keeps the solver's pose (``refined`` false);
-   - ``accept``: fitness of the pose, and no pose below ``min_fitness``.
+   - ``accept``: fitness of the pose, and no pose below ``min_fitness``;
+   - ``verification``: the cues of the final pose and their calibrated ``confidence``;
+     no pose under its threshold (``verification``: ``no_overlap`` or ``ambiguous``).
    It returns a ``RegistrationResult`` or raises a ``RegistrationError`` (``errors``).
 
 ``register(source, target, engine)`` is the one obvious call: all stages in this
@@ -70,10 +72,11 @@ from .pair_cache import PairCache
 from .refinement import refine
 from .solvers import SolverSpec, default_solver, get_solver
 from .survey import PairSurvey, survey_pair
+from .verification import Cues, winner_of
+from .verification import verify as verify_pose
 from .worker_pool import Submit, geometry_pool, submitter
 
-__all__ = ["Options", "CloudInputs", "Prepared", "RegistrationResult", "Pipeline", "register", "survey_pair",
-           "PairSurvey"]
+__all__ = ["Options", "CloudInputs", "Prepared", "RegistrationResult", "Pipeline", "register", "survey_pair", "PairSurvey"]
 
 log = logging.getLogger("equigspr.pipeline")
 _NUMERICAL = (ValueError, FloatingPointError, np.linalg.LinAlgError)
@@ -109,18 +112,21 @@ class Options:
 
 @dataclass(frozen=True)
 class CloudInputs:
-    """One prepared cloud and its descriptors (N, D) float32, or None."""
+    """One prepared cloud, its descriptors (N, D) float32 or None, and its sensor origin
+    (3,) in its frame where the caller gave one (the free-space cue needs it)."""
 
     cloud: PreparedCloud
     descriptors: np.ndarray | None
+    origin: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class Prepared:
-    """A prepared pair and its network inputs (a batch of one)."""
+    """A prepared pair, its network inputs (a batch of one) and the two sensor origins."""
 
     pair: PreparedPair
     inputs: NetworkInputs
+    origins: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
 
 
 @dataclass(frozen=True)
@@ -137,6 +143,9 @@ class RegistrationResult:
     timings_ms: dict[str, float] = field(default_factory=dict)  #: per stage
     n_correspondences: int = 0  #: matches the pose was estimated from
     inlier_ratio: float = float("nan")  #: share of those that agree with it
+    confidence: float = float("nan")  #: calibrated probability in [0, 1] that the pose is right
+    winner: str = ""  #: which kind of candidate the pose is: ``network`` or ``classical``
+    cues: Cues | None = None  #: what the confidence was computed from (``verification.cues``)
     information: np.ndarray | None = None  #: (6, 6) of the pose, GTSAM Pose3 tangent (``information``)
     covariance: np.ndarray | None = None  #: (6, 6) its inverse; None where a direction is unconstrained
     guess: GuessCheck | None = None  #: how the pose relates to ``Options.initial_guess`` (None: none given)
@@ -154,7 +163,8 @@ class RegistrationResult:
         angle = np.degrees(2 * np.arccos(np.clip(self.rotation_wxyz[0], -1, 1)))
         return (
             f"RegistrationResult(solver={self.solver}{'+icp' if self.refined else ''}, "
-            f"profile={self.profile}, fitness={self.fitness:.3f}, inlier_rmse={self.inlier_rmse:.4f} m, "
+            f"profile={self.profile}, fitness={self.fitness:.3f}, confidence={self.confidence:.3f} ({self.winner}), "
+            f"inlier_rmse={self.inlier_rmse:.4f} m, "
             f"rotation={angle:.2f} deg, translation=[{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, "
             f"total={self.timings_ms.get('total', float('nan')):.1f} ms)"
         )
@@ -266,7 +276,9 @@ class Pipeline:
             desc = keypoint_descriptors(cloud.local_points, cloud.local_voxels, self.profile.voxel_size)
             if deadline is not None:
                 deadline.check(f"prepare ({name} descriptors)")
-        return CloudInputs(cloud, desc)
+        # the sensor origin in the cloud's local frame, where the verification works
+        o = None if origin is None else np.asarray(origin, np.float64).reshape(3) - cloud.frame_origin
+        return CloudInputs(cloud, desc, o if o is not None and np.isfinite(o).all() else None)
 
     def pair(self, source: CloudInputs, target: CloudInputs) -> Prepared:
         """The prepared pair and its network inputs from its two prepared clouds."""
@@ -277,7 +289,7 @@ class Pipeline:
             source.descriptors[None] if desc else None,
             target.descriptors[None] if desc else None,
         )
-        return Prepared(PreparedPair(source.cloud, target.cloud, self.profile), inputs)
+        return Prepared(PreparedPair(source.cloud, target.cloud, self.profile), inputs, (source.origin, target.origin))
 
     def prepare(
         self,
@@ -338,6 +350,7 @@ class Pipeline:
             DeadlineExceeded, RequestCancelled: from the deadline.
         """
         pair = prepared.pair if isinstance(prepared, Prepared) else prepared
+        origins = prepared.origins if isinstance(prepared, Prepared) else (None, None)
         spec = get_solver(options.solver or default_solver(self.profile.name))
         options.deadline.check("solve")
         t0 = time.perf_counter()
@@ -357,6 +370,7 @@ class Pipeline:
             fitness, rmse = score(pair, T, cache, self.config.acceptance)
         t3 = time.perf_counter()
         check_fitness(fitness, min_fitness, pair.profile.tau)
+        confidence, cues = verify_pose(pair, T, candidate, cache.target_index, origins, self.config.verification)
         guess = self.gate(pair, T, options)
         t4 = time.perf_counter()
         info = self.information(pair, T, cache)
@@ -365,6 +379,7 @@ class Pipeline:
             "solve": (t1 - t0) * 1e3 - candidate.refine_ms,
             "refine": (t2 - t1) * 1e3 + candidate.refine_ms,
             "score": (t3 - t2) * 1e3,
+            "verify": (t4 - t3) * 1e3,
             "information": (time.perf_counter() - t4) * 1e3,
         }
         return RegistrationResult(
@@ -378,6 +393,9 @@ class Pipeline:
             timings_ms=timings,
             n_correspondences=int(candidate.n_correspondences),
             inlier_ratio=float(candidate.inlier_ratio),
+            confidence=float(confidence),
+            winner=winner_of(candidate.chosen),
+            cues=cues,
             information=info.information,
             covariance=info.covariance,
             guess=guess,
@@ -412,11 +430,13 @@ class Pipeline:
         """The fast path of an initial guess (``guess``): ICP from it, no network, no solver.
 
         Returns the result when the ICP pose lies inside the gate with at least
-        ``GuessConfig.accept_fitness``, else None: the caller runs ``infer`` and ``finish``.
+        ``GuessConfig.accept_fitness`` (its ``confidence`` from the verification's cues,
+        without refusing), else None: the caller runs ``infer`` and ``finish``.
         """
         if options.initial_guess is None:
             return None
         pair = prepared.pair if isinstance(prepared, Prepared) else prepared
+        origins = prepared.origins if isinstance(prepared, Prepared) else (None, None)
         cfg = self.config.guess
         options.deadline.check("refine (initial guess)")
         t0 = time.perf_counter()
@@ -432,14 +452,18 @@ class Pipeline:
             log.info("initial guess did not verify", extra={"fitness": fitness, "rotation_deg": rot, "distance_m": dist})
             return None
         t2 = time.perf_counter()
+        reporting = self.config.verification.model_copy(update={"refuse": False})
+        confidence, cues = verify_pose(pair, T, start, cache.target_index, origins, reporting)
+        t3 = time.perf_counter()
         info = self.information(pair, T, cache)
-        timings = {"solve": 0.0, "refine": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3,
-                   "information": (time.perf_counter() - t2) * 1e3}
+        timings = {"solve": 0.0, "refine": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3, "verify": (t3 - t2) * 1e3,
+                   "information": (time.perf_counter() - t3) * 1e3}
         return RegistrationResult(
             T_target_source=pair.from_local(T), fitness=float(fitness), inlier_rmse=float(rmse),
             solver=options.solver or default_solver(self.profile.name), candidate="initial_guess", refined=True,
-            profile=self.profile.name, timings_ms=timings, information=info.information,
-            covariance=info.covariance, guess=GuessCheck(rot, dist, True),
+            profile=self.profile.name, timings_ms=timings, confidence=float(confidence), winner="initial_guess",
+            cues=cues, information=info.information, covariance=info.covariance,
+            guess=GuessCheck(rot, dist, True),
         )
 
     def solve(self, pair: PreparedPair, outputs: EngineOutput, spec: SolverSpec, cache: PairCache) -> Candidate:

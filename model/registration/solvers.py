@@ -94,7 +94,8 @@ def correspondence(pair: PreparedPair, out: EngineOutput, cache: PairCache, conf
         pair.profile.voxel_size,
         cache.source_spacing,
     )
-    return Candidate(T, "correspondence", info["n_correspondences"], info["inlier_ratio"])
+    return Candidate(T, "correspondence", info["n_correspondences"], info["inlier_ratio"],
+                     second_inliers=info["second_inliers"])
 
 
 @_register("auto", uses="features")
@@ -140,7 +141,8 @@ def hybrid(pair: PreparedPair, out: EngineOutput, cache: PairCache, config: Regi
                             config.acceptance)
             if amb is not None:
                 return no_pose("hybrid", refine_ms, amb)
-    return replace(best, refine_ms=refine_ms)
+    others = tuple(float(c.fitness_refined) for c in candidates if c is not best)
+    return replace(best, refine_ms=refine_ms, others=others)
 
 
 #: every solver name, in the registry's order (the API's and the settings' choices)

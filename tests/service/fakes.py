@@ -26,6 +26,7 @@ from model.geometry.preprocess import N_POINTS, PreparedPair, prepare_cloud
 from model.geometry.profiles import PROFILES
 from model.geometry.transforms import make_transform, matrix_to_quaternion, random_rotation
 from model.registration import AcceptanceConfig, RegistrationConfig
+from model.registration.config import VerificationConfig
 from model.registration.frames import local_frame
 from service.app import create_app
 from service.registrar import fake_model_info
@@ -135,8 +136,10 @@ def oracle_engines(delay_s: float = 0.0) -> dict[str, OracleEngine]:
     return {"indoor": OracleEngine("indoor", delay_s, seed=1), "outdoor": OracleEngine("outdoor", delay_s, seed=2)}
 
 
-#: the pipeline without its fitness floor (for scenes that do not overlap on purpose)
-NO_FITNESS_FLOOR = RegistrationConfig(acceptance=AcceptanceConfig(min_fitness=0.0))
+#: the pipeline without its fitness floor and with a verification that only reports (for
+#: scenes that do not overlap on purpose: every pose is returned)
+NO_FITNESS_FLOOR = RegistrationConfig(acceptance=AcceptanceConfig(min_fitness=0.0),
+                                      verification=VerificationConfig(refuse=False))
 
 
 def make_settings(**kw) -> Settings:

@@ -20,7 +20,7 @@ from .fakes import GateEngine, apply, box_scene, make_settings, oracle_engines, 
 pytestmark = pytest.mark.anyio
 
 FIELDS = {"T_target_source", "rotation_wxyz", "translation", "fitness", "inlier_rmse", "solver", "refined",
-          "model", "timings_ms", "request_id", "profile", "information", "covariance", "guess"}
+          "model", "timings_ms", "request_id", "confidence", "winner", "information", "covariance", "guess", "profile"}
 STAGES = {"decode", "preprocess", "inference", "solve", "refine", "total"}
 
 
@@ -39,6 +39,8 @@ def check_result(res: dict, solver: str | None = None, refined: bool | None = No
     assert info.shape == (6, 6) and np.allclose(info, info.T, rtol=1e-9, atol=1e-9 * np.abs(info).max())
     assert res["covariance"] is None or np.asarray(res["covariance"]).shape == (6, 6)
     assert res["guess"] is None  # no initial_guess sent (tests/service/test_initial_guess.py)
+    assert isinstance(res["confidence"], float) and 0.0 <= res["confidence"] <= 1.0
+    assert res["winner"] in ("network", "classical")
     if solver is not None:
         assert res["solver"] == solver
     if refined is not None:

@@ -316,21 +316,24 @@ async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.Capt
 
 async def test_scans_that_do_not_overlap_get_no_pose() -> None:
     """Two unrelated scenes 50 m apart: whatever the solver finds has fitness ~0, so the
-    service answers 422 registration_failed (never a silent wrong pose); with
-    EQUIGSPR_REGISTRATION__ACCEPTANCE__MIN_FITNESS=0 the same request gets its (meaningless) pose and fitness."""
+    service answers 422 no_overlap (never a silent wrong pose); with
+    EQUIGSPR_REGISTRATION__ACCEPTANCE__MIN_FITNESS=0 and the verification only reporting
+    (EQUIGSPR_REGISTRATION__VERIFICATION__REFUSE=false) the same request gets its
+    (meaningless) pose and fitness, with a low confidence."""
     rng = np.random.default_rng(11)
     far = box_scene(rng, 3000) + np.array([50.0, 0.0, 0.0], np.float32)
     body = {"source": encode_point_array(box_scene(rng, 3000)), "target": encode_point_array(far),
             "solver": "correspondence"}
     async with running_app(make_settings()) as (client, _app):
         r = await client.post("/register", json=body)
-        err = check_error(r, 422, "registration_failed", None)
+        err = check_error(r, 422, "no_overlap", None)
         assert "fitness" in err["message"].lower() or "overlap" in err["message"]
         m = await client.get("/metrics")
         assert 'equigspr_pairs_total{outcome="failed",profile="indoor",solver="correspondence"}' in m.text
     async with running_app(make_settings(registration=NO_FITNESS_FLOOR)) as (client, _app):
         r = await client.post("/register", json=body)
         assert r.status_code == 200 and r.json()["fitness"] < 0.2
+        assert r.json()["confidence"] < 0.2  # reported, not refused: the pose is meaningless
 
 
 class NanFeatureEngine:
@@ -384,7 +387,7 @@ def _fake_hybrid(monkeypatch, refuse) -> None:
 
 
 async def test_an_ambiguous_pair_gets_no_pose(monkeypatch) -> None:
-    """``hybrid`` finding two distinct poses that fit alike: 422 registration_failed
+    """``hybrid`` finding two distinct poses that fit alike: 422 ambiguous
     whose message says so, counted as a failed pair; never a pose."""
     from model.registration.acceptance import Ambiguity
 
@@ -393,7 +396,7 @@ async def test_an_ambiguous_pair_gets_no_pose(monkeypatch) -> None:
     scene = box_scene(rng, 3000)
     async with running_app(make_settings()) as (client, _app):
         r = await client.post("/register", json={"source": encode_point_array(scene), "target": encode_point_array(scene)})
-        err = check_error(r, 422, "registration_failed", None)
+        err = check_error(r, 422, "ambiguous", None)
         assert err["message"].startswith("ambiguous: two poses 147 deg and 1.70 m apart")
         assert "0.58 for fpfh" in err["message"] and "0.53 for correspondence" in err["message"]
         m = await client.get("/metrics")
@@ -419,5 +422,5 @@ async def test_an_ambiguous_pair_in_a_batch_fails_alone(monkeypatch) -> None:
         items = r.json()["results"]
         assert [it["status"] for it in items] == [200, 422, 422, 200]
         for i in (1, 2):
-            assert items[i]["error"]["code"] == "registration_failed" and items[i]["error"]["field"] == f"pairs[{i}]"
+            assert items[i]["error"]["code"] == "ambiguous" and items[i]["error"]["field"] == f"pairs[{i}]"
             assert "ambiguous: two poses 30 deg and 1.00 m apart" in items[i]["error"]["message"]

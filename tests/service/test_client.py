@@ -718,8 +718,8 @@ def test_local_registrar_returns_the_client_type() -> None:
             reg.register(src, tgt, profile="underwater")
 
 
-def test_local_registrar_reports_an_ambiguous_pair_as_registration_failed(monkeypatch) -> None:
-    """As the service: hybrid's refusal is a RequestError registration_failed, not a pose."""
+def test_local_registrar_reports_an_ambiguous_pair_as_ambiguous(monkeypatch) -> None:
+    """As the service: hybrid's refusal is a RequestError ambiguous (422), not a pose."""
     import service.local as local
     from model.registration import AmbiguousPoseError
     from model.registration.acceptance import Ambiguity
@@ -732,10 +732,10 @@ def test_local_registrar_reports_an_ambiguous_pair_as_registration_failed(monkey
     with local.LocalRegistrar(threads=1) as reg:
         with pytest.raises(RequestError) as exc:
             reg.register(src, tgt, profile="indoor")
-        assert exc.value.code == "registration_failed" and exc.value.status == 422
+        assert exc.value.code == "ambiguous" and exc.value.status == 422
         assert str(exc.value).startswith("ambiguous: two poses 40 deg and 1.20 m apart")
         out = reg.register_batch([(src, tgt)])
-        assert isinstance(out[0], RequestError) and out[0].code == "registration_failed"
+        assert isinstance(out[0], RequestError) and out[0].code == "ambiguous"
 
 
 def _real_app_or_skip():

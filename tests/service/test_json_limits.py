@@ -14,6 +14,9 @@ from .fakes import make_settings, running_app
 from .hostile_payloads import json_deep_nesting, json_unknown_keys, small_request
 from .test_api_errors import check_error
 
+#: the codes of a pair that gets no pose (the verification and the acceptance rules)
+REFUSALS = ("no_overlap", "ambiguous", "registration_failed")
+
 pytestmark = pytest.mark.anyio
 
 
@@ -45,7 +48,7 @@ async def test_a_full_batch_is_within_the_caps() -> None:
         r = await post(client, json.dumps({"pairs": [pair] * 16}).encode(), "/register/batch")
         assert r.status_code == 200, r.text
         assert len(r.json()["results"]) == 16
-        assert all(x["status"] == 200 or x["error"]["code"] == "registration_failed" for x in r.json()["results"])
+        assert all(x["status"] == 200 or x["error"]["code"] in REFUSALS for x in r.json()["results"])
 
 
 async def test_types_are_strict_and_origins_bounded() -> None:
@@ -66,7 +69,7 @@ async def test_types_are_strict_and_origins_bounded() -> None:
         check_error(await client.post("/register", json=far), 422, "coordinate_out_of_range", "source.origin")
         ok = {**base, "source": {**src, "origin": [1, 2, 3]}}  # integers are numbers
         r = await client.post("/register", json=ok)
-        assert r.status_code == 200 or r.json()["error"]["code"] == "registration_failed", r.text
+        assert r.status_code == 200 or r.json()["error"]["code"] in REFUSALS, r.text
 
 
 async def test_a_megabyte_key_is_named_briefly() -> None:

@@ -89,7 +89,7 @@ async def test_sensor_origins_travel_with_file_uploads(tmp_path: Path, path: str
         if r.status_code == 200:
             assert not np.allclose(np.asarray(r.json()["T_target_source"]), T, atol=1e-2)
         else:
-            assert r.json()["error"]["code"] == "registration_failed"
+            assert r.json()["error"]["code"] in ("no_overlap", "ambiguous", "registration_failed")
 
 
 async def test_bad_form_fields_name_the_field(tmp_path: Path) -> None:

@@ -166,7 +166,7 @@ async def test_every_driver_gives_the_same_pose_or_the_same_error(real_pairs, mo
         )
     expected_errors = {
         "too-few-points": (422, "too_few_points", "target"),
-        "no-overlap": (422, "registration_failed", None),
+        "no-overlap": (422, "no_overlap", None),
     }
     for name, case in cases(real_pairs):
         got = answers[name]

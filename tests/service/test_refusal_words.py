@@ -22,7 +22,7 @@ def test_in_process_says_no_overlap() -> None:
     with LocalRegistrar(threads=2) as reg:
         with pytest.raises(RequestError) as exc:
             reg.register(DATA / ELSEWHERE[0], DATA / ELSEWHERE[1], profile="outdoor")
-    assert exc.value.code == "registration_failed"
+    assert exc.value.code == "no_overlap"
     assert exc.value.message.startswith("no_overlap: "), exc.value.message
     assert "ambiguous" not in exc.value.message
 
@@ -34,7 +34,7 @@ async def test_the_service_says_no_overlap() -> None:
         r = await client.post("/register/upload", files=files, data={"profile": "outdoor"})
     assert r.status_code == 422, r.text
     err = r.json()["error"]
-    assert err["code"] == "registration_failed" and err["message"].startswith("no_overlap: "), err
+    assert err["code"] == "no_overlap" and err["message"].startswith("no_overlap: "), err
 
 
 def test_only_an_ambiguity_under_the_floor_reads_as_no_overlap() -> None:
@@ -46,3 +46,15 @@ def test_only_an_ambiguity_under_the_floor_reads_as_no_overlap() -> None:
         check_overlap(low, 0.2, 0.6)
     check_overlap(low, 0.0, 0.6)  # the floor disabled: the ambiguity stands (no exception)
     check_overlap(Ambiguity((0.58, 0.53), ("fpfh", "correspondence"), 147.0, 1.7), 0.2, 0.1)  # two good fits
+
+
+def test_the_error_table_answers_each_verification_refusal_with_422_and_its_own_code() -> None:
+    from model.registration.errors import AmbiguousPoseError, LowFitnessError, NoOverlapError
+    from service.error_table import status_of
+
+    for exc, code in (
+        (NoOverlapError("no_overlap: confidence 0.02 is under 0.41"), "no_overlap"),
+        (LowFitnessError("no_overlap: only 3 %", 0.03, 0.2), "no_overlap"),
+        (AmbiguousPoseError(message="ambiguous: confidence 0.10 is under 0.41"), "ambiguous"),
+    ):
+        assert status_of(exc) == 422 and exc.code == code

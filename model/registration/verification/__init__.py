@@ -16,7 +16,7 @@ from model.geometry.preprocess import PreparedPair
 
 from ..candidate import Candidate
 from ..config import VerificationConfig
-from .calibration import CALIBRATION_PATH, Calibration, ProfileModel, fit_logistic, load_calibration
+from .calibration import CALIBRATION_PATH, SIGNS, Calibration, ProfileModel, fit_logistic, load_calibration
 from .cues import FEATURES, Cues, measure, winner_of
 from .decision import decide
 
@@ -32,6 +32,7 @@ __all__ = [
     "load_calibration",
     "fit_logistic",
     "CALIBRATION_PATH",
+    "SIGNS",
 ]
 
 

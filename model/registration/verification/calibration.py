@@ -1,6 +1,13 @@
 """The calibrated confidence: a logistic model over the cues, one per profile.
 
-confidence = sigmoid(b + sum_i w_i (x_i - mean_i) / scale_i), x = ``Cues.features()``.
+confidence = sigmoid(b + sum_i w_i (clip(x_i, lo_i, hi_i) - mean_i) / scale_i), with
+x = ``Cues.features()`` and [lo, hi] the range of each cue in the calibration data: a
+pose whose cues lie beyond anything calibrated (a noise-free test scene) is judged as at
+the edge of that range, not by extrapolating the line.
+
+Each weight keeps the sign its cue speaks with (``cues.FEATURE_SIGNS``: more overlap is
+never evidence against a pose); a weight that the data would flip is held at 0. With a
+few hundred calibration rows, this is what keeps a spurious correlation out of the model.
 
 The coefficients live in ``calibration.json`` beside this module (versioned; it names
 the command that fitted it and on what), fitted offline by
@@ -21,9 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .cues import FEATURES
+from .cues import FEATURE_SIGNS, FEATURES
 
-__all__ = ["ProfileModel", "Calibration", "load_calibration", "fit_logistic", "CALIBRATION_PATH"]
+__all__ = ["ProfileModel", "Calibration", "load_calibration", "fit_logistic", "CALIBRATION_PATH", "SIGNS"]
+
+#: ``cues.FEATURE_SIGNS`` in ``FEATURES`` order
+SIGNS = np.array([FEATURE_SIGNS[f] for f in FEATURES], np.float64)
 
 CALIBRATION_PATH = Path(__file__).with_name("calibration.json")
 
@@ -42,11 +52,15 @@ class ProfileModel:
     coef: np.ndarray
     intercept: float
     threshold: float
+    lo: np.ndarray | None = None
+    hi: np.ndarray | None = None
 
     def logit_terms(self, x: np.ndarray) -> np.ndarray:
         """(len(features),) each feature's term of the logit; a NaN feature (a cue not
         defined for this pose) is neutral: its term is 0."""
         x = np.asarray(x, np.float64)
+        if self.lo is not None and self.hi is not None:
+            x = np.clip(x, self.lo, self.hi)
         return np.where(np.isfinite(x), self.coef * (x - self.mean) / self.scale, 0.0)
 
     def confidence(self, x: np.ndarray) -> float:
@@ -54,7 +68,7 @@ class ProfileModel:
         return float(_sigmoid(self.intercept + self.logit_terms(x).sum()))
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "features": list(self.features),
             "mean": self.mean.tolist(),
             "scale": self.scale.tolist(),
@@ -62,9 +76,13 @@ class ProfileModel:
             "intercept": self.intercept,
             "threshold": self.threshold,
         }
+        if self.lo is not None and self.hi is not None:
+            out.update(lo=self.lo.tolist(), hi=self.hi.tolist())
+        return out
 
     @classmethod
     def from_json(cls, d: dict) -> ProfileModel:
+        rng = {k: np.asarray(d[k], np.float64) for k in ("lo", "hi") if k in d}
         return cls(
             tuple(d["features"]),
             np.asarray(d["mean"], np.float64),
@@ -72,6 +90,8 @@ class ProfileModel:
             np.asarray(d["coef"], np.float64),
             float(d["intercept"]),
             float(d["threshold"]),
+            rng.get("lo"),
+            rng.get("hi"),
         )
 
 
@@ -119,7 +139,12 @@ def load_calibration(path: str | None = None) -> Calibration:
 
 
 def fit_logistic(
-    X: np.ndarray, y: np.ndarray, l2: float = 1.0, weights: np.ndarray | None = None, iterations: int = 50
+    X: np.ndarray,
+    y: np.ndarray,
+    l2: float = 1.0,
+    weights: np.ndarray | None = None,
+    iterations: int = 50,
+    signs: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Fit P(y = 1 | x) = sigmoid(b + w . (x - mean) / scale) by Newton's method.
 
@@ -127,17 +152,32 @@ def fit_logistic(
         X: (n, d) features; y: (n,) 0 / 1 labels.
         l2: penalty on w (standardised units; b is not penalised).
         weights: (n,) per-row weights (default 1).
+        signs: (d,) +1 / -1: the sign w_i must keep (0: free). A weight of the wrong sign
+            is held at 0 and the rest refitted, until none is (an active set).
 
     Returns:
         (mean (d,), scale (d,), w (d,), b).
     """
     X = np.asarray(X, np.float64)
-    y = np.asarray(y, np.float64)
+    free = np.ones(X.shape[1], bool)
+    signs = np.zeros(X.shape[1]) if signs is None else np.asarray(signs, np.float64)
+    while True:
+        mean, scale, w, b = _newton(X, np.asarray(y, np.float64), l2, weights, iterations, free)
+        wrong = free & (signs * w < 0)
+        if not wrong.any():
+            return mean, scale, w, b
+        free &= ~wrong
+
+
+def _newton(
+    X: np.ndarray, y: np.ndarray, l2: float, weights: np.ndarray | None, iterations: int, free: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """``fit_logistic`` with the weights outside ``free`` held at 0."""
     sw = np.ones(len(y)) if weights is None else np.asarray(weights, np.float64)
     mean = X.mean(axis=0)
     scale = X.std(axis=0)
     scale[scale < 1e-9] = 1.0
-    Z = np.hstack([np.ones((len(X), 1)), (X - mean) / scale])
+    Z = np.hstack([np.ones((len(X), 1)), (X - mean) / scale * free])
     beta = np.zeros(Z.shape[1])
     pen = np.full(Z.shape[1], l2)
     pen[0] = 0.0
@@ -149,4 +189,4 @@ def fit_logistic(
         beta -= step
         if np.max(np.abs(step)) < 1e-8:
             break
-    return mean, scale, beta[1:], float(beta[0])
+    return mean, scale, beta[1:] * np.r_[free], float(beta[0])

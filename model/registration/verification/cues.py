@@ -30,7 +30,7 @@ from .freespace import free_space_violation
 from .normals import normal_agreement
 from .overlap import overlap, thin
 
-__all__ = ["Cues", "FEATURES", "measure", "winner_of"]
+__all__ = ["Cues", "FEATURES", "FEATURE_SIGNS", "measure", "winner_of"]
 
 #: the logistic model's inputs, in order
 FEATURES: tuple[str, ...] = (
@@ -46,6 +46,22 @@ FEATURES: tuple[str, ...] = (
     "hypothesis_margin",
     "classical",
 )
+
+#: the direction in which each cue speaks for a right pose (+1: more is better, -1: less
+#: is better, 0: no prior); the fit keeps each weight's sign (``fit_logistic``)
+FEATURE_SIGNS: dict[str, int] = {
+    "fitness": 1,
+    "reverse_overlap": 1,
+    "residual_median": -1,
+    "tight_share": 1,
+    "normal_agreement": 1,
+    "free_space": -1,
+    "free_space_known": 0,
+    "log_inliers": 1,
+    "inlier_ratio": 1,
+    "hypothesis_margin": 1,
+    "classical": 0,
+}
 
 _NETWORK = {"correspondence", "regression", "auto"}
 

@@ -123,7 +123,7 @@ def test_a_pose_below_the_fitness_floor_is_not_returned():
     b = np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3) + np.float32(50)  # a sparse 1 m lattice: nothing fits
     with pytest.raises(LowFitnessError, match="^no_overlap: only") as exc:
         register(a, b, NoNetwork(), "indoor", solver="correspondence")
-    assert exc.value.fitness < 0.2 and exc.value.min_fitness == 0.2
+    assert exc.value.fitness < 0.2 and exc.value.min_fitness == 0.2 and exc.value.code == "no_overlap"
     res = register(a, b, NoNetwork(), "indoor", solver="correspondence", min_fitness=0.0)
     assert res.fitness < 0.2
 
@@ -153,7 +153,7 @@ def test_a_partial_indoor_scan_with_two_fitting_places_gets_no_pose(real_pairs):
     with pytest.raises(AmbiguousPoseError, match="ambiguous: two poses") as exc:
         register(src, tgt, shipped_engine("indoor"), "indoor")
     a = exc.value.ambiguity
-    assert abs(a.fitness[0] - a.fitness[1]) < 0.1 and exc.value.code == "registration_failed"
+    assert abs(a.fitness[0] - a.fitness[1]) < 0.1 and exc.value.code == "ambiguous"
 
 
 def test_a_pair_far_from_the_origin_is_not_called_ambiguous(real_pairs):

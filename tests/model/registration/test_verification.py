@@ -200,27 +200,6 @@ def test_a_solver_without_correspondences_has_neutral_solver_cues(toy_model):
 # -- the stage in the pipeline, on the dev scans -----------------------------------------
 
 
-def kitchen_on_kitti(real_pairs):
-    """A 3DMatch fragment (a few metres of kitchen) moved onto KITTI scan 0: no right pose."""
-    from .engines import by_id, load
-
-    frag, _ = load(by_id(real_pairs, "indoor-1-0"))
-    _, scan = load(by_id(real_pairs, "outdoor-1-0"))
-    return frag + np.float32([5.0, 0.0, -1.5]), scan
-
-
-def stages(src, tgt, profile, config=None, options=None):
-    """The pipeline's stages, without ``register``'s profile check in front of them."""
-    from model.registration import Options, Pipeline
-
-    from .engines import shipped_engine
-
-    engine = shipped_engine(profile)
-    pipe = Pipeline.for_model(profile, engine.info, config)
-    prepared = pipe.prepare(src, tgt)
-    return pipe.finish(prepared, pipe.infer(engine, prepared), options or Options())
-
-
 def test_every_returned_pose_carries_its_confidence_and_which_candidate_won(real_pairs):
     from model.geometry.metrics import rotation_error_deg
     from model.registration import register
@@ -237,17 +216,32 @@ def test_every_returned_pose_carries_its_confidence_and_which_candidate_won(real
     assert f"confidence={res.confidence:.3f}" in repr(res)
 
 
-def test_a_fragment_laid_on_a_street_scan_is_refused_though_its_one_way_fitness_passes(real_pairs):
-    """The issue's case: a kitchen fragment against KITTI scan 0 under the outdoor profile
-    came back 200 with fitness 0.89. Without the profile check in front (which refuses it
-    first), the verification alone refuses it; reporting only, the pose's confidence is low."""
-    from model.registration import RegistrationConfig
+@pytest.mark.parametrize("pair_id, cut", [("lidar-small-gicp", "quarter"), ("outdoor-5-0", "half")])
+def test_a_wrong_pose_of_a_partial_scan_that_passes_the_fitness_floor_is_refused(real_pairs, pair_id, cut):
+    """Dev scans cut as a partial scan would be (``benchmarks/verification_table.py``,
+    motion 0): today's pipeline returns a wrong pose over the fitness floor; the
+    verification reports a confidence under the threshold, and refuses it."""
+    from model.geometry.metrics import rotation_error_deg, translation_error_m
+    from model.registration import RegistrationConfig, register
     from model.registration.config import VerificationConfig
 
-    src, tgt = kitchen_on_kitti(real_pairs)
-    report = stages(src, tgt, "outdoor", RegistrationConfig(verification=VerificationConfig(refuse=False)))
-    assert report.fitness >= 0.2  # over today's floor: the fitness alone lets it through
+    from .engines import by_id, load, shipped_engine
+
+    pair = by_id(real_pairs, pair_id)
+    src, tgt = load(pair)
+    keep = src[:, 0] > np.median(src[:, 0])
+    if cut == "quarter":
+        keep &= src[:, 1] > np.median(src[:, 1])
+    src, engine = src[keep], shipped_engine("outdoor")
+    report = register(
+        src, tgt, engine, "outdoor", config=RegistrationConfig(verification=VerificationConfig(refuse=False))
+    )
+    wrong = (
+        rotation_error_deg(report.T_target_source, pair["T"]) >= 5.0
+        or translation_error_m(report.T_target_source, pair["T"]) >= 0.6
+    )
+    assert wrong and report.fitness >= 0.2  # the fitness floor lets it through
     assert report.confidence < load_calibration().model("outdoor").threshold
     with pytest.raises((NoOverlapError, AmbiguousPoseError)) as exc:
-        stages(src, tgt, "outdoor")
+        register(src, tgt, engine, "outdoor")
     assert exc.value.code in ("no_overlap", "ambiguous") and "confidence" in exc.value.message
