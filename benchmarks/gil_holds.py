@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from model.geometry.pointio import read_points  # noqa: E402
-from model.geometry.preprocess import voxel_downsample  # noqa: E402
+from model.geometry.preprocess import _SEGMENT_BLOCK, _segment_sums, voxel_downsample  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
 
@@ -57,17 +57,6 @@ def held(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     return per_call, max(gaps)
 
 
-def chunked_reduceat(a: np.ndarray, starts: np.ndarray, chunk: int = 65536) -> np.ndarray:
-    """``np.add.reduceat(a, starts, axis=0)`` over blocks of ``chunk`` segments (the same
-    sums bit for bit: each segment is summed alone, in the same order)."""
-    out = np.empty((len(starts), a.shape[1]), a.dtype)
-    for i in range(0, len(starts), chunk):
-        s0 = starts[i]
-        s1 = starts[i + chunk] if i + chunk < len(starts) else len(a)
-        out[i : i + chunk] = np.add.reduceat(a[s0:s1], starts[i : i + chunk] - s0, axis=0)
-    return out
-
-
 def tiled_scan(n: int) -> np.ndarray:
     base = read_points(DATA / "kitti-00" / "000000.bin")
     rng = np.random.default_rng(1)
@@ -88,14 +77,17 @@ def main() -> int:
     every = np.arange(n)  # scattered: every point its own voxel
     surface = tiled_scan(n)
     big = rng.random(3 * n)
-    every_own = chunked_reduceat(g64, every)
-    assert np.array_equal(every_own, np.add.reduceat(g64, every, axis=0))
+    # the voxel grid's block sums (since 45975ad) are one reduceat's, bit for bit
+    assert np.array_equal(_segment_sums(g64, every), np.add.reduceat(g64, every, axis=0))
     cases: list[tuple[str, Callable[[], object]]] = [
         (f"np.sort of {3 * n:,} float64 (releases the GIL: the floor)", lambda: np.sort(big)),
         (f"np.take ({n:,}, 3) float32 rows", lambda: np.take(pts, order, axis=0)),
         (f"(n, 3).mean(axis=0), n = {n:,}", lambda: g64.mean(axis=0)),
         (f"np.add.reduceat, {n:,} segments", lambda: np.add.reduceat(g64, every, axis=0)),
-        (f"np.add.reduceat, {n:,} segments, in blocks of 65,536", lambda: chunked_reduceat(g64, every)),
+        (
+            f"np.add.reduceat, {n:,} segments, in blocks of {_SEGMENT_BLOCK:,} (voxel_downsample's)",
+            lambda: _segment_sums(g64, every),
+        ),
         (f"voxel_downsample, {n:,} scattered points at 0.05 m", lambda: voxel_downsample(pts, 0.05)),
         (f"voxel_downsample, a KITTI scan tiled to {n:,} points at 0.30 m", lambda: voxel_downsample(surface, 0.3)),
     ]

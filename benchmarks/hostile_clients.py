@@ -19,7 +19,7 @@ that the budget is derived as in a pod, and the image's ``MALLOC_ARENA_MAX=2``,
   server's peak RSS; meanwhile requests sent with ``Expect: 100-continue``: whether they
   are refused before sending their bodies;
 - ``scattered``: two requests of 2 x 250k points scattered over +-1e5 m, and a normal
-  request sent 0.5 s after them;
+  request sent 0.5 s after them (``--rounds`` times, one after the other);
 - ``load``: concurrency-32 normal requests for ``--minutes``; RSS every 10 s against the
   limit.
 
@@ -583,11 +583,13 @@ async def scattered_run(url: str, hostile: bytes, normal: bytes) -> list[tuple[s
         return [*res, ("slowest /healthz meanwhile", "", worst[0], "")]
 
 
-def scenario_scattered(server: Server, normal: bytes, profile: str = "indoor") -> list[str]:
+def scenario_scattered(server: Server, normal: bytes, profile: str = "indoor", rounds: int = 1) -> list[str]:
     hostile = scattered_body(250_000, profile, (1, 2))
-    res = asyncio.run(scattered_run(server.url, hostile, normal))
-    rows = ["| request | status | seconds | server stages ms |", "|---|---|---:|---|"]
-    rows += [f"| {n} | {s} | {t:.2f} | {st} |" for n, s, t, st in res]
+    rows = ["| round | load average | request | status | seconds | server stages ms |", "|---:|---:|---|---|---:|---|"]
+    for k in range(rounds):
+        load = os.getloadavg()[0]
+        res = asyncio.run(scattered_run(server.url, hostile, normal))
+        rows += [f"| {k + 1} | {load:.1f} | {n} | {s} | {t:.2f} | {st} |" for n, s, t, st in res]
     return rows
 
 
@@ -655,6 +657,7 @@ def main() -> int:
         help="bigburst: points per cloud of each body (1M: a 30.5 MiB body)",
     )
     ap.add_argument("--minutes", type=float, default=30.0, help="length of the load scenario")
+    ap.add_argument("--rounds", type=int, default=1, help="scattered: how many times the three requests are sent")
     ap.add_argument("--only", help="uploads: only the bodies whose name matches this regular expression")
     ap.add_argument(
         "--malloc-arena-max",
@@ -698,7 +701,7 @@ def main() -> int:
                     f"{args.scattered_profile}) and a normal one",
                     "",
                 ]
-                out += scenario_scattered(server, body, args.scattered_profile)
+                out += scenario_scattered(server, body, args.scattered_profile, args.rounds)
             elif name == "load":
                 out += [f"### Concurrency 32, normal pairs, {args.minutes:g} minutes", ""]
                 out += asyncio.run(load_run(server, body, args.minutes, args.memory_limit))
