@@ -315,6 +315,8 @@ async def one_upload(server: Server, body: bytes, ctype: str) -> tuple[int, str,
             status = r.status_code
             try:
                 code = r.json()["error"]["code"] if status != 200 else "ok"
+                if status == 504:  # which stage the deadline stopped
+                    code += f" ({r.json()['error']['message'][:80]})".replace("|", "/")
             except (ValueError, KeyError, TypeError):
                 code = r.text[:40].replace("|", "/").replace("\n", " ")
         except httpx.HTTPError as exc:
