@@ -19,7 +19,8 @@ that the budget is derived as in a pod, and the image's ``MALLOC_ARENA_MAX=2``,
   server's peak RSS; meanwhile requests sent with ``Expect: 100-continue``: whether they
   are refused before sending their bodies;
 - ``scattered``: two requests of 2 x 250k points scattered over +-1e5 m, and a normal
-  request sent 0.5 s after them (``--rounds`` times, one after the other);
+  request sent 0.5 s after them (``--rounds`` times, one after the other), each round
+  after the same normal request alone (the loaded machine's pace to compare with);
 - ``load``: concurrency-32 normal requests for ``--minutes``; RSS every 10 s against the
   limit.
 
@@ -574,6 +575,7 @@ async def scattered_run(url: str, hostile: bytes, normal: bytes) -> list[tuple[s
             except httpx.HTTPError as exc:
                 return name, type(exc).__name__, time.perf_counter() - t0, ""
 
+        alone = await one("normal alone, just before (the machine's pace)", normal, 0)
         stop = asyncio.Event()
         worst = [0.0]
         poller = asyncio.create_task(poll_health(url, stop, worst))
@@ -582,7 +584,7 @@ async def scattered_run(url: str, hostile: bytes, normal: bytes) -> list[tuple[s
         )
         stop.set()
         await poller
-        return [*res, ("slowest /healthz meanwhile", "", worst[0], "")]
+        return [alone, *res, ("slowest /healthz meanwhile", "", worst[0], "")]
 
 
 def scenario_scattered(server: Server, normal: bytes, profile: str = "indoor", rounds: int = 1) -> list[str]:
