@@ -26,6 +26,7 @@ import numpy as np
 __all__ = [
     "BagScan",
     "BagRef",
+    "bag_message_indices",
     "is_bag",
     "bag_pointcloud_topics",
     "read_bag_scans",
@@ -122,22 +123,10 @@ def read_bag_scans(
         ValueError: not a bag, no such PointCloud2 topic, or a message without x, y, z.
         FileNotFoundError: no such path.
     """
-    if stride < 1:
-        raise ValueError("stride must be at least 1")
     path = Path(path)
     reader = _open(path)
     try:
-        conns = _connections(reader, path, topic)
-        t0 = reader.start_time
-        lo = None if start is None else t0 + int(round(start * _NS))
-        hi = None if end is None else t0 + int(round(end * _NS)) + 1  # rosbags' stop is exclusive
-        kept = 0
-        for index, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns)):
-            if (lo is not None and log_ns < lo) or (hi is not None and log_ns >= hi):
-                continue
-            kept += 1
-            if (kept - 1) % stride:
-                continue
+        for index, conn, log_ns, raw in _in_range(reader, path, topic, start, end, stride):
             msg = reader.deserialize(raw, conn.msgtype)
             stamp = msg.header.stamp
             secs = float(getattr(stamp, "sec", getattr(stamp, "secs", 0))) + 1e-9 * float(
@@ -150,6 +139,46 @@ def read_bag_scans(
             yield BagScan(index=index, stamp=secs, log_time_ns=int(log_ns), points=pts)
     finally:
         reader.close()
+
+
+def _in_range(
+    reader: Any, path: Path, topic: str | None, start: float | None, end: float | None, stride: int
+) -> Iterator[tuple[int, Any, int, bytes]]:
+    """(index on the topic, connection, log time ns, raw message) of the messages that
+    ``read_bag_scans`` keeps, not deserialised."""
+    if stride < 1:
+        raise ValueError("stride must be at least 1")
+    conns = _connections(reader, path, topic)
+    t0 = reader.start_time
+    lo = None if start is None else t0 + int(round(start * _NS))
+    hi = None if end is None else t0 + int(round(end * _NS)) + 1  # rosbags' stop is exclusive
+    kept = 0
+    for index, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns)):
+        if (lo is not None and log_ns < lo) or (hi is not None and log_ns >= hi):
+            continue
+        kept += 1
+        if (kept - 1) % stride == 0:
+            yield index, conn, log_ns, raw
+
+
+def bag_message_indices(
+    path: str | Path,
+    topic: str | None = None,
+    *,
+    start: float | None = None,
+    end: float | None = None,
+    stride: int = 1,
+) -> tuple[str, list[int]]:
+    """(the topic, the indices on it) of the messages ``read_bag_scans`` keeps for these
+    arguments, without decoding a cloud (``equigspr batch`` on a bag)."""
+    path = Path(path)
+    reader = _open(path)
+    try:
+        name = _connections(reader, path, topic)[0].topic
+        indices = [r[0] for r in _in_range(reader, path, topic, start, end, stride)]
+    finally:
+        reader.close()
+    return name, indices
 
 
 def pointcloud2_xyz(msg: Any) -> np.ndarray:

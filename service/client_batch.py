@@ -3,7 +3,8 @@
 - ``read_manifest``: CSV (header source,target[,profile][,id]) or JSONL; a cloud is a
   file path, or a message of a ROS bag written ``BAG:TOPIC@N`` (the N-th message on
   TOPIC, 0-based) or ``BAG:TOPIC@tSECONDS`` (the message stamped SECONDS), see
-  ``service.client_bags``;
+  ``service.client_bags``; or a bag itself (``bag_pairs``: its messages in a time range and
+  stride, each against the one ``gap`` before it);
 - ``run_batch``: ``concurrency`` requests in flight, one JSON line per pair appended to
   the output as it completes (flushed);
 - resume: pairs whose id is already in the output are skipped, so an interrupted run is
@@ -30,7 +31,16 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["ManifestPair", "read_manifest", "read_done", "run_batch", "BatchSummary", "add_batch_command", "cmd_batch"]
+__all__ = [
+    "ManifestPair",
+    "read_manifest",
+    "bag_pairs",
+    "read_done",
+    "run_batch",
+    "BatchSummary",
+    "add_batch_command",
+    "cmd_batch",
+]
 
 PROFILE_NAMES = ("indoor", "outdoor")
 
@@ -107,6 +117,46 @@ def read_manifest(path: str | Path, default_profile: str = "indoor") -> list[Man
         seen[pid] = n
         pairs.append(ManifestPair(pid, str(src), str(tgt), profile, _resolve(base, str(src)), _resolve(base, str(tgt))))
     return pairs
+
+
+def bag_pairs(
+    bag: str | Path,
+    topic: str | None = None,
+    *,
+    start: float | None = None,
+    end: float | None = None,
+    stride: int = 1,
+    gap: int = 1,
+    profile: str = "indoor",
+) -> list[ManifestPair]:
+    """The pairs of a bag's messages (``equigspr batch BAG``): the messages that
+    ``odometry`` would read for ``topic`` / ``start`` / ``end`` / ``stride``, each kept
+    message k as the source against kept message k - ``gap`` as the target (T_target_source
+    is then the motion from the earlier scan's frame to the later one's). Ids are the
+    ``BAG:TOPIC@N|BAG:TOPIC@M`` references, so a rerun resumes.
+
+    Raises:
+        ValueError: not a bag, no such topic, ``stride`` or ``gap`` below 1, or fewer than
+            ``gap + 1`` messages in the range.
+    """
+    from .client_bags import BagRef, bag_message_indices
+
+    if gap < 1:
+        raise ValueError("gap must be at least 1")
+    if profile not in PROFILE_NAMES:
+        raise ValueError(f"unknown profile {profile!r}; expected one of {list(PROFILE_NAMES)}")
+    name, idx = bag_message_indices(bag, topic, start=start, end=end, stride=stride)
+    if len(idx) <= gap:
+        raise ValueError(f"{bag}: {len(idx)} message(s) of {name} in the range; a pair needs {gap + 1}")
+    bag = Path(bag)
+    written = [str(BagRef(str(bag), name, index=i)) for i in idx]
+    resolved = [Path(str(BagRef(str(bag.resolve()), name, index=i))) for i in idx]
+    return [
+        ManifestPair(
+            f"{written[k]}|{written[k - gap]}", written[k], written[k - gap], profile, resolved[k], resolved[k - gap]
+        )
+        for k in range(gap, len(idx))
+    ]
 
 
 def read_done(out_path: str | Path, repair: bool = True) -> dict[str, dict]:
@@ -329,14 +379,21 @@ def run_batch(
     progress: bool = True,
     client_kwargs: dict[str, Any] | None = None,
     transport: Any = None,
+    bag: dict[str, Any] | None = None,
 ) -> BatchSummary:
     """The ``batch`` command as a function (see the module doc); returns the summary.
 
+    ``manifest`` may be a ROS bag: its pairs are then ``bag_pairs(manifest, **bag)``.
     ``transport`` is passed to the ``AsyncClient`` (tests: an in-process transport).
     """
+    from .client_bags import is_bag
+
     if concurrency < 1:
         raise ValueError("concurrency must be at least 1")
-    pairs = read_manifest(manifest, profile)
+    if is_bag(manifest):
+        pairs = bag_pairs(manifest, profile=profile, **(bag or {}))
+    else:
+        pairs = read_manifest(manifest, profile)
     out = Path(out)
     done = read_done(out)
     if retry_failed:
@@ -432,9 +489,17 @@ def add_batch_command(subparsers: Any) -> None:
         "BAG:TOPIC@tSECONDS for the one stamped SECONDS). One JSON line per pair is appended to "
         "--out as it completes; pairs already there (by id, default 'source|target' as written in "
         "the manifest) are skipped, so an interrupted run resumes where it stopped. The exit status "
-        "is 1 while the output holds failures of the manifest's pairs, earlier ones included.",
+        "is 1 while the output holds failures of the manifest's pairs, earlier ones included. "
+        "MANIFEST may also be a ROS bag (rosbag2 folder, .db3, .mcap or ROS 1 .bag): its messages on "
+        "--topic within --start/--end, every --stride-th, each against the one --gap before it.",
     )
-    b.add_argument("manifest", type=Path, help="CSV or JSONL manifest of the pairs")
+    b.add_argument("manifest", type=Path, help="CSV or JSONL manifest of the pairs, or a ROS bag")
+    g = b.add_argument_group("a bag as the manifest")
+    g.add_argument("--topic", default=None, help="PointCloud2 topic (default: the bag's only one)")
+    g.add_argument("--start", type=float, default=None, help="seconds from the bag's first message")
+    g.add_argument("--end", type=float, default=None, help="seconds from the bag's first message")
+    g.add_argument("--stride", type=int, default=1, help="keep every N-th message of the range (default 1)")
+    g.add_argument("--gap", type=int, default=1, help="pair each kept message with the one N before it (default 1)")
     b.add_argument("--out", type=Path, default=Path("results.jsonl"), help="JSONL results (default results.jsonl)")
     b.add_argument("--concurrency", type=int, default=4, help="requests in flight (default 4)")
     add_pipeline_args(b, "indoor", "profile of the pairs whose manifest row names none (default indoor)")
@@ -468,6 +533,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
             retry_failed=args.retry_failed,
             progress=not args.no_progress,
             client_kwargs=client_kwargs(args),
+            bag={"topic": args.topic, "start": args.start, "end": args.end, "stride": args.stride, "gap": args.gap},
         )
     except (OSError, ValueError) as exc:
         err(str(exc))

@@ -237,3 +237,52 @@ def test_batch_reads_bag_messages_named_in_the_manifest(stub, tmp_path: Path, ca
     bad = recs["no-such-message"]
     assert not bad["ok"] and bad["error"]["code"] == "invalid_file" and "no such message" in bad["error"]["message"]
     assert len(state.registered) == 2
+
+
+def test_batch_on_a_bag_pairs_its_messages_in_a_range_and_stride(stub, tmp_path: Path) -> None:
+    """``equigspr batch BAG``: the messages odometry would read (--start/--end/--stride),
+    each against the one --gap before it, ids naming both messages; a rerun resumes."""
+    server, state = stub
+    state.reset()
+    scans, _ = world_and_scans(6)
+    bag = write_bag(tmp_path / "run", scans, [T0 + k for k in range(6)], topic="/points")
+    out = tmp_path / "r.jsonl"
+    args = [
+        "batch",
+        str(bag),
+        "--url",
+        server.url,
+        "--out",
+        str(out),
+        "--no-progress",
+        "--start",
+        "1",
+        "--end",
+        "5",
+        "--stride",
+        "2",
+        "--profile",
+        "outdoor",
+    ]
+    assert client_cli.main(args) == 0
+    recs = {r["id"]: r for r in lines(out)}
+    # messages 1..5, every 2nd: 1, 3, 5 -> pairs 3|1 and 5|3
+    assert sorted(recs) == sorted([f"{bag}:/points@3|{bag}:/points@1", f"{bag}:/points@5|{bag}:/points@3"])
+    rec = recs[f"{bag}:/points@5|{bag}:/points@3"]
+    assert rec["ok"] and rec["result"]["T_target_source"] == centroid_transform(scans[5], scans[3]).tolist()
+    assert len(state.registered) == 2
+    assert client_cli.main(args) == 0 and len(state.registered) == 2  # resumed: nothing left to do
+    gap = ["batch", str(bag), "--url", server.url, "--out", str(tmp_path / "g.jsonl"), "--no-progress", "--gap", "5"]
+    assert client_cli.main(gap) == 0 and len(lines(tmp_path / "g.jsonl")) == 1  # 5 against 0 only
+    too_far = [
+        "batch",
+        str(bag),
+        "--url",
+        server.url,
+        "--out",
+        str(tmp_path / "x.jsonl"),
+        "--no-progress",
+        "--gap",
+        "6",
+    ]
+    assert client_cli.main(too_far) == 2  # six messages cannot make a pair six apart
