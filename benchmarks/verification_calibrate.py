@@ -318,6 +318,10 @@ def threshold_for(conf: np.ndarray, right: np.ndarray, keep: float) -> float:
 
 def fit(args: argparse.Namespace) -> None:
     digests = {p: model_digest(p) for p in ("indoor", "outdoor")}
+    shipped = dict(digests)
+    for item in args.model:  # rows of another model than the shipped one, on purpose
+        prof, _, digest = item.partition("=")
+        digests[prof] = digest
     rows = [r for path in args.rows for r in load_rows(Path(path)) if r.get("model") == digests[r["profile"]]]
     profiles = {}
     for prof in ("indoor", "outdoor"):
@@ -348,7 +352,11 @@ def fit(args: argparse.Namespace) -> None:
         "rows": {p: sum(r["profile"] == p for r in rows) for p in ("indoor", "outdoor")},
         "data": "synthetic pairs (model.data.synthetic_cases, seeds from SEED_BASE), variants full / half / "
         "quarter / cross-scene / cross-domain; dev pairs held out",
-        "models": {p: f"service/models/{p}.onnx sha256 {d}..." for p, d in digests.items()},
+        "models": {
+            p: f"service/models/{p}.onnx sha256 {d}..."
+            + ("" if d == shipped[p] else f" (not the shipped model, sha256 {shipped[p]}...: refit on its rows)")
+            for p, d in digests.items()
+        },
         "keep": args.keep,
         "l2": args.l2,
     }
@@ -371,6 +379,13 @@ def main() -> None:
     f.add_argument("--keep", type=float, default=0.95)
     f.add_argument("--l2", type=float, default=1.0)
     f.add_argument("--out", default=str(CALIBRATION_PATH))
+    f.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="PROFILE=DIGEST",
+        help="fit PROFILE on the rows of the model with this digest instead of the shipped one's",
+    )
     args = ap.parse_args()
     collect(args) if args.cmd == "collect" else fit(args)
 

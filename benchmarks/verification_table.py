@@ -99,8 +99,9 @@ def pr_table(conf: np.ndarray, right: np.ndarray, title: str, thresholds=THRESHO
         print(f"| {t:.3f}{star} | {r + w} | {r} | {w} | {prec:.3f} | {rec:.3f} |")
 
 
-def synthetic_part(paths: list[str]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def synthetic_part(paths: list[str], models: list[str]) -> tuple[np.ndarray, np.ndarray, list[str]]:
     digests = {p: model_digest(p) for p in ("indoor", "outdoor")}
+    digests.update(item.partition("=")[::2] for item in models)  # as verification_calibrate.py fit --model
     rows = [r for p in paths for r in load_rows(Path(p)) if r.get("model") == digests[r["profile"]]]
     confs, rights, profs = [], [], []
     for prof in ("indoor", "outdoor"):
@@ -392,9 +393,16 @@ def main() -> None:
     ap.add_argument("--no-dev", action="store_true")
     ap.add_argument("--only", nargs="+", default=[], help="rerun only these dev groups (the rest from --dev-cache)")
     ap.add_argument("--plot", default="", help="write the reliability diagram here (PNG)")
+    ap.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="PROFILE=DIGEST",
+        help="the synthetic rows of this model (as the calibration's fit --model)",
+    )
     args = ap.parse_args()
     print(f"calibration: {json.dumps(load_calibration().provenance)}")
-    s_conf, s_right, _ = synthetic_part(args.rows)
+    s_conf, s_right, _ = synthetic_part(args.rows, args.model)
     parts = [("synthetic, cross-validated", s_conf, s_right)]
     if not args.no_dev:
         cache = Path(args.dev_cache)

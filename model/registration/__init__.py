@@ -21,7 +21,7 @@ Modules, one concept each:
 The engine (the network behind ``infer``) is ``model.engine``.
 """
 
-from .config import AcceptanceConfig, FpfhConfig, GuessConfig, IcpConfig, RegistrationConfig
+from .config import AcceptanceConfig, FpfhConfig, GuessConfig, IcpConfig, RegistrationConfig, VerificationConfig
 from .deadline import Deadline
 from .errors import (
     AmbiguousPoseError,
@@ -30,6 +30,7 @@ from .errors import (
     InvalidPointsError,
     LowFitnessError,
     NonFiniteOutputError,
+    NoOverlapError,
     NoPoseError,
     NotEnoughPointsError,
     RegistrationError,
@@ -45,12 +46,14 @@ __all__ = [
     "FpfhConfig",
     "IcpConfig",
     "RegistrationConfig",
+    "VerificationConfig",
     "Deadline",
     "AmbiguousPoseError",
     "DeadlineExceeded",
     "InvalidOptionError",
     "InvalidPointsError",
     "LowFitnessError",
+    "NoOverlapError",
     "NoPoseError",
     "NonFiniteOutputError",
     "NotEnoughPointsError",

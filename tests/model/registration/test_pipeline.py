@@ -19,15 +19,20 @@ from model.registration import (
     InvalidPointsError,
     LowFitnessError,
     NonFiniteOutputError,
+    NoOverlapError,
     NotEnoughPointsError,
     Options,
     Pipeline,
     register,
 )
 from model.registration.acceptance import poses_apart
+from model.registration.config import RegistrationConfig, VerificationConfig
 from model.registration.worker_pool import submitter
 
 from .engines import NoNetwork, OracleEngine, by_id, load, shipped_engine
+
+#: the verification only reports its confidence, never refuses
+REPORT_ONLY = RegistrationConfig(verification=VerificationConfig(refuse=False))
 
 
 def moved_pair(pair: dict, rng: np.random.Generator, scale: float = 2.0):
@@ -95,8 +100,9 @@ def test_auto_keeps_the_better_candidate(real_pairs):
 
     res = register(src, tgt, wrong_head, "indoor", solver="auto", refine_pose=False)
     assert rotation_error_deg(res.T_target_source, T_gt) < 5.0 and res.candidate == "correspondence"
-    reg_only = register(src, tgt, wrong_head, "indoor", solver="regression", refine_pose=False, min_fitness=0.0)
-    assert reg_only.fitness < res.fitness
+    reg_only = register(src, tgt, wrong_head, "indoor", solver="regression", refine_pose=False, min_fitness=0.0,
+                        config=REPORT_ONLY)  # the identity pose is wrong: the verification would refuse it
+    assert reg_only.fitness < res.fitness and reg_only.confidence < res.confidence
 
 
 def test_non_finite_network_outputs_fall_back_or_give_no_pose(real_pairs):
@@ -124,8 +130,10 @@ def test_a_pose_below_the_fitness_floor_is_not_returned():
     with pytest.raises(LowFitnessError, match="^no_overlap: only") as exc:
         register(a, b, NoNetwork(), "indoor", solver="correspondence")
     assert exc.value.fitness < 0.2 and exc.value.min_fitness == 0.2 and exc.value.code == "no_overlap"
-    res = register(a, b, NoNetwork(), "indoor", solver="correspondence", min_fitness=0.0)
-    assert res.fitness < 0.2
+    res = register(a, b, NoNetwork(), "indoor", solver="correspondence", min_fitness=0.0, config=REPORT_ONLY)
+    assert res.fitness < 0.2 and res.confidence < 0.1
+    with pytest.raises(NoOverlapError):  # without the floor, the verification still refuses it
+        register(a, b, NoNetwork(), "indoor", solver="correspondence", min_fitness=0.0)
 
 
 def test_finish_with_a_shut_down_pool_still_gets_a_pose(real_pairs):
@@ -146,14 +154,19 @@ def test_finish_with_a_shut_down_pool_still_gets_a_pose(real_pairs):
 def test_a_partial_indoor_scan_with_two_fitting_places_gets_no_pose(real_pairs):
     """Fragment 4 cut to its half with x above the median, against fragment 1: the
     network's and the FPFH candidate's refined poses are both wrong and score alike
-    (``benchmarks/cropped_pairs.py``); the pipeline refuses instead of returning one."""
+    (``benchmarks/cropped_pairs.py``); the pipeline refuses instead of returning one:
+    as hybrid's ambiguity, or (with the v2 models) as a pose the verification does not
+    confirm."""
     pair = by_id(real_pairs, "indoor-4-1")
     src, tgt = load(pair)
     src = src[src[:, 0] > np.median(src[:, 0])]
-    with pytest.raises(AmbiguousPoseError, match="ambiguous: two poses") as exc:
+    with pytest.raises((AmbiguousPoseError, NoOverlapError)) as exc:
         register(src, tgt, shipped_engine("indoor"), "indoor")
-    a = exc.value.ambiguity
-    assert abs(a.fitness[0] - a.fitness[1]) < 0.1 and exc.value.code == "ambiguous"
+    if exc.value.code == "ambiguous" and exc.value.ambiguity is not None:
+        a = exc.value.ambiguity
+        assert abs(a.fitness[0] - a.fitness[1]) < 0.1
+    else:
+        assert exc.value.code in ("no_overlap", "ambiguous") and "confidence" in exc.value.message
 
 
 def test_a_pair_far_from_the_origin_is_not_called_ambiguous(real_pairs):

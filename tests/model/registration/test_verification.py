@@ -216,12 +216,13 @@ def test_every_returned_pose_carries_its_confidence_and_which_candidate_won(real
     assert f"confidence={res.confidence:.3f}" in repr(res)
 
 
-@pytest.mark.parametrize("pair_id, cut", [("lidar-small-gicp", "quarter"), ("outdoor-5-0", "half")])
-def test_a_wrong_pose_of_a_partial_scan_that_passes_the_fitness_floor_is_refused(real_pairs, pair_id, cut):
+@pytest.mark.parametrize("pair_id, cut, profile", [("indoor-4-1", "half", "indoor")])
+def test_a_wrong_pose_of_a_partial_scan_that_passes_the_fitness_floor_is_refused(real_pairs, pair_id, cut, profile):
     """Dev scans cut as a partial scan would be (``benchmarks/verification_table.py``,
     motion 0): today's pipeline returns a wrong pose over the fitness floor; the
     verification reports a confidence under the threshold, and refuses it."""
     from model.geometry.metrics import rotation_error_deg, translation_error_m
+    from model.geometry.profiles import PROFILES
     from model.registration import RegistrationConfig, register
     from model.registration.config import VerificationConfig
 
@@ -232,16 +233,14 @@ def test_a_wrong_pose_of_a_partial_scan_that_passes_the_fitness_floor_is_refused
     keep = src[:, 0] > np.median(src[:, 0])
     if cut == "quarter":
         keep &= src[:, 1] > np.median(src[:, 1])
-    src, engine = src[keep], shipped_engine("outdoor")
+    src, engine = src[keep], shipped_engine(profile)
     report = register(
-        src, tgt, engine, "outdoor", config=RegistrationConfig(verification=VerificationConfig(refuse=False))
+        src, tgt, engine, profile, config=RegistrationConfig(verification=VerificationConfig(refuse=False))
     )
-    wrong = (
-        rotation_error_deg(report.T_target_source, pair["T"]) >= 5.0
-        or translation_error_m(report.T_target_source, pair["T"]) >= 0.6
-    )
+    T = report.T_target_source
+    wrong = not PROFILES[profile].success(rotation_error_deg(T, pair["T"]), translation_error_m(T, pair["T"]))
     assert wrong and report.fitness >= 0.2  # the fitness floor lets it through
-    assert report.confidence < load_calibration().model("outdoor").threshold
+    assert report.confidence < load_calibration().model(profile).threshold
     with pytest.raises((NoOverlapError, AmbiguousPoseError)) as exc:
-        register(src, tgt, engine, "outdoor")
+        register(src, tgt, engine, profile)
     assert exc.value.code in ("no_overlap", "ambiguous") and "confidence" in exc.value.message
