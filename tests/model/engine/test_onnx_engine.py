@@ -51,8 +51,15 @@ def test_points_only_models_take_two_inputs_as_before(tmp_path: Path) -> None:
     x = batch(np.random.default_rng(1))
     out = run_engine(engine, x)  # descriptors given but not needed: not passed
     np.testing.assert_array_equal(out.source_features, engine(x.source_points, x.target_points).source_features)
-    shipped = OnnxEngine(REPO / "service" / "models" / "indoor.onnx", providers=CPU, threads=1)
-    assert not shipped.needs_descriptors and not shipped.info.as_dict()["needs_descriptors"]
+
+
+
+def test_the_shipped_models_take_descriptors() -> None:
+    """The v2 models: points and the dense keypoint descriptors, the split files too."""
+    for profile in ("indoor", "outdoor"):
+        shipped = OnnxEngine(REPO / "service" / "models" / f"{profile}.onnx", providers=CPU, threads=1)
+        assert shipped.needs_descriptors and shipped.info.as_dict()["needs_descriptors"]
+        assert (REPO / "service" / "models" / f"{profile}.encoder.onnx").exists()
 
 
 def test_inputs_outside_the_contract_are_refused(tmp_path: Path) -> None:
