@@ -36,7 +36,14 @@ class IcpConfig(BaseModel):
 
     start_spacings: float = Field(3.0, gt=0, description="First match radius, in sample spacings of the network points (the solver's accuracy).")
     end_voxels: float = Field(1.5, gt=0, description="Last match radius, in profile voxels.")
-    coarse_radius_voxels: float = Field(3.0, ge=0, description="While the match radius is over this many voxels, only 500 source points are matched.")
+    coarse_radius_voxels: float = Field(3.0, ge=0, description="While the match radius is over this many voxels, only coarse_points source points are matched.")
+    coarse_points: int = Field(500, ge=10, description="Source points matched while the match radius is coarse.")
+    max_source_points: int = Field(1000, ge=10, description="Source points matched per iteration after the coarse phase (an even stride over the voxels).")
+    iterations: int = Field(30, ge=1, description="Most ICP iterations in all, the shrinking ones included.")
+    shrink_iterations: int = Field(6, ge=1, description="Iterations over which the match radius shrinks from its first to its last value.")
+    tolerance: float = Field(1e-3, gt=0, description="Stop when an update moves the pose by less than this (radians plus metres over the match radius).")
+    robust_scale: float = Field(1.0, gt=0, description="Robust kernel scale at the first match radius, as a multiple of that radius.")
+    final_robust_scale: float = Field(1.0 / 3.0, gt=0, description="Robust kernel scale at the last match radius, as a multiple of that radius.")
 
 
 class AcceptanceConfig(BaseModel):

@@ -29,5 +29,12 @@ def refine(pair: PreparedPair, T: np.ndarray, cache: PairCache, config: IcpConfi
         max_distance=config.start_spacings * cache.source_spacing,
         min_distance=config.end_voxels * vs,
         coarse_radius=config.coarse_radius_voxels * vs,
+        coarse_points=config.coarse_points,
+        max_source_points=config.max_source_points,
+        iterations=config.iterations,
+        shrink_iterations=config.shrink_iterations,
+        tolerance=config.tolerance,
+        robust_scale=config.robust_scale,
+        final_robust_scale=config.final_robust_scale,
         check=cache.deadline.checker("refine (ICP)"),
     )
