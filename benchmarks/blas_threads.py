@@ -37,8 +37,10 @@ def main() -> None:
     a = rng.standard_normal((1024, 32)).astype(np.float32)
     b = rng.standard_normal((32, 1024)).astype(np.float32)
     default = min(p["num_threads"] for p in threadpool_info() if p.get("user_api") == "blas")
-    print(f"{os.cpu_count()} CPUs, BLAS default {default} threads, load average {os.getloadavg()[0]:.2f}; "
-          f"median of {args.repeats}\n")
+    print(
+        f"{os.cpu_count()} CPUs, BLAS default {default} threads, load average {os.getloadavg()[0]:.2f}; "
+        f"median of {args.repeats}\n"
+    )
     print("| machine | BLAS threads | (1024, 32) x (32, 1024) ms |")
     print("|---|---:|---:|")
     cpus = os.cpu_count() or 1

@@ -29,9 +29,11 @@ def main() -> None:
         o = old.get((s["profile"], s["method"]))
         if o is None:
             continue
-        print(f"| {s['profile']} | {s['method']} | {o['RE_deg']:.2f} / {s['RE_deg']:.2f} | {o['TE_cm']:.1f} / "
-              f"{s['TE_cm']:.1f} | {100 * o['RR']:.1f} / {100 * s['RR']:.1f} | {100 * o['F1']:.1f} / "
-              f"{100 * s['F1']:.1f} | {o['time_ms']:.0f} / {s['time_ms']:.0f} |")
+        print(
+            f"| {s['profile']} | {s['method']} | {o['RE_deg']:.2f} / {s['RE_deg']:.2f} | {o['TE_cm']:.1f} / "
+            f"{s['TE_cm']:.1f} | {100 * o['RR']:.1f} / {100 * s['RR']:.1f} | {100 * o['F1']:.1f} / "
+            f"{100 * s['F1']:.1f} | {o['time_ms']:.0f} / {s['time_ms']:.0f} |"
+        )
     rows = {(r["case"], r["method"]): r for r in before["rows"]}
     changed, d_re, d_te, n = [], 0.0, 0.0, 0
     for r in after["rows"]:
@@ -44,9 +46,11 @@ def main() -> None:
         if all(math.isfinite(x) for x in (o["re_deg"], r["re_deg"], o["te_m"], r["te_m"])):
             d_re = max(d_re, abs(o["re_deg"] - r["re_deg"]))
             d_te = max(d_te, abs(o["te_m"] - r["te_m"]))
-    print(f"\n{n} (case, method) rows in both; success changed in {len(changed)}"
-          + (": " + "; ".join(changed) if changed else "")
-          + f"; largest per-case change: RE {d_re:.3g} deg, TE {100 * d_te:.3g} cm.")
+    print(
+        f"\n{n} (case, method) rows in both; success changed in {len(changed)}"
+        + (": " + "; ".join(changed) if changed else "")
+        + f"; largest per-case change: RE {d_re:.3g} deg, TE {100 * d_te:.3g} cm."
+    )
 
 
 if __name__ == "__main__":

@@ -59,16 +59,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--motions", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--accept-fitness", type=float, default=None,
-                    help=f"hybrid's acceptance threshold (default {AcceptanceConfig().hybrid_accept_fitness:g})")
+    ap.add_argument(
+        "--accept-fitness",
+        type=float,
+        default=None,
+        help=f"hybrid's acceptance threshold (default {AcceptanceConfig().hybrid_accept_fitness:g})",
+    )
     args = ap.parse_args()
-    acceptance = AcceptanceConfig() if args.accept_fitness is None else AcceptanceConfig(
-        hybrid_accept_fitness=args.accept_fitness)
+    acceptance = (
+        AcceptanceConfig()
+        if args.accept_fitness is None
+        else AcceptanceConfig(hybrid_accept_fitness=args.accept_fitness)
+    )
     config = RegistrationConfig(acceptance=acceptance)
     floor = acceptance.min_fitness
     print(f"hybrid acceptance threshold: {acceptance.hybrid_accept_fitness:g}\n")
-    engines = {p: OnnxEngine(REPO / "service" / "models" / f"{p}.onnx", providers=["CPUExecutionProvider"])
-               for p in ("indoor", "outdoor")}
+    engines = {
+        p: OnnxEngine(REPO / "service" / "models" / f"{p}.onnx", providers=["CPUExecutionProvider"])
+        for p in ("indoor", "outdoor")
+    }
     rng = np.random.default_rng(args.seed)
     rows: dict[tuple[str, str], list[tuple[bool, float, float]]] = {}
     for p in json.loads((DATA / "pairs.json").read_text()):
@@ -84,26 +93,33 @@ def main() -> None:
                 T_true = T_gt @ np.linalg.inv(M)
                 try:
                     # no floor here: the table applies it, to show what it lets through
-                    r = register(transform_points(M, src), tgt, engines[prof.name], prof.name, config=config,
-                                 min_fitness=0.0)
+                    r = register(
+                        transform_points(M, src), tgt, engines[prof.name], prof.name, config=config, min_fitness=0.0
+                    )
                 except AmbiguousPoseError:
                     rows.setdefault((prof.name, how), []).append((None, float("nan"), gt_fit))
                     continue
-                right = (rotation_error_deg(r.T_target_source, T_true) < prof.max_re_deg
-                         and translation_error_m(r.T_target_source, T_true) < prof.max_te_m)
+                right = (
+                    rotation_error_deg(r.T_target_source, T_true) < prof.max_re_deg
+                    and translation_error_m(r.T_target_source, T_true) < prof.max_te_m
+                )
                 rows.setdefault((prof.name, how), []).append((right, r.fitness, gt_fit))
     print(f"Wrong poses that pass the fitness floor ({floor:g}) would be returned by the service.\n")
-    print("| profile | cut | cases | right | refused | returned wrong | min fitness, right | max fitness, wrong | "
-          "fitness at GT (range) |")
+    print(
+        "| profile | cut | cases | right | refused | returned wrong | min fitness, right | max fitness, wrong | "
+        "fitness at GT (range) |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|---|")
     for (profile, how), v in rows.items():
         right = [f for ok, f, _ in v if ok and f >= floor]
         wrong = [f for ok, f, _ in v if ok is False and f >= floor]
         refused = sum(ok is None or f < floor for ok, f, _ in v)
         gts = [g for *_, g in v]
-        print(f"| {profile} | {how} | {len(v)} | {len(right)} | {refused} | {len(wrong)} | "
-              f"{min(right) if right else float('nan'):.2f} | {max(wrong) if wrong else float('nan'):.2f} | "
-              f"{min(gts):.2f}-{max(gts):.2f} |")
+        print(
+            f"| {profile} | {how} | {len(v)} | {len(right)} | {refused} | {len(wrong)} | "
+            f"{min(right) if right else float('nan'):.2f} | {max(wrong) if wrong else float('nan'):.2f} | "
+            f"{min(gts):.2f}-{max(gts):.2f} |"
+        )
 
 
 if __name__ == "__main__":

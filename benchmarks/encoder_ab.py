@@ -29,8 +29,11 @@ from latency import real_pairs
 
 def real_clouds(profile: str, pairs_json: Path, n_points: int) -> list[np.ndarray]:
     """The preprocessed source and target clouds of every pair of ``profile``, (1, N, 3)."""
-    return [c.points[None].astype(np.float32)
-            for _, pair, _ in real_pairs(profile, pairs_json, n_points) for c in (pair.source, pair.target)]
+    return [
+        c.points[None].astype(np.float32)
+        for _, pair, _ in real_pairs(profile, pairs_json, n_points)
+        for c in (pair.source, pair.target)
+    ]
 
 
 def session(path: str) -> ort.InferenceSession:
@@ -55,7 +58,9 @@ def main() -> None:
     clouds = real_clouds(args.profile, args.pairs, n)
     ref = [sessions[0].run(None, {"points": c}) for c in clouds]
     for f, s in zip(args.files[1:], sessions[1:]):
-        diff = max(float(np.abs(a - b).max()) for c, r in zip(clouds, ref) for a, b in zip(s.run(None, {"points": c}), r))
+        diff = max(
+            float(np.abs(a - b).max()) for c, r in zip(clouds, ref) for a, b in zip(s.run(None, {"points": c}), r)
+        )
         print(f"{f}: max abs output difference from {args.files[0]}: {diff:.2e}")
 
     per_round: list[list[float]] = [[] for _ in sessions]

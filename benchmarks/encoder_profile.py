@@ -69,15 +69,22 @@ def main() -> None:
     results = [profile_file(f, clouds, args.runs) for f in args.files]
 
     ops = sorted({op for r in results for op in r[0]}, key=lambda op: -max(r[0].get(op, (0, 0))[0] for r in results))
-    print(f"\n{args.profile}: {len(clouds)} real clouds, 1 thread, {args.runs} profiled runs; "
-          "kernel ms per run (kernels per run)\n")
+    print(
+        f"\n{args.profile}: {len(clouds)} real clouds, 1 thread, {args.runs} profiled runs; "
+        "kernel ms per run (kernels per run)\n"
+    )
     print("| op | " + " | ".join(f"`{f}`" for f in args.files) + " |")
     print("|---|" + "---:|" * len(args.files))
     for op in ops:
         cells = [f"{r[0][op][0]:.3f} ({r[0][op][1]:.0f})" if op in r[0] else "-" for r in results]
         print(f"| {op} | " + " | ".join(cells) + " |")
-    print("| all kernels | " + " | ".join(f"{sum(v[0] for v in r[0].values()):.2f} "
-                                           f"({sum(v[1] for v in r[0].values()):.0f})" for r in results) + " |")
+    print(
+        "| all kernels | "
+        + " | ".join(
+            f"{sum(v[0] for v in r[0].values()):.2f} ({sum(v[1] for v in r[0].values()):.0f})" for r in results
+        )
+        + " |"
+    )
     print("| run (profiled) | " + " | ".join(f"{r[2]:.2f}" for r in results) + " |")
     for f, r in zip(args.files, results):
         if args.nodes:

@@ -57,40 +57,53 @@ def main() -> None:
     from model.engine.onnx_engine import OnnxEngine
 
     engines = {}
-    print(f"BLAS threads: {blas_threads()}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}; "
-          f"median of {args.repeats} runs\n")
+    print(
+        f"BLAS threads: {blas_threads()}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}; "
+        f"median of {args.repeats} runs\n"
+    )
     print("| pair | voxels src / tgt | preprocess ms | network ms | solver | solve ms | ICP ms | score ms |")
     print("|---|---|---:|---:|---|---:|---:|---:|")
     for p in json.loads((DATA / "pairs.json").read_text()):
         prof = get_profile(p["profile"])
         if prof.name not in engines:
-            engines[prof.name] = OnnxEngine(ROOT / "service" / "models" / f"{prof.name}.onnx",
-                                            providers=["CPUExecutionProvider"])
+            engines[prof.name] = OnnxEngine(
+                ROOT / "service" / "models" / f"{prof.name}.onnx", providers=["CPUExecutionProvider"]
+            )
         src, tgt = read_points(DATA / p["source"]), read_points(DATA / p["target"])
         pair, t_pre = timed(lambda: prepare_pair(src, tgt, prof), args.repeats)
         out, t_net = timed(lambda: engines[prof.name](pair.source.points[None], pair.target.points[None]), args.repeats)
         config = RegistrationConfig()
         for solver in args.solvers:
+
             def run_solve() -> tuple[Candidate, PairCache]:
                 # as the service runs it: the target's KD-tree beside the solver, FPFH's
                 # two clouds at once (geometry_pool)
                 cache = PairCache(pair, submitter(geometry_pool()))
                 return get_solver(solver).solve(pair, out, cache, config), cache
+
             (c, cache), t_solve = timed(run_solve, args.repeats)
             if not c.has_pose:  # hybrid refused: no pose to refine or score
-                print(f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
-                      f"{solver} (ambiguous: no pose) | {t_solve:.1f} | - | - |")
+                print(
+                    f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
+                    f"{solver} (ambiguous: no pose) | {t_solve:.1f} | - | - |"
+                )
                 continue
             tree = cache.target_index.tree
 
             def run_icp():  # from a fresh cache (a tree is given, the normals are not)
-                return c.T_refined if c.T_refined is not None else refine(pair, c.T, PairCache(pair, tree=tree),
-                                                                            config.icp).T
+                return (
+                    c.T_refined
+                    if c.T_refined is not None
+                    else refine(pair, c.T, PairCache(pair, tree=tree), config.icp).T
+                )
+
             T, t_icp = timed(run_icp, args.repeats)
             scored = PairCache(pair, tree=cKDTree(pair.target.voxels))  # the service's score: <= 5000 source voxels
             _, t_score = timed(lambda: score(pair, T, scored, config.acceptance), args.repeats)
-            print(f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
-                  f"{solver} | {t_solve:.1f} | {t_icp:.1f} | {t_score:.1f} |")
+            print(
+                f"| {p['id']} | {len(pair.source.voxels)} / {len(pair.target.voxels)} | {t_pre:.1f} | {t_net:.1f} | "
+                f"{solver} | {t_solve:.1f} | {t_icp:.1f} | {t_score:.1f} |"
+            )
 
 
 if __name__ == "__main__":

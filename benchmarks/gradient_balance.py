@@ -39,7 +39,9 @@ def main() -> None:
     enc = [p for p in net.encoder.parameters()]
     rows = []
     for _ in range(args.batches):
-        batch = augment_batch(pool, rng.integers(0, len(pool), cfg.batch_size), rng, rotation_mode(cfg), cfg.max_tilt_deg)
+        batch = augment_batch(
+            pool, rng.integers(0, len(pool), cfg.batch_size), rng, rotation_mode(cfg), cfg.max_tilt_deg
+        )
         terms = losses_of(cfg, forward(net, batch, cfg.detach_regression), batch)
         pose = terms["rot"] + cfg.trans_weight * terms["trans"] + cfg.beta * terms["reg"]
 
@@ -48,14 +50,25 @@ def main() -> None:
             return float(sum(float((x * x).sum()) for x in g if x is not None) ** 0.5)
 
         head = [p for n, p in net.named_parameters() if not n.startswith("encoder.")]
-        rows.append((norm(cfg.feature_weight * terms["feature"], enc), norm(terms["rot"], enc),
-                     norm(cfg.trans_weight * terms["trans"], enc), norm(pose, enc),
-                     norm(terms["total"], enc), norm(terms["total"], head)))
+        rows.append(
+            (
+                norm(cfg.feature_weight * terms["feature"], enc),
+                norm(terms["rot"], enc),
+                norm(cfg.trans_weight * terms["trans"], enc),
+                norm(pose, enc),
+                norm(terms["total"], enc),
+                norm(terms["total"], head),
+            )
+        )
     a = np.array(rows)
-    print(f"{args.checkpoint} (step {ckpt['step']}), {cfg.profile}, detach_regression={cfg.detach_regression}, "
-          f"mean of {args.batches} batches of {cfg.batch_size}\n")
-    print("| encoder grad norm: feature | rotation | translation | all pose terms | whole step: encoder | "
-          "whole step: pose head | grad_clip |")
+    print(
+        f"{args.checkpoint} (step {ckpt['step']}), {cfg.profile}, detach_regression={cfg.detach_regression}, "
+        f"mean of {args.batches} batches of {cfg.batch_size}\n"
+    )
+    print(
+        "| encoder grad norm: feature | rotation | translation | all pose terms | whole step: encoder | "
+        "whole step: pose head | grad_clip |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|")
     m = a.mean(axis=0)
     print(f"| {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[3]:.2f} | {m[4]:.2f} | {m[5]:.2f} | {cfg.grad_clip} |")

@@ -29,7 +29,9 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 def main() -> None:
     reg = o3d.pipelines.registration
-    print("| pair | ours: RE deg / TE cm | Open3D point-to-plane, threshold 7.5 / 5 / 3 cm: RE deg | Open3D point-to-point, same: RE deg |")
+    print(
+        "| pair | ours: RE deg / TE cm | Open3D point-to-plane, threshold 7.5 / 5 / 3 cm: RE deg | Open3D point-to-point, same: RE deg |"
+    )
     print("|---|---|---|---|")
     for p in json.loads((DATA / "pairs.json").read_text()):
         if p["profile"] != "indoor":
@@ -46,12 +48,26 @@ def main() -> None:
         crit = reg.ICPConvergenceCriteria(max_iteration=100)
         plane, point = [], []
         for thr in (1.5 * vs, vs, 0.6 * vs):
-            plane.append(rotation_error_deg(reg.registration_icp(
-                s, t, thr, T_gt, reg.TransformationEstimationPointToPlane(), crit).transformation, T_gt))
-            point.append(rotation_error_deg(reg.registration_icp(
-                s, t, thr, T_gt, reg.TransformationEstimationPointToPoint(), crit).transformation, T_gt))
-        print(f"| {p['id']} | {rotation_error_deg(ours, T_gt):.2f} / {100 * translation_error_m(ours, T_gt):.1f} | "
-              f"{' / '.join(f'{v:.2f}' for v in plane)} | {' / '.join(f'{v:.2f}' for v in point)} |")
+            plane.append(
+                rotation_error_deg(
+                    reg.registration_icp(
+                        s, t, thr, T_gt, reg.TransformationEstimationPointToPlane(), crit
+                    ).transformation,
+                    T_gt,
+                )
+            )
+            point.append(
+                rotation_error_deg(
+                    reg.registration_icp(
+                        s, t, thr, T_gt, reg.TransformationEstimationPointToPoint(), crit
+                    ).transformation,
+                    T_gt,
+                )
+            )
+        print(
+            f"| {p['id']} | {rotation_error_deg(ours, T_gt):.2f} / {100 * translation_error_m(ours, T_gt):.1f} | "
+            f"{' / '.join(f'{v:.2f}' for v in plane)} | {' / '.join(f'{v:.2f}' for v in point)} |"
+        )
 
 
 if __name__ == "__main__":

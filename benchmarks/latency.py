@@ -153,8 +153,9 @@ def worker(spec: dict) -> dict:
 
         spin = {"on": True, "off": False}.get(spec.get("spinning"))
         rss_import = _rss_mb()
-        eng = OnnxEngine(spec["model"], providers=["CPUExecutionProvider"], threads=threads, split=True,
-                         allow_spinning=spin)
+        eng = OnnxEngine(
+            spec["model"], providers=["CPUExecutionProvider"], threads=threads, split=True, allow_spinning=spin
+        )
         if not eng.split:
             raise RuntimeError(f"{spec['model']}: no usable split files")
         fn = lambda: eng(src, tgt)  # noqa: E731
@@ -196,6 +197,7 @@ def _build_eager(checkpoint: str | None, config: dict | None):
 
 def busy_fraction(dt: float = 0.5) -> float:
     """Share of all CPUs busy over ``dt`` seconds (from /proc/stat; 0 where unreadable)."""
+
     def read():
         v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
         return sum(v), v[3] + v[4]  # total, idle + iowait
@@ -223,7 +225,10 @@ def run_worker(spec: dict, threads: int) -> dict:
         env[var] = str(threads)
     out = subprocess.run(
         [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)],
-        env=env, capture_output=True, text=True, check=False,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
     )
     if out.returncode != 0:
         raise RuntimeError(f"worker {spec['kind']} failed:\n{out.stderr[-3000:]}")
@@ -314,8 +319,10 @@ def ort_outputs(path: Path, pairs) -> list[list[np.ndarray]]:
     so.log_severity_level = 3
     so.intra_op_num_threads = 1
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    return [sess.run(OUTPUT_NAMES, {"source_points": p.source.points[None], "target_points": p.target.points[None]})
-            for _, p, _ in pairs]
+    return [
+        sess.run(OUTPUT_NAMES, {"source_points": p.source.points[None], "target_points": p.target.points[None]})
+        for _, p, _ in pairs
+    ]
 
 
 def eager_outputs(net, pairs) -> list[list[np.ndarray]]:
@@ -325,15 +332,19 @@ def eager_outputs(net, pairs) -> list[list[np.ndarray]]:
     with torch.no_grad():
         for _, p, _ in pairs:
             o = net(torch.from_numpy(p.source.points[None]), torch.from_numpy(p.target.points[None]))
-            res.append([o.quaternion.numpy(), o.translation.numpy(), o.source_features.numpy(), o.target_features.numpy()])
+            res.append(
+                [o.quaternion.numpy(), o.translation.numpy(), o.source_features.numpy(), o.target_features.numpy()]
+            )
     return res
 
 
 def solver_poses(pairs, outs) -> list[np.ndarray]:
     from model.geometry.correspondence import correspondence_pose
 
-    return [correspondence_pose(p.source.caller_points, p.target.caller_points, o[2][0], o[3][0], p.profile.voxel_size)[0]
-            for (_, p, _), o in zip(pairs, outs)]
+    return [
+        correspondence_pose(p.source.caller_points, p.target.caller_points, o[2][0], o[3][0], p.profile.voxel_size)[0]
+        for (_, p, _), o in zip(pairs, outs)
+    ]
 
 
 def accuracy(pairs, ref_outs, ref_poses, outs) -> dict:
@@ -344,18 +355,34 @@ def accuracy(pairs, ref_outs, ref_poses, outs) -> dict:
     prof = pairs[0][1].profile
     dq = max(float(np.abs(o[0] - r[0]).max()) for o, r in zip(outs, ref_outs))
     dt = max(float(np.abs(o[1] - r[1]).max()) for o, r in zip(outs, ref_outs))
-    df = max(float(np.linalg.norm(o[i] - r[i]) / max(np.linalg.norm(r[i]), 1e-12))
-             for o, r in zip(outs, ref_outs) for i in (2, 3))
+    df = max(
+        float(np.linalg.norm(o[i] - r[i]) / max(np.linalg.norm(r[i]), 1e-12))
+        for o, r in zip(outs, ref_outs)
+        for i in (2, 3)
+    )
     dR = [rotation_error_deg(T, T0) for T, T0 in zip(poses, ref_poses)]
     dT = [translation_error_m(T, T0) for T, T0 in zip(poses, ref_poses)]
     succ = [prof.success(rotation_error_deg(T, gt), translation_error_m(T, gt)) for T, (_, _, gt) in zip(poses, pairs)]
-    ref_succ = [prof.success(rotation_error_deg(T, gt), translation_error_m(T, gt)) for T, (_, _, gt) in zip(ref_poses, pairs)]
+    ref_succ = [
+        prof.success(rotation_error_deg(T, gt), translation_error_m(T, gt)) for T, (_, _, gt) in zip(ref_poses, pairs)
+    ]
     ok = [i for i, s_ in enumerate(ref_succ) if s_]  # pairs that fp32 registers
     dR_ok = max((dR[i] for i in ok), default=0.0)
     dT_ok = max((dT[i] for i in ok), default=0.0)
     same = succ == ref_succ and dR_ok < 0.1 * prof.max_re_deg and dT_ok < 0.1 * prof.max_te_m
-    return {"dq": dq, "dt": dt, "df": df, "dR": max(dR), "dT": max(dT), "dR_ok": dR_ok, "dT_ok": dT_ok,
-            "succ": sum(succ), "ref_succ": sum(ref_succ), "n": len(pairs), "unchanged": same}
+    return {
+        "dq": dq,
+        "dt": dt,
+        "df": df,
+        "dR": max(dR),
+        "dT": max(dT),
+        "dR_ok": dR_ok,
+        "dT_ok": dT_ok,
+        "succ": sum(succ),
+        "ref_succ": sum(ref_succ),
+        "n": len(pairs),
+        "unchanged": same,
+    }
 
 
 # --------------------------------------------------------------------------- main
@@ -391,16 +418,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batches", nargs="+", type=int, default=[1, 4, 16])
     ap.add_argument("--threads", nargs="+", type=int, default=[1, 2])
     ap.add_argument("--variants", nargs="+", default=["fp32", "int8", "fp16"], choices=["fp32", "int8", "fp16"])
-    ap.add_argument("--variant-batches", nargs="+", type=int, default=None,
-                    help="batches at which int8/fp16 are timed (default: all)")
+    ap.add_argument(
+        "--variant-batches",
+        nargs="+",
+        type=int,
+        default=None,
+        help="batches at which int8/fp16 are timed (default: all)",
+    )
     ap.add_argument("--runs", type=int, default=30, help="timed runs at batch 1 (batch B: max(5, runs // B))")
     ap.add_argument("--no-eager", action="store_true")
-    ap.add_argument("--spinning", default="default", choices=["default", "on", "off"],
-                    help="onnxruntime intra-op spin-waiting (default: onnxruntime's, on)")
+    ap.add_argument(
+        "--spinning",
+        default="default",
+        choices=["default", "on", "off"],
+        help="onnxruntime intra-op spin-waiting (default: onnxruntime's, on)",
+    )
     ap.add_argument("--no-split", action="store_true", help="no 'onnxruntime split' rows (the engine's split files)")
-    ap.add_argument("--repeats", type=int, default=1, help="runs of every configuration (round-robin); medians reported")
-    ap.add_argument("--wait-idle", type=float, default=0.0, metavar="S",
-                    help="before each run wait at most S seconds for the machine to be idle")
+    ap.add_argument(
+        "--repeats", type=int, default=1, help="runs of every configuration (round-robin); medians reported"
+    )
+    ap.add_argument(
+        "--wait-idle",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="before each run wait at most S seconds for the machine to be idle",
+    )
     ap.add_argument("--pairs", type=Path, default=DEFAULT_PAIRS)
     ap.add_argument("--out", type=Path, help="also write the report here")
     args = ap.parse_args(argv)
@@ -427,18 +470,34 @@ def main(argv: list[str] | None = None) -> int:
             onnx_files[prof] = ROOT / "service" / "models" / f"{prof}.onnx"
     peak = {t: run_worker({"kind": "sgemm", "threads": t}, t)["gflops"] for t in args.threads}
 
-    cpu_name = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                     if ln.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
+    cpu_name = (
+        next(
+            (
+                ln.split(":", 1)[1].strip()
+                for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")
+            ),
+            platform.processor(),
+        )
+        if Path("/proc/cpuinfo").exists()
+        else platform.processor()
+    )
     emit("# Equi-GSPR latency, PyTorch eager vs ONNX Runtime (CPU)")
     emit()
     emit(f"- command: `{' '.join([Path(sys.executable).name, 'benchmarks/latency.py', *sys.argv[1:]])}`")
-    emit(f"- machine: {cpu_name}, {os.cpu_count()} logical CPUs; torch {torch.__version__}, onnxruntime {ort.__version__}")
-    emit(f"- subprocess per configuration, {' '.join(f'{k}={v}' for k, v in MALLOC_ENV.items())}; "
-         f"onnxruntime spinning: {args.spinning}; {WARMUP} warm-up runs, {args.runs} timed runs at batch 1 "
-         f"(max(5, {args.runs} // B) at batch B); {args.repeats} repeat(s) of every configuration, round-robin"
-         + (f", each after waiting up to {args.wait_idle:.0f} s for an idle machine" if args.wait_idle else ""))
-    emit("- fp32 sgemm peak (torch.mm 2048^3, best of 5): "
-         + ", ".join(f"{t} thread{'s' if t > 1 else ''} {g:.0f} GFLOP/s" for t, g in peak.items()))
+    emit(
+        f"- machine: {cpu_name}, {os.cpu_count()} logical CPUs; torch {torch.__version__}, onnxruntime {ort.__version__}"
+    )
+    emit(
+        f"- subprocess per configuration, {' '.join(f'{k}={v}' for k, v in MALLOC_ENV.items())}; "
+        f"onnxruntime spinning: {args.spinning}; {WARMUP} warm-up runs, {args.runs} timed runs at batch 1 "
+        f"(max(5, {args.runs} // B) at batch B); {args.repeats} repeat(s) of every configuration, round-robin"
+        + (f", each after waiting up to {args.wait_idle:.0f} s for an idle machine" if args.wait_idle else "")
+    )
+    emit(
+        "- fp32 sgemm peak (torch.mm 2048^3, best of 5): "
+        + ", ".join(f"{t} thread{'s' if t > 1 else ''} {g:.0f} GFLOP/s" for t, g in peak.items())
+    )
 
     acc_rows: list[str] = []
     with tempfile.TemporaryDirectory(prefix="equigspr-latency-") as tmp:
@@ -486,16 +545,22 @@ def main(argv: list[str] | None = None) -> int:
                 np.savez(inputs[b], source=src_all[sel], target=tgt_all[sel])
             flops = flops_per_pair(net, src_all, tgt_all)
             emit()
-            emit(f"## {prof}: N={n_points}, k={net.config.k}, graph={net.config.graph}, "
-                 f"{flops / 1e9:.2f} GFLOP per pair (matrix products)")
+            emit(
+                f"## {prof}: N={n_points}, k={net.config.k}, graph={net.config.graph}, "
+                f"{flops / 1e9:.2f} GFLOP per pair (matrix products)"
+            )
             emit(f"- eager: {weights}")
             emit(f"- ONNX: {onnx_desc}")
-            emit(f"- inputs: the {len(pairs)} real {prof} pairs of `{args.pairs.name}`, preprocessed, repeated to fill a batch")
+            emit(
+                f"- inputs: the {len(pairs)} real {prof} pairs of `{args.pairs.name}`, preprocessed, repeated to fill a batch"
+            )
 
             ref = ort_outputs(files["fp32"], pairs)
             ref_poses = solver_poses(pairs, ref)
-            ref_succ = sum(prof_obj.success(rotation_error_deg(T, gt), translation_error_m(T, gt))
-                           for T, (_, _, gt) in zip(ref_poses, pairs))
+            ref_succ = sum(
+                prof_obj.success(rotation_error_deg(T, gt), translation_error_m(T, gt))
+                for T, (_, _, gt) in zip(ref_poses, pairs)
+            )
             kept = {"fp32": True}
             acc = {}
             if ckpt is not None or args.reexport:
@@ -510,9 +575,12 @@ def main(argv: list[str] | None = None) -> int:
                 acc_rows.append(
                     f"| {prof} | {name} | {a['dq']:.1e} | {a['dt']:.1e} | {a['df']:.1e} | "
                     f"{a['dR_ok']:.2f} / {a['dT_ok'] * 100:.2f} | {a['dR']:.2f} / {a['dT'] * 100:.2f} | "
-                    f"{a['succ']}/{a['n']} (fp32 {a['ref_succ']}/{a['n']}) | {size} | {verdict} |")
-            acc_rows.append(f"| {prof} | fp32 | - | - | - | - | - | {ref_succ}/{len(pairs)} | "
-                            f"{files['fp32'].stat().st_size / 1e6:.2f} MB | baseline |")
+                    f"{a['succ']}/{a['n']} (fp32 {a['ref_succ']}/{a['n']}) | {size} | {verdict} |"
+                )
+            acc_rows.append(
+                f"| {prof} | fp32 | - | - | - | - | - | {ref_succ}/{len(pairs)} | "
+                f"{files['fp32'].stat().st_size / 1e6:.2f} MB | baseline |"
+            )
 
             # --- latency --------------------------------------------------------------
             rows = []
@@ -525,12 +593,19 @@ def main(argv: list[str] | None = None) -> int:
                     for v in args.variants:
                         if v == "fp32" or args.variant_batches is None or b in args.variant_batches:
                             configs.append(("onnxruntime", v, b, t))
-            split_ok = (not args.no_split and "fp32" in args.variants
-                        and all(p.exists() for p in split_files(files["fp32"]).values()))
+            split_ok = (
+                not args.no_split
+                and "fp32" in args.variants
+                and all(p.exists() for p in split_files(files["fp32"]).values())
+            )
             if split_ok:
-                configs = [c for b in args.batches for t in args.threads
-                           for c in [x for x in configs if x[2] == b and x[3] == t]
-                           + ([("onnxruntime split", "fp32", b, t)] if t >= 2 else [])]
+                configs = [
+                    c
+                    for b in args.batches
+                    for t in args.threads
+                    for c in [x for x in configs if x[2] == b and x[3] == t]
+                    + ([("onnxruntime split", "fp32", b, t)] if t >= 2 else [])
+                ]
             results: dict[tuple, list[dict]] = {c: [] for c in configs}
             for rep_i in range(args.repeats):
                 for runtime, v, b, t in configs:
@@ -539,15 +614,22 @@ def main(argv: list[str] | None = None) -> int:
                     if runtime == "torch eager":
                         spec.update(kind="torch", model=str(ckpt) if ckpt else None, config=config)
                     else:
-                        spec.update(kind="ort-split" if runtime == "onnxruntime split" else "ort",
-                                    model=str(files[v]), spinning=args.spinning)
+                        spec.update(
+                            kind="ort-split" if runtime == "onnxruntime split" else "ort",
+                            model=str(files[v]),
+                            spinning=args.spinning,
+                        )
                     if args.wait_idle:
                         wait_idle(args.wait_idle)
                     r = run_worker(spec, t)
                     results[(runtime, v, b, t)].append(r)
                     wall = [w * 1e3 for w in r["wall"]]
-                    print(f"  [{prof}] repeat {rep_i + 1}/{args.repeats} {runtime} {v} B={b} T={t}: "
-                          f"p50 {_pct(wall, 50) / b:.1f} ms/pair, load {os.getloadavg()[0]:.2f}", file=sys.stderr, flush=True)
+                    print(
+                        f"  [{prof}] repeat {rep_i + 1}/{args.repeats} {runtime} {v} B={b} T={t}: "
+                        f"p50 {_pct(wall, 50) / b:.1f} ms/pair, load {os.getloadavg()[0]:.2f}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             for (runtime, v, b, t), rs in results.items():
                 p50s = [_pct([w * 1e3 for w in r["wall"]], 50) for r in rs]
                 p50 = float(np.median(p50s))
@@ -563,11 +645,15 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(
                     f"| {runtime} | {v}{'' if kept.get(v, True) else ' (dropped)'} | {b} | {t} | {p50:.1f} | {p95:.1f} | "
                     f"{p50 / b:.1f}{spread} | {p95 / b:.1f} | {cpu:.1f} | {speedup} | {gflops:.1f} | "
-                    f"{100 * gflops / peak[t]:.0f} % | {rss:.0f} ({rss_add:+.0f}) |")
+                    f"{100 * gflops / peak[t]:.0f} % | {rss:.0f} ({rss_add:+.0f}) |"
+                )
             emit()
-            emit("| runtime | variant | batch | threads | p50 ms/batch | p95 ms/batch | p50 ms/pair"
-                 + (" (range over repeats)" if args.repeats > 1 else "") + " | p95 ms/pair | "
-                 "CPU ms/pair (median) | speed-up vs eager (p50) | GFLOP/s (p50) | of sgemm peak | peak RSS MB (model + run) |")
+            emit(
+                "| runtime | variant | batch | threads | p50 ms/batch | p95 ms/batch | p50 ms/pair"
+                + (" (range over repeats)" if args.repeats > 1 else "")
+                + " | p95 ms/pair | "
+                "CPU ms/pair (median) | speed-up vs eager (p50) | GFLOP/s (p50) | of sgemm peak | peak RSS MB (model + run) |"
+            )
             emit("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
             for row in rows:
                 emit(row)
@@ -575,23 +661,29 @@ def main(argv: list[str] | None = None) -> int:
     emit()
     emit("## Variants: accuracy on the real pairs against ONNX Runtime fp32")
     emit()
-    emit("dq, dt: max abs difference of the regressed quaternion and translation (m); features: max relative "
-         "Frobenius error; solver dR / dt: max difference (deg / cm) of the correspondence-solver pose from fp32's, "
-         "over the pairs that fp32 registers and over all pairs (on a pair that neither registers the pose is "
-         "arbitrary); success: solver poses within the profile's RE / TE thresholds of the ground truth. Kept only "
-         "if every pair's success is the same and, on the pairs fp32 registers, the pose is within a tenth of the "
-         "thresholds of fp32's.")
+    emit(
+        "dq, dt: max abs difference of the regressed quaternion and translation (m); features: max relative "
+        "Frobenius error; solver dR / dt: max difference (deg / cm) of the correspondence-solver pose from fp32's, "
+        "over the pairs that fp32 registers and over all pairs (on a pair that neither registers the pose is "
+        "arbitrary); success: solver poses within the profile's RE / TE thresholds of the ground truth. Kept only "
+        "if every pair's success is the same and, on the pairs fp32 registers, the pose is within a tenth of the "
+        "thresholds of fp32's."
+    )
     emit()
-    emit("| profile | variant | dq | dt (m) | features (rel) | solver dR / dt, registered pairs | solver dR / dt, all pairs "
-         "| success | file | verdict |")
+    emit(
+        "| profile | variant | dq | dt (m) | features (rel) | solver dR / dt, registered pairs | solver dR / dt, all pairs "
+        "| success | file | verdict |"
+    )
     emit("|---|---|---:|---:|---:|---:|---:|---|---:|---|")
     for row in acc_rows:
         emit(row)
     load1 = os.getloadavg()
     emit()
-    emit(f"Load average (1, 5, 15 min) at start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
-         f"at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; {os.cpu_count()} logical CPUs; "
-         f"{(time.time() - t_start) / 60:.1f} min.")
+    emit(
+        f"Load average (1, 5, 15 min) at start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
+        f"at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; {os.cpu_count()} logical CPUs; "
+        f"{(time.time() - t_start) / 60:.1f} min."
+    )
     if args.out:
         args.out.write_text("\n".join(lines) + "\n")
     return 0

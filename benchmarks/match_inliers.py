@@ -40,8 +40,9 @@ def inlier_share(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, thr: float) ->
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--motions", type=int, default=3)
-    ap.add_argument("--models", type=Path, default=ROOT / "service" / "models",
-                    help="folder with indoor.onnx and outdoor.onnx")
+    ap.add_argument(
+        "--models", type=Path, default=ROOT / "service" / "models", help="folder with indoor.onnx and outdoor.onnx"
+    )
     args = ap.parse_args()
     limit_blas_threads(1)
     from model.engine.onnx_engine import OnnxEngine
@@ -52,16 +53,18 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|")
     for case in real_cases(ROOT.parent / "shared" / "data" / "pairs.json", args.motions):
         if case.profile not in engines:
-            engines[case.profile] = OnnxEngine(args.models / f"{case.profile}.onnx",
-                                               providers=["CPUExecutionProvider"])
+            engines[case.profile] = OnnxEngine(args.models / f"{case.profile}.onnx", providers=["CPUExecutionProvider"])
         src, tgt, origin = case.load()
         pair = prepare_pair(src, tgt, case.profile, source_origin=origin)
         engine = engines[case.profile]
         if needs_descriptors(engine):
             vs = pair.profile.voxel_size
-            out = engine(pair.source.points[None], pair.target.points[None],
-                         keypoint_descriptors(pair.source.caller_points, pair.source.voxels, vs)[None],
-                         keypoint_descriptors(pair.target.caller_points, pair.target.voxels, vs)[None])
+            out = engine(
+                pair.source.points[None],
+                pair.target.points[None],
+                keypoint_descriptors(pair.source.caller_points, pair.source.voxels, vs)[None],
+                keypoint_descriptors(pair.target.caller_points, pair.target.voxels, vs)[None],
+            )
         else:
             out = engine(pair.source.points[None], pair.target.points[None])
         sp, tp = pair.source.caller_points, pair.target.caller_points

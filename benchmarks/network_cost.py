@@ -68,12 +68,13 @@ def block_flops(model: EquiGSPR, src: torch.Tensor, tgt: torch.Tensor) -> tuple[
         model(src, tgt)
     counts = {name: sum(v.values()) for name, v in counter.get_flop_counts().items()}
     root = type(model).__name__
+
     def flops_of(prefix: str) -> int:
         name = f"{root}.{prefix}"
         if name in counts:
             return counts[name]
         # a container that is never called itself (ModuleList): sum its direct children
-        return sum(v for k, v in counts.items() if k.startswith(name + ".") and "." not in k[len(name) + 1:])
+        return sum(v for k, v in counts.items() if k.startswith(name + ".") and "." not in k[len(name) + 1 :])
 
     out = {block: sum(flops_of(pre) for pre in prefixes) for block, prefixes in BLOCKS.items()}
     return out, counts.get("Global", sum(out.values()))
@@ -90,15 +91,22 @@ def time_it(fn, runs: int) -> tuple[float, float]:
     return statistics.median(ts) * 1e3, min(ts) * 1e3
 
 
-def onnx_latency(model: EquiGSPR, src: torch.Tensor, tgt: torch.Tensor, runs: int, threads: int) -> tuple[float, float, float]:
+def onnx_latency(
+    model: EquiGSPR, src: torch.Tensor, tgt: torch.Tensor, runs: int, threads: int
+) -> tuple[float, float, float]:
     import onnxruntime as ort
 
     f = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            OnnxWrapper(model).eval(), (src, tgt), f, opset_version=17, dynamo=False,
-            input_names=["source_points", "target_points"], output_names=list(OnnxWrapper.output_names),
+            OnnxWrapper(model).eval(),
+            (src, tgt),
+            f,
+            opset_version=17,
+            dynamo=False,
+            input_names=["source_points", "target_points"],
+            output_names=list(OnnxWrapper.output_names),
         )
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
@@ -133,8 +141,10 @@ def main(argv: list[str] | None = None) -> None:
         src, tgt = toy_scan(rng, cfg.n_points, scale), toy_scan(rng, cfg.n_points, scale)
         params = block_params(model)
         flops, total_flops = block_flops(model, src, tgt)
-        print(f"\n{profile}: graph={cfg.graph}, N={cfg.n_points}, k={cfg.k}, layers={cfg.layers}, "
-              f"LRFT {cfg.n_points}/{cfg.rank}/{cfg.n_prime}")
+        print(
+            f"\n{profile}: graph={cfg.graph}, N={cfg.n_points}, k={cfg.k}, layers={cfg.layers}, "
+            f"LRFT {cfg.n_points}/{cfg.rank}/{cfg.n_prime}"
+        )
         print(f"{'block':28s} {'params':>10s} {'MFLOP/pair':>12s}")
         for block in BLOCKS:
             print(f"{block:28s} {params[block]:10,d} {flops[block] / 1e6:12.1f}")

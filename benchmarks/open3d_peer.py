@@ -43,16 +43,25 @@ def fpfh(points: np.ndarray, spacing: float, normal_radius: float, feature_radiu
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius * spacing, max_nn=30))
     f = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius * spacing, max_nn=100))
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius * spacing, max_nn=100)
+    )
     return pcd, f
 
 
 def ransac(src, tgt, fs, ft, threshold: float, iterations: int) -> np.ndarray:
     reg = o3d.pipelines.registration
     res = reg.registration_ransac_based_on_feature_matching(
-        src, tgt, fs, ft, False, threshold, reg.TransformationEstimationPointToPoint(False), 3,
+        src,
+        tgt,
+        fs,
+        ft,
+        False,
+        threshold,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(threshold)],
-        reg.RANSACConvergenceCriteria(iterations, 0.999))
+        reg.RANSACConvergenceCriteria(iterations, 0.999),
+    )
     return np.asarray(res.transformation)
 
 
@@ -85,10 +94,20 @@ def main() -> None:
             T = ransac(ps, pt, fs, ft, args.threshold * sp, it)
             t3 = time.perf_counter()
             m = evaluate_pair(T, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree)
-            rows.append({"case": case.id, "profile": case.profile, "method": f"open3d-fpfh-ransac-{it // 1000}k",
-                         **m.as_dict(), "time_ms": (t1 - t0 + t3 - t2) * 1e3})
-        print(case.id, " ".join(f"{r['method']}:{'ok' if r['success'] else 'fail'}" for r in rows[-len(args.iterations):]),
-              flush=True)
+            rows.append(
+                {
+                    "case": case.id,
+                    "profile": case.profile,
+                    "method": f"open3d-fpfh-ransac-{it // 1000}k",
+                    **m.as_dict(),
+                    "time_ms": (t1 - t0 + t3 - t2) * 1e3,
+                }
+            )
+        print(
+            case.id,
+            " ".join(f"{r['method']}:{'ok' if r['success'] else 'fail'}" for r in rows[-len(args.iterations) :]),
+            flush=True,
+        )
     summary = summarise(rows, "real")
     print(markdown_table(summary))
     if args.out:

@@ -26,8 +26,10 @@ DATA = REPO.parent / "shared" / "data"
 
 
 def main() -> None:
-    engines = {p: OnnxEngine(REPO / "service" / "models" / f"{p}.onnx", providers=["CPUExecutionProvider"])
-               for p in ("indoor", "outdoor")}
+    engines = {
+        p: OnnxEngine(REPO / "service" / "models" / f"{p}.onnx", providers=["CPUExecutionProvider"])
+        for p in ("indoor", "outdoor")
+    }
     print("| pair | max abs coordinate (m) | float32: RE deg / TE cm / fitness | float16: RE deg / TE cm / fitness |")
     print("|---|---:|---|---|")
     for p in json.loads((DATA / "pairs.json").read_text()):
@@ -36,13 +38,20 @@ def main() -> None:
         cells = []
         for dtype in (np.float32, np.float16):
             try:
-                r = register(src.astype(dtype).astype(np.float32), tgt.astype(dtype).astype(np.float32),
-                             engines[p["profile"]], p["profile"], min_fitness=0.0)
+                r = register(
+                    src.astype(dtype).astype(np.float32),
+                    tgt.astype(dtype).astype(np.float32),
+                    engines[p["profile"]],
+                    p["profile"],
+                    min_fitness=0.0,
+                )
             except NoPoseError as exc:
                 cells.append(f"no pose ({exc.message.split(':')[0]})")
                 continue
-            cells.append(f"{rotation_error_deg(r.T_target_source, T_gt):.3f} / "
-                         f"{100 * translation_error_m(r.T_target_source, T_gt):.2f} / {r.fitness:.3f}")
+            cells.append(
+                f"{rotation_error_deg(r.T_target_source, T_gt):.3f} / "
+                f"{100 * translation_error_m(r.T_target_source, T_gt):.2f} / {r.fitness:.3f}"
+            )
         print(f"| {p['id']} | {np.abs(src).max():.1f} | {cells[0]} | {cells[1]} |")
 
 

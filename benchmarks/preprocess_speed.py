@@ -35,8 +35,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--only", default="", help="only the scans whose name contains this (e.g. kitti)")
-    ap.add_argument("--malloc", choices=("default", "tuned"), default="tuned",
-                    help="glibc malloc as the service runs it (tuned) or untouched (default)")
+    ap.add_argument(
+        "--malloc",
+        choices=("default", "tuned"),
+        default="tuned",
+        help="glibc malloc as the service runs it (tuned) or untouched (default)",
+    )
     args = ap.parse_args()
     if args.malloc == "tuned" and not keep_freed_memory():
         print("warning: mallopt not applied (not glibc?)")
@@ -58,7 +62,9 @@ def main() -> None:
         valid = clean_points(pts)
         vox_ms, _ = median_ms(lambda: voxel_downsample(valid, vs), args.repeats)
         p50, p95 = median_ms(lambda: prepare_cloud(pts, profile), args.repeats)
-        print(f"| {name} | {profile} | {len(pts)} | {len(c.voxels)} | {clean_ms:.1f} | {vox_ms:.1f} | {p50:.1f} | {p95:.1f} |")
+        print(
+            f"| {name} | {profile} | {len(pts)} | {len(c.voxels)} | {clean_ms:.1f} | {vox_ms:.1f} | {p50:.1f} | {p95:.1f} |"
+        )
 
 
 if __name__ == "__main__":

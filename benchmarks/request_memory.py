@@ -49,9 +49,13 @@ def bodies(n: int) -> list[tuple[str, bytes, str]]:
     src, tgt = tiled(src_base, n, 1), tiled(tgt_base, n, 2)
     out = []
     for dtype, comp in (("float32", "none"), ("float32", "zstd"), ("float16", "zstd")):
-        body = json.dumps({"source": encode_point_array(src, dtype=dtype, compression=comp),
-                           "target": encode_point_array(tgt, dtype=dtype, compression=comp),
-                           "profile": "outdoor"}).encode()
+        body = json.dumps(
+            {
+                "source": encode_point_array(src, dtype=dtype, compression=comp),
+                "target": encode_point_array(tgt, dtype=dtype, compression=comp),
+                "profile": "outdoor",
+            }
+        ).encode()
         out.append((f"JSON {dtype} {comp}", body, "application/json"))
     files = {}
     for name, pts in (("source", src), ("target", tgt)):
@@ -65,8 +69,10 @@ def bodies(n: int) -> list[tuple[str, bytes, str]]:
 
 
 async def run(sizes: list[int]) -> list[str]:
-    rows = ["| body | points per cloud | body MiB | traced peak MiB | budget price MiB | price / peak | status |",
-            "|---|---:|---:|---:|---:|---:|---:|"]
+    rows = [
+        "| body | points per cloud | body MiB | traced peak MiB | budget price MiB | price / peak | status |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     async with running_app(make_settings(log_level="WARNING"), engines=None) as (client, _app):
         for n in sizes:
             for name, body, ctype in bodies(n):
@@ -76,8 +82,10 @@ async def run(sizes: list[int]) -> list[str]:
                 _, peak = tracemalloc.get_traced_memory()
                 tracemalloc.stop()
                 price = max(admission_cost(len(body)), body_cost(len(body)) + points_cost(2 * n))
-                rows.append(f"| {name} | {n:,} | {len(body) / MiB:.1f} | {peak / MiB:.0f} | {price / MiB:.0f} | "
-                            f"{price / peak:.2f} | {r.status_code} |")
+                rows.append(
+                    f"| {name} | {n:,} | {len(body) / MiB:.1f} | {peak / MiB:.0f} | {price / MiB:.0f} | "
+                    f"{price / peak:.2f} | {r.status_code} |"
+                )
                 print(rows[-1], file=sys.stderr)
     return rows
 
@@ -88,8 +96,10 @@ def main() -> int:
     args = ap.parse_args()
     load = os.getloadavg()[0]
     rows = asyncio.run(run([int(x) for x in args.sizes.split(",")]))
-    print(f"## Memory of one request (traced peak) vs its budget price ({os.cpu_count()} CPUs, load average "
-          f"{load:.1f} before / {os.getloadavg()[0]:.1f} after; shared machine)\n")
+    print(
+        f"## Memory of one request (traced peak) vs its budget price ({os.cpu_count()} CPUs, load average "
+        f"{load:.1f} before / {os.getloadavg()[0]:.1f} after; shared machine)\n"
+    )
     print("\n".join(rows))
     return 0
 

@@ -42,7 +42,9 @@ def main() -> None:
     args = ap.parse_args()
     limit_blas_threads(1)
     indoor = get_profile("indoor")
-    engines = {p: OnnxEngine(args.models / f"{p}.onnx", providers=["CPUExecutionProvider"]) for p in ("indoor", "outdoor")}
+    engines = {
+        p: OnnxEngine(args.models / f"{p}.onnx", providers=["CPUExecutionProvider"]) for p in ("indoor", "outdoor")
+    }
     pipes = {p: Pipeline.for_model(p, e.info) for p, e in engines.items()}
     sets = args.sets or sorted(generalisation_sets("indoor"))
     cases = synthetic_cases("indoor", args.per_set, args.seed, sets=sets)
@@ -57,17 +59,23 @@ def main() -> None:
         for scale, pipe in pipes.items():
             try:
                 prepared = pipe.prepare(src, tgt, origin)
-                res = pipe.finish(prepared, pipe.infer(engines[scale], prepared),
-                                  Options("correspondence", True, min_fitness=0.0))
+                res = pipe.finish(
+                    prepared, pipe.infer(engines[scale], prepared), Options("correspondence", True, min_fitness=0.0)
+                )
                 T = res.T_target_source
-                ok[scale] = bool(indoor.success(rotation_error_deg(T, case.T_target_source),
-                                                translation_error_m(T, case.T_target_source)))
+                ok[scale] = bool(
+                    indoor.success(
+                        rotation_error_deg(T, case.T_target_source), translation_error_m(T, case.T_target_source)
+                    )
+                )
             except RegistrationError:  # e.g. too few voxels at 30 cm
                 ok[scale] = False
         rows.append((min(extent), ok))
         mark = {True: "right", False: "wrong"}
-        print(f"| {case.id} | {extent[0]:.1f} / {extent[1]:.1f} | {mark[ok['indoor']]} | {mark[ok['outdoor']]} |",
-              flush=True)
+        print(
+            f"| {case.id} | {extent[0]:.1f} / {extent[1]:.1f} | {mark[ok['indoor']]} | {mark[ok['outdoor']]} |",
+            flush=True,
+        )
     print("\n| smaller extent (m) | pairs | RR indoor scale | RR outdoor scale |")
     print("|---|---:|---:|---:|")
     for lo, hi in BINS:

@@ -70,8 +70,14 @@ def start_server(port: int) -> subprocess.Popen:
     env = dict(os.environ)
     env.setdefault("EQUIGSPR_LOG_LEVEL", "WARNING")
     env.setdefault("EQUIGSPR_MAX_IN_FLIGHT", "64")
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -88,12 +94,16 @@ def start_server(port: int) -> subprocess.Popen:
 
 def batch_stats(metrics: str, profile: str) -> tuple[float, float, float]:
     """(session runs, pairs run, seconds in session runs) so far, from /metrics."""
+
     def value(name: str) -> float:
         m = re.search(rf'{name}\{{profile="{profile}"\}} (\S+)', metrics)
         return float(m.group(1)) if m else 0.0
 
-    return (value("equigspr_microbatch_size_count"), value("equigspr_microbatch_size_sum"),
-            value("equigspr_microbatch_run_seconds_sum"))
+    return (
+        value("equigspr_microbatch_size_count"),
+        value("equigspr_microbatch_size_sum"),
+        value("equigspr_microbatch_run_seconds_sum"),
+    )
 
 
 async def run_level(url: str, body: bytes, concurrency: int, n_requests: int, profile: str) -> dict:
@@ -128,8 +138,10 @@ async def run_level(url: str, body: bytes, concurrency: int, n_requests: int, pr
         c1, s1, r1 = batch_stats((await client.get("/metrics")).text, profile)
     lat.sort()
     return {
-        "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95)),
-        "throughput": n_requests / wall, "errors": errors,
+        "p50": float(np.percentile(lat, 50)),
+        "p95": float(np.percentile(lat, 95)),
+        "throughput": n_requests / wall,
+        "errors": errors,
         "batch": (s1 - s0) / (c1 - c0) if c1 > c0 else float("nan"),
         "run_ms_per_pair": (r1 - r0) / (s1 - s0) * 1e3 if s1 > s0 else float("nan"),
         "stages": {k: statistics.fmean(t[k] for t in timings) if timings else float("nan") for k in STAGES},
@@ -139,10 +151,12 @@ async def run_level(url: str, body: bytes, concurrency: int, n_requests: int, pr
 def payload_table(path: Path, repeats: int = 5) -> list[str]:
     pts = read_points(path)
     raw = pts.size * 4
-    rows = [f"Payload for one cloud: `{path.relative_to(DATA.parent)}`, {len(pts)} points "
-            f"(raw float32 {raw / 1e6:.2f} MB)", "",
-            "| dtype | compression | base64 bytes | vs raw float32 | encode ms | server decode ms |",
-            "|---|---|---:|---:|---:|---:|"]
+    rows = [
+        f"Payload for one cloud: `{path.relative_to(DATA.parent)}`, {len(pts)} points (raw float32 {raw / 1e6:.2f} MB)",
+        "",
+        "| dtype | compression | base64 bytes | vs raw float32 | encode ms | server decode ms |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
     for dtype in ("float32", "float16"):
         for comp in ("none", "zstd", "lz4"):
             t0 = time.perf_counter()
@@ -164,14 +178,21 @@ def main() -> int:
     ap.add_argument("--requests", type=float, default=1.0, help="scale of the request counts per level")
     ap.add_argument("--levels", default="1,8,32")
     ap.add_argument("--compression", default="zstd", choices=["none", "zstd", "lz4"])
-    ap.add_argument("--dtype", default="float32", choices=["float32", "float16"],
-                    help="payload dtype (float16: half the bytes; benchmarks/payload_precision.py for its poses)")
+    ap.add_argument(
+        "--dtype",
+        default="float32",
+        choices=["float32", "float16"],
+        help="payload dtype (float16: half the bytes; benchmarks/payload_precision.py for its poses)",
+    )
     args = ap.parse_args()
 
     src_path, tgt_path = (DATA / p for p in PAIRS[args.profile])
     src, tgt = read_points(src_path), read_points(tgt_path)
-    base = {"source": encode_point_array(src, dtype=args.dtype, compression=args.compression),
-            "target": encode_point_array(tgt, dtype=args.dtype, compression=args.compression), "profile": args.profile}
+    base = {
+        "source": encode_point_array(src, dtype=args.dtype, compression=args.compression),
+        "target": encode_point_array(tgt, dtype=args.dtype, compression=args.compression),
+        "profile": args.profile,
+    }
     bodies = {refine: json.dumps({**base, "refine": refine}).encode() for refine in (False, True)}
 
     load_before = os.getloadavg()[0]
@@ -204,23 +225,33 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
 
-    print(f"## Service benchmark ({args.profile}: `{src_path.relative_to(DATA)}` -> `{tgt_path.relative_to(DATA)}`, "
-          f"{len(src)} / {len(tgt)} points, {args.compression} {args.dtype} JSON)\n")
-    print(f"Model `{models['name']}` {models['version']} on {models['execution_provider']}; "
-          f"{os.cpu_count()} CPUs, load average before / after the run {load_before:.1f} / {os.getloadavg()[0]:.1f} "
-          "(client and server share the machine); server settings from the environment (defaults otherwise).\n")
-    print("| refine | concurrency | requests | p50 ms | p95 ms | pairs/s | mean micro-batch | session ms/pair | errors |")
+    print(
+        f"## Service benchmark ({args.profile}: `{src_path.relative_to(DATA)}` -> `{tgt_path.relative_to(DATA)}`, "
+        f"{len(src)} / {len(tgt)} points, {args.compression} {args.dtype} JSON)\n"
+    )
+    print(
+        f"Model `{models['name']}` {models['version']} on {models['execution_provider']}; "
+        f"{os.cpu_count()} CPUs, load average before / after the run {load_before:.1f} / {os.getloadavg()[0]:.1f} "
+        "(client and server share the machine); server settings from the environment (defaults otherwise).\n"
+    )
+    print(
+        "| refine | concurrency | requests | p50 ms | p95 ms | pairs/s | mean micro-batch | session ms/pair | errors |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for (refine, c), r in results.items():
-        print(f"| {'yes' if refine else 'no'} | {c} | {r['n']} | {r['p50']:.0f} | {r['p95']:.0f} | "
-              f"{r['throughput']:.2f} | {r['batch']:.1f} | {r['run_ms_per_pair']:.0f} | {r['errors']} |")
+        print(
+            f"| {'yes' if refine else 'no'} | {c} | {r['n']} | {r['p50']:.0f} | {r['p95']:.0f} | "
+            f"{r['throughput']:.2f} | {r['batch']:.1f} | {r['run_ms_per_pair']:.0f} | {r['errors']} |"
+        )
     print("\nServer stage breakdown (mean `timings_ms`; `inference` includes the wait for the micro-batch):\n")
     print("| refine | concurrency | " + " | ".join(STAGES) + " |")
     print("|---|---:|" + "---:|" * len(STAGES))
     for (refine, c), r in results.items():
         print(f"| {'yes' if refine else 'no'} | {c} | " + " | ".join(f"{r['stages'][k]:.1f}" for k in STAGES) + " |")
-    print(f"\nServer memory: RSS after start-up {mem_start['VmRSS'] / 2**20:.0f} MiB, "
-          f"peak RSS (VmHWM) over the run {mem_end['VmHWM'] / 2**20:.0f} MiB.\n")
+    print(
+        f"\nServer memory: RSS after start-up {mem_start['VmRSS'] / 2**20:.0f} MiB, "
+        f"peak RSS (VmHWM) over the run {mem_end['VmHWM'] / 2**20:.0f} MiB.\n"
+    )
     print("\n".join(payload_table(DATA / "kitti-00" / "000000.bin")))
     return 0
 

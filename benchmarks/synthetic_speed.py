@@ -45,12 +45,16 @@ def main() -> None:
     ap.add_argument("--sensors", nargs="*", default=None, help="presets for table 1 (default: all)")
     args = ap.parse_args()
     load = os.getloadavg()
-    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs; "
-          f"MALLOC_MMAP_MAX_={os.environ.get('MALLOC_MMAP_MAX_', 'unset')}\n")
+    print(
+        f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} CPUs; "
+        f"MALLOC_MMAP_MAX_={os.environ.get('MALLOC_MMAP_MAX_', 'unset')}\n"
+    )
     make_pair("indoor", 10_000)  # warm-up (imports, allocator)
 
-    print("| preset | split | scene | pairs | cpu p50 s | cpu max s | wall p50 s | points per scan p50 "
-          "| voxels per scan p50 | overlap min / max | distance min / max m |")
+    print(
+        "| preset | split | scene | pairs | cpu p50 s | cpu max s | wall p50 s | points per scan p50 "
+        "| voxels per scan p50 | overlap min / max | distance min / max m |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, p in SENSORS.items():
         if p.profile not in args.profiles or (args.sensors and name not in args.sensors):
@@ -66,12 +70,16 @@ def main() -> None:
                     vox.append(len(voxel_downsample(cloud, OVERLAP_VOXEL[p.profile])[0]))
                 ov.append(pair.overlap)
                 dist.append(pair.info["distance"])
-            print(f"| {name} | {p.split} | {scene} | {args.seeds} | {np.median(cpus):.2f} | {max(cpus):.2f} "
-                  f"| {np.median(walls):.2f} | {int(np.median(pts))} | {int(np.median(vox))} "
-                  f"| {min(ov):.2f} / {max(ov):.2f} | {min(dist):.1f} / {max(dist):.1f} |", flush=True)
+            print(
+                f"| {name} | {p.split} | {scene} | {args.seeds} | {np.median(cpus):.2f} | {max(cpus):.2f} "
+                f"| {np.median(walls):.2f} | {int(np.median(pts))} | {int(np.median(vox))} "
+                f"| {min(ov):.2f} / {max(ov):.2f} | {min(dist):.1f} / {max(dist):.1f} |",
+                flush=True,
+            )
 
-    print("\n| training draw `make_pair(profile, seed)` | pairs | cpu mean s | cpu p90 s | wall mean s "
-          "| presets drawn |")
+    print(
+        "\n| training draw `make_pair(profile, seed)` | pairs | cpu mean s | cpu p90 s | wall mean s | presets drawn |"
+    )
     print("|---|---|---|---|---|---|")
     for profile in args.profiles:
         cpus, walls, names = [], [], []
@@ -81,8 +89,11 @@ def main() -> None:
             walls.append(w)
             names.append(pair.info["sensor"])
         drawn = ", ".join(f"{n} {names.count(n)}" for n in dict.fromkeys(names))
-        print(f"| {profile} | {args.pool_seeds} | {np.mean(cpus):.2f} | {np.percentile(cpus, 90):.2f} "
-              f"| {np.mean(walls):.2f} | {drawn} |", flush=True)
+        print(
+            f"| {profile} | {args.pool_seeds} | {np.mean(cpus):.2f} | {np.percentile(cpus, 90):.2f} "
+            f"| {np.mean(walls):.2f} | {drawn} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

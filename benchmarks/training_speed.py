@@ -38,7 +38,9 @@ def clouds(rng: np.random.Generator, B: int, n: int, extent: float) -> torch.Ten
         normals /= np.linalg.norm(normals, axis=1, keepdims=True)
         which = rng.integers(0, 4, n)
         p = rng.uniform(-extent, extent, size=(n, 3))
-        p -= (np.einsum("ij,ij->i", p, normals[which]) - rng.uniform(-extent, extent, 4)[which])[:, None] * normals[which]
+        p -= (np.einsum("ij,ij->i", p, normals[which]) - rng.uniform(-extent, extent, 4)[which])[:, None] * normals[
+            which
+        ]
         out.append(p - p.mean(0))
     return torch.from_numpy(np.stack(out).astype(np.float32))
 
@@ -77,8 +79,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--profiles", nargs="+", default=["indoor", "outdoor"])
     args = ap.parse_args()
-    print(f"load average {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs), batch {args.batch}, "
-          f"median of {args.steps} steps\n")
+    print(
+        f"load average {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs), batch {args.batch}, "
+        f"median of {args.steps} steps\n"
+    )
     print("| profile | variant | threads | s per step | pairs per s |")
     print("|---|---|---:|---:|---:|")
     for profile in args.profiles:

@@ -39,9 +39,14 @@ def score(batches, features, profile: str) -> dict[str, float]:
             ok = np.linalg.norm(moved - tgt[j], axis=1) < batch.radius[b]
             inliers.append(float(ok.mean()) if len(i) else 0.0)
     a = np.array(rows, dtype=np.float64)
-    return {"cases": len(a), "rr": 100 * a[:, 2].mean(), "re_med": float(np.median(a[:, 0])),
-            "te_med": float(np.median(a[:, 1])), "inliers": 100 * float(np.median(inliers)),
-            "inliers_mean": 100 * float(np.mean(inliers))}
+    return {
+        "cases": len(a),
+        "rr": 100 * a[:, 2].mean(),
+        "re_med": float(np.median(a[:, 0])),
+        "te_med": float(np.median(a[:, 1])),
+        "inliers": 100 * float(np.median(inliers)),
+        "inliers_mean": 100 * float(np.mean(inliers)),
+    }
 
 
 @torch.no_grad()
@@ -63,8 +68,13 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = load_config(args.config)
     _, batches = load_pools(cfg)
-    rows = [("raw descriptor (no network)", "-", score(batches, [(b.source_desc, b.target_desc) for b in batches],
-                                                   cfg.profile))]
+    rows = [
+        (
+            "raw descriptor (no network)",
+            "-",
+            score(batches, [(b.source_desc, b.target_desc) for b in batches], cfg.profile),
+        )
+    ]
     for path in args.checkpoint:
         feats, step = network_features(path, batches)
         rows.append((Path(path).as_posix(), step, score(batches, feats, cfg.profile)))
@@ -72,8 +82,10 @@ def main() -> None:
     print("| features | step | RR (%) | RE med (deg) | TE med (m) | inliers median (%) | inliers mean (%) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for name, step, m in rows:
-        print(f"| {name} | {step} | {m['rr']:.1f} | {m['re_med']:.2f} | {m['te_med']:.3f} | {m['inliers']:.1f} "
-              f"| {m['inliers_mean']:.1f} |")
+        print(
+            f"| {name} | {step} | {m['rr']:.1f} | {m['re_med']:.2f} | {m['te_med']:.3f} | {m['inliers']:.1f} "
+            f"| {m['inliers_mean']:.1f} |"
+        )
 
 
 if __name__ == "__main__":

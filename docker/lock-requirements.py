@@ -36,10 +36,27 @@ REPO = Path(__file__).resolve().parents[1]
 OUT = {"cpu": REPO / "requirements" / "serve.txt", "cuda": REPO / "requirements" / "serve-cuda.txt"}
 # glibc 2.28 or newer (bookworm has 2.36, jammy 2.35): every manylinux tag up to 2_28 (older
 # pip does not expand one --platform to the older tags itself)
-PLATFORMS = [f"manylinux_2_{m}_x86_64" for m in range(28, 4, -1)] + ["manylinux2014_x86_64", "manylinux2010_x86_64",
-                                                                    "manylinux1_x86_64"]
-TARGET = ["--python-version", "3.11", "--implementation", "cp", "--abi", "cp311", "--abi", "abi3", "--abi", "none",
-          *[a for p in PLATFORMS for a in ("--platform", p)], "--platform", "any"]
+PLATFORMS = [f"manylinux_2_{m}_x86_64" for m in range(28, 4, -1)] + [
+    "manylinux2014_x86_64",
+    "manylinux2010_x86_64",
+    "manylinux1_x86_64",
+]
+TARGET = [
+    "--python-version",
+    "3.11",
+    "--implementation",
+    "cp",
+    "--abi",
+    "cp311",
+    "--abi",
+    "abi3",
+    "--abi",
+    "none",
+    *[a for p in PLATFORMS for a in ("--platform", p)],
+    "--platform",
+    "any",
+]
+
 
 def header(variant: str) -> str:
     path = OUT[variant].relative_to(REPO).as_posix()
@@ -79,9 +96,22 @@ def direct_pins(variant: str) -> list[str]:
 def resolve(pins: list[str]) -> dict[str, str]:
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / "report.json"
-        cmd = [sys.executable, "-m", "pip", "install", "--dry-run", "--ignore-installed", "--quiet",
-               "--only-binary=:all:", *TARGET, "--target", str(Path(tmp) / "target"),
-               "--report", str(report), *pins]
+        cmd = [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--dry-run",
+            "--ignore-installed",
+            "--quiet",
+            "--only-binary=:all:",
+            *TARGET,
+            "--target",
+            str(Path(tmp) / "target"),
+            "--report",
+            str(report),
+            *pins,
+        ]
         subprocess.run(cmd, check=True)
         data = json.loads(report.read_text())
     return {i["metadata"]["name"]: i["metadata"]["version"] for i in data["install"]}
@@ -98,8 +128,11 @@ def render(variant: str, pins: list[str], resolved: dict[str, str]) -> str:
     lines = [text, "# direct: pyproject.toml [project] dependencies + [project.optional-dependencies] serve"]
     lines += pins
     lines.append("# transitive")
-    lines += [f"{canonical(n)}=={v}" for n, v in sorted(resolved.items(), key=lambda kv: canonical(kv[0]))
-              if canonical(n) not in direct]
+    lines += [
+        f"{canonical(n)}=={v}"
+        for n, v in sorted(resolved.items(), key=lambda kv: canonical(kv[0]))
+        if canonical(n) not in direct
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -113,17 +146,22 @@ def main() -> int:
         resolved = resolve(pins)
         texts[variant] = render(variant, pins, resolved)
         transitive[variant] = {canonical(n): v for n, v in resolved.items()}.items() - {
-            (canonical(p.split("==")[0]), p.split("==")[1]) for p in pins}
+            (canonical(p.split("==")[0]), p.split("==")[1]) for p in pins
+        }
     if transitive["cpu"] != transitive["cuda"]:
-        print("note: onnxruntime and onnxruntime-gpu pull in different packages: "
-              f"{sorted(transitive['cpu'] ^ transitive['cuda'])}", file=sys.stderr)
+        print(
+            "note: onnxruntime and onnxruntime-gpu pull in different packages: "
+            f"{sorted(transitive['cpu'] ^ transitive['cuda'])}",
+            file=sys.stderr,
+        )
     rc = 0
     for variant, text in texts.items():
         path = OUT[variant]
         if args.check:
             if not path.exists() or path.read_text() != text:
-                print(f"{path.relative_to(REPO)} is out of date: run python docker/lock-requirements.py",
-                      file=sys.stderr)
+                print(
+                    f"{path.relative_to(REPO)} is out of date: run python docker/lock-requirements.py", file=sys.stderr
+                )
                 rc = 1
         else:
             path.parent.mkdir(parents=True, exist_ok=True)

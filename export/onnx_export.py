@@ -60,8 +60,15 @@ from model.geometry.transforms import quaternion_to_matrix
 from model.network import EquiGSPR, OnnxEncoderWrapper, OnnxHeadWrapper, OnnxWrapper
 
 __all__ = [
-    "ParityReport", "export_model", "export_network", "check_parity", "check_split_parity", "parity_inputs",
-    "split_paths", "main", "MODEL_NAME",
+    "ParityReport",
+    "export_model",
+    "export_network",
+    "check_parity",
+    "check_split_parity",
+    "parity_inputs",
+    "split_paths",
+    "main",
+    "MODEL_NAME",
 ]
 
 MODEL_NAME = "equigspr"
@@ -88,17 +95,24 @@ class ParityReport:
         return not self.failures and (self.split is None or self.split.ok)
 
     def _line(self) -> str:
-        return (f"parity over {self.cases} inputs: quaternion {self.max_quaternion_abs:.2e} abs, "
-                f"translation {self.max_translation_abs:.2e} abs, features {self.max_feature_rel:.2e} rel "
-                f"({self.max_feature_abs:.2e} max abs)"
-                + ("" if not self.failures else f"; FAILED: {'; '.join(self.failures[:5])}"))
+        return (
+            f"parity over {self.cases} inputs: quaternion {self.max_quaternion_abs:.2e} abs, "
+            f"translation {self.max_translation_abs:.2e} abs, features {self.max_feature_rel:.2e} rel "
+            f"({self.max_feature_abs:.2e} max abs)"
+            + ("" if not self.failures else f"; FAILED: {'; '.join(self.failures[:5])}")
+        )
 
     def __str__(self) -> str:
         return self._line() + ("" if self.split is None else f"; split encoder + head: {self.split._line()}")
 
 
-def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path | None, seed: int = 0,
-                  ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+def parity_inputs(
+    profile: str,
+    n_points: int,
+    n_random: int,
+    pairs_json: Path | None,
+    seed: int = 0,
+) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """(name, source (1, N, 3), target (1, N, 3), source descriptors (1, N, D), target
     descriptors (1, N, D)) canonical inputs: random clouds shaped like the profile's
     scans (described on themselves), plus the real pairs of that profile after
@@ -135,8 +149,10 @@ def parity_inputs(profile: str, n_points: int, n_random: int, pairs_json: Path |
         for s in JsonPairs(pairs_json, profiles=[profile]):
             src, tgt = s.load()
             pair = prepare_pair(src, tgt, prof, n_points)
-            desc = [keypoint_descriptors(c.caller_points, c.voxels, prof.voxel_size)[None]
-                    for c in (pair.source, pair.target)]
+            desc = [
+                keypoint_descriptors(c.caller_points, c.voxels, prof.voxel_size)[None]
+                for c in (pair.source, pair.target)
+            ]
             out.append((s.id, pair.source.points[None], pair.target.points[None], desc[0], desc[1]))
     return out
 
@@ -171,8 +187,9 @@ def check_parity(onnx_path: str | Path, net: EquiGSPR, inputs, atol: float = 1e-
     return _parity(run, net, inputs, atol, rtol)
 
 
-def check_split_parity(encoder_path: str | Path, head_path: str | Path, net: EquiGSPR, inputs,
-                       atol: float = 1e-4, rtol: float = 1e-4) -> ParityReport:
+def check_split_parity(
+    encoder_path: str | Path, head_path: str | Path, net: EquiGSPR, inputs, atol: float = 1e-4, rtol: float = 1e-4
+) -> ParityReport:
     """Parity of the split files run as the engine runs them: the encoder on each cloud,
     then the head on the two H (regression) or on the points and features (Procrustes)."""
     enc, head = _session(encoder_path), _session(head_path)
@@ -212,7 +229,12 @@ def _parity(run, net: EquiGSPR, inputs, atol: float, rtol: float) -> ParityRepor
         # translations are gated in the network's own unit (coord_scale metres: 1 indoor, 10 outdoor); the
         # Procrustes head selects matches by argmax / top-k, where rounding can break a near-tie the other way
         pose_tol = atol * (10.0 if net.config.pose_head == "procrustes" else 1.0)
-        if dq > pose_tol or dt > pose_tol * net.config.coord_scale or df > rtol or not all(np.isfinite(g).all() for g in got):
+        if (
+            dq > pose_tol
+            or dt > pose_tol * net.config.coord_scale
+            or df > rtol
+            or not all(np.isfinite(g).all() for g in got)
+        ):
             rep.failures.append(f"{name}: dq={dq:.1e} dt={dt:.1e} df={df:.1e}")
     return rep
 
@@ -242,10 +264,15 @@ def export_model(
     meta = {
         "model_version": version or f"{profile}-step{ckpt.get('step', 0)}",
         "git_commit": str(ckpt.get("git_commit", "unknown")),
-        "training_data": (f"synthetic pool {tc['pool_dir']}: {ckpt.get('pool_size', '?')} entries, "
-                          f"{ckpt.get('step', 0)} steps of batch {tc.get('batch_size', '?')}") if tc.get("pool_dir") else
-                         (f"{ckpt.get('data', tc.get('data', 'unknown'))}: {tc.get('train_pairs', '?')} pairs x "
-                          f"{tc.get('samples_per_pair', '?')} samples, {ckpt.get('step', 0)} steps of batch {tc.get('batch_size', '?')}"),
+        "training_data": (
+            f"synthetic pool {tc['pool_dir']}: {ckpt.get('pool_size', '?')} entries, "
+            f"{ckpt.get('step', 0)} steps of batch {tc.get('batch_size', '?')}"
+        )
+        if tc.get("pool_dir")
+        else (
+            f"{ckpt.get('data', tc.get('data', 'unknown'))}: {tc.get('train_pairs', '?')} pairs x "
+            f"{tc.get('samples_per_pair', '?')} samples, {ckpt.get('step', 0)} steps of batch {tc.get('batch_size', '?')}"
+        ),
         "config_digest": str(ckpt.get("config_digest", "unknown")),
         "validation": json.dumps(ckpt.get("metrics", {}), sort_keys=True),
     }
@@ -291,8 +318,15 @@ def export_network(
     try:
         dyn = lambda names: {k: {0: "batch"} for k in names}  # noqa: E731
         torch.onnx.export(
-            wrapper, dummy, tmp, input_names=inputs_main, output_names=OUTPUT_NAMES, opset_version=opset,
-            dynamic_axes=dyn(inputs_main + OUTPUT_NAMES), dynamo=False, do_constant_folding=True,
+            wrapper,
+            dummy,
+            tmp,
+            input_names=inputs_main,
+            output_names=OUTPUT_NAMES,
+            opset_version=opset,
+            dynamic_axes=dyn(inputs_main + OUTPUT_NAMES),
+            dynamo=False,
+            do_constant_folding=True,
         )
         if split:
             enc_args = (dummy[0], dummy[2]) if supplied else (dummy[0],)
@@ -300,16 +334,29 @@ def export_network(
             with torch.no_grad():
                 enc = net.encoder(*enc_args)
             torch.onnx.export(
-                OnnxEncoderWrapper(net).eval(), enc_args, tmps["encoder"], input_names=enc_inputs,
-                output_names=ENCODER_OUTPUTS, opset_version=opset, dynamic_axes=dyn(enc_inputs + ENCODER_OUTPUTS),
-                dynamo=False, do_constant_folding=True,
+                OnnxEncoderWrapper(net).eval(),
+                enc_args,
+                tmps["encoder"],
+                input_names=enc_inputs,
+                output_names=ENCODER_OUTPUTS,
+                opset_version=opset,
+                dynamic_axes=dyn(enc_inputs + ENCODER_OUTPUTS),
+                dynamo=False,
+                do_constant_folding=True,
             )
             head = OnnxHeadWrapper(net).eval()
-            head_args = ((dummy[0], dummy[1], enc.features, enc.features) if cfg.pose_head == "procrustes"
-                         else (enc.H, enc.H))
+            head_args = (
+                (dummy[0], dummy[1], enc.features, enc.features) if cfg.pose_head == "procrustes" else (enc.H, enc.H)
+            )
             torch.onnx.export(
-                head, head_args, tmps["head"], input_names=list(head.input_names), output_names=HEAD_OUTPUTS,
-                opset_version=opset, dynamic_axes=dyn(list(head.input_names) + HEAD_OUTPUTS), dynamo=False,
+                head,
+                head_args,
+                tmps["head"],
+                input_names=list(head.input_names),
+                output_names=HEAD_OUTPUTS,
+                opset_version=opset,
+                dynamic_axes=dyn(list(head.input_names) + HEAD_OUTPUTS),
+                dynamo=False,
                 do_constant_folding=True,
             )
         meta = {
@@ -342,7 +389,8 @@ def export_network(
             for k_, v in {**meta, **({} if role == "main" else {"split_role": role})}.items():
                 model.metadata_props.add(key=k_, value=str(v))
             model.doc_string = "Equi-GSPR registration network (see README)" + (
-                "" if role == "main" else f": {role} part of {out_path.name} (see export/onnx_export.py)")
+                "" if role == "main" else f": {role} part of {out_path.name} (see export/onnx_export.py)"
+            )
             onnx.save(model, path)
         inputs = parity_inputs(profile, n, n_random, pairs_json)
         rep = check_parity(tmp, net, inputs)
@@ -365,8 +413,14 @@ def export_network(
 
 
 def main(args: argparse.Namespace) -> int:
-    rep = export_model(args.checkpoint, args.output, args.opset, args.random, args.pairs, args.version,
-                       pose_head=getattr(args, "pose_head", None))
+    rep = export_model(
+        args.checkpoint,
+        args.output,
+        args.opset,
+        args.random,
+        args.pairs,
+        args.version,
+        pose_head=getattr(args, "pose_head", None),
+    )
     print(f"wrote {args.output}: {rep}")
     return 0
-

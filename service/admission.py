@@ -85,8 +85,12 @@ class RegistrationSlots:
 
 
 def deadline_exceeded(timeout_s: float) -> ApiError:
-    return ApiError(504, "deadline_exceeded", f"the registration did not finish within {timeout_s:g} s "
-                    "(EQUIGSPR_REQUEST_TIMEOUT_S); the work was stopped. Send smaller or denser clouds, or retry")
+    return ApiError(
+        504,
+        "deadline_exceeded",
+        f"the registration did not finish within {timeout_s:g} s "
+        "(EQUIGSPR_REQUEST_TIMEOUT_S); the work was stopped. Send smaller or denser clouds, or retry",
+    )
 
 
 @contextlib.asynccontextmanager
@@ -114,12 +118,18 @@ def declared_length(request: Request) -> int | None:
 
 
 def over_capacity(what: str, retry_after_s: int) -> ApiError:
-    return ApiError(503, "over_capacity", f"the server's memory budget cannot take {what} now; retry later",
-                    None, {"Retry-After": str(retry_after_s)})
+    return ApiError(
+        503,
+        "over_capacity",
+        f"the server's memory budget cannot take {what} now; retry later",
+        None,
+        {"Retry-After": str(retry_after_s)},
+    )
 
 
-def admit(request: Request, budget: MemoryBudget, slots: RegistrationSlots, metrics: Metrics,
-          retry_after_s: int) -> Reservation:
+def admit(
+    request: Request, budget: MemoryBudget, slots: RegistrationSlots, metrics: Metrics, retry_after_s: int
+) -> Reservation:
     """Admit a registration request before reading its body, or raise a 503.
 
     Returns the request's memory reservation (``admission_cost`` of its declared body;
@@ -132,8 +142,13 @@ def admit(request: Request, budget: MemoryBudget, slots: RegistrationSlots, metr
     """
     if slots.queue_full():
         metrics.rejected.labels("overloaded").inc()
-        raise ApiError(503, "overloaded", f"too many requests in flight (limit {slots.limit}, and as many "
-                       "waiting); retry later", None, {"Retry-After": str(retry_after_s)})
+        raise ApiError(
+            503,
+            "overloaded",
+            f"too many requests in flight (limit {slots.limit}, and as many waiting); retry later",
+            None,
+            {"Retry-After": str(retry_after_s)},
+        )
     length = declared_length(request)
     reservation = budget.try_reserve(admission_cost(length or 0))
     if reservation is None:

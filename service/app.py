@@ -126,7 +126,7 @@ def create_app(settings: Settings | None = None, engines: Mapping[str, Callable]
         version=API_VERSION,
         description="Rigid registration of two point clouds (Equi-GSPR network + correspondence solver + ICP). "
         "Poses are `T_target_source` (maps source points into the target frame, metres). "
-        "Errors are `{\"error\": {\"code\", \"message\", \"field\"}}`.",
+        'Errors are `{"error": {"code", "message", "field"}}`.',
         lifespan=lifespan,
         swagger_ui_parameters={"validatorUrl": None},  # Swagger UI would call validator.swagger.io
     )

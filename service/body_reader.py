@@ -41,8 +41,9 @@ def _too_slow(message: str) -> ApiError:
     return ApiError(408, "body_timeout", message, None, {"Connection": "close"})
 
 
-async def body_chunks(request: Request, settings: Settings, reservation: Reservation,
-                      retry_after_s: int = 1) -> AsyncIterator[bytes]:
+async def body_chunks(
+    request: Request, settings: Settings, reservation: Reservation, retry_after_s: int = 1
+) -> AsyncIterator[bytes]:
     """The body's chunks as they arrive, within the deadline and the rate (see module).
 
     Raises:
@@ -65,10 +66,14 @@ async def body_chunks(request: Request, settings: Settings, reservation: Reserva
         except TimeoutError:
             elapsed = loop.time() - start
             if limit >= deadline:
-                raise _too_slow(f"the request body did not arrive within {settings.body_timeout_s:g} s "
-                                f"({got} bytes came); send it in one go") from None
-            raise _too_slow(f"the request body arrives too slowly: {got} bytes in {elapsed:.1f} s, under the "
-                            f"minimum of {rate} bytes/s") from None
+                raise _too_slow(
+                    f"the request body did not arrive within {settings.body_timeout_s:g} s "
+                    f"({got} bytes came); send it in one go"
+                ) from None
+            raise _too_slow(
+                f"the request body arrives too slowly: {got} bytes in {elapsed:.1f} s, under the "
+                f"minimum of {rate} bytes/s"
+            ) from None
         if message["type"] == "http.disconnect":
             raise ClientClosed(f"the client closed the connection after {got} bytes of its body")
         chunk = message.get("body", b"")

@@ -178,5 +178,6 @@ def derive_budget(memory_limit: int) -> int:
         raise ValueError(
             f"a memory limit of {memory_limit / 2**20:.0f} MiB leaves {max(budget, 0) / 2**20:.0f} MiB for requests "
             f"(the server itself needs {BASELINE_BYTES / 2**20:.0f} MiB); raise the limit, or set "
-            "EQUIGSPR_MEMORY_BUDGET_BYTES")
+            "EQUIGSPR_MEMORY_BUDGET_BYTES"
+        )
     return budget

@@ -18,9 +18,17 @@ def _train(args: argparse.Namespace) -> int:
     from model.training.train import train
 
     overrides = {
-        "profile": args.profile, "out_dir": args.out, "steps": args.steps, "batch_size": args.batch_size,
-        "lr": args.lr, "train_pairs": args.train_pairs, "threads": args.threads, "seed": args.seed,
-        "feature_weight": args.feature_weight, "data": args.data, "data_root": args.data_root,
+        "profile": args.profile,
+        "out_dir": args.out,
+        "steps": args.steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "train_pairs": args.train_pairs,
+        "threads": args.threads,
+        "seed": args.seed,
+        "feature_weight": args.feature_weight,
+        "data": args.data,
+        "data_root": args.data_root,
         "workers": args.workers,
     }
     for kv in args.set or []:
@@ -100,9 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, help="TCP port (default EQUIGSPR_PORT or 8000)")
     s.set_defaults(func=_serve)
 
-    t = sub.add_parser("train", help="train a model (needs the train extra)",
-                       description="Train the network. Flags override the --config file's fields, which "
-                                   "override the defaults (model/training/config.py, TrainConfig).")
+    t = sub.add_parser(
+        "train",
+        help="train a model (needs the train extra)",
+        description="Train the network. Flags override the --config file's fields, which "
+        "override the defaults (model/training/config.py, TrainConfig).",
+    )
     t.add_argument("--config", type=Path, help="JSON or YAML file of TrainConfig fields (e.g. configs/indoor.json)")
     t.add_argument("--profile", choices=["indoor", "outdoor"], help="sensor profile the model is trained for")
     t.add_argument("--out", type=Path, help="run directory (checkpoints, log.csv, curve.png)")
@@ -113,9 +124,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, help="torch intra-op threads")
     t.add_argument("--workers", type=int, help="processes generating the pair pool")
     t.add_argument("--seed", type=int, help="seed of the data and the initial weights")
-    t.add_argument("--feature-weight", type=float, help="weight of the feature-matching loss (0: the paper's loss alone)")
-    t.add_argument("--data", choices=["synthetic", "3dmatch", "kitti", "json"],
-                   help="training data: generated scenes, or a real layout under --data-root")
+    t.add_argument(
+        "--feature-weight", type=float, help="weight of the feature-matching loss (0: the paper's loss alone)"
+    )
+    t.add_argument(
+        "--data",
+        choices=["synthetic", "3dmatch", "kitti", "json"],
+        help="training data: generated scenes, or a real layout under --data-root",
+    )
     t.add_argument("--data-root", type=Path, help="folder of the real data (with --data 3dmatch / kitti / json)")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="any other TrainConfig field (JSON value)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -127,26 +143,39 @@ def build_parser() -> argparse.ArgumentParser:
 
     from model.training.evaluate import add_arguments as add_eval_arguments  # torch-free at import
 
-    e = sub.add_parser("evaluate", help="RE / TE / RR / F1 per solver on real pairs with random motions",
-                       description="Evaluate ONNX models or checkpoints on the real pairs (--pairs), each under "
-                                   "--motions random rigid motions: RE / TE / RR / F1 per solver.")
+    e = sub.add_parser(
+        "evaluate",
+        help="RE / TE / RR / F1 per solver on real pairs with random motions",
+        description="Evaluate ONNX models or checkpoints on the real pairs (--pairs), each under "
+        "--motions random rigid motions: RE / TE / RR / F1 per solver.",
+    )
     add_eval_arguments(e)
     _fill_help(e, _EVALUATE_HELP)
     e.set_defaults(func=_evaluate)
 
-    x = sub.add_parser("export", help="checkpoint -> ONNX with a parity check (needs the train extra)",
-                       description="Export a checkpoint to ONNX (main and split encoder / head files) and "
-                                   "write nothing unless the ONNX outputs match PyTorch's.")
+    x = sub.add_parser(
+        "export",
+        help="checkpoint -> ONNX with a parity check (needs the train extra)",
+        description="Export a checkpoint to ONNX (main and split encoder / head files) and "
+        "write nothing unless the ONNX outputs match PyTorch's.",
+    )
     x.add_argument("checkpoint", type=Path, help="a training checkpoint (.pt), e.g. runs/indoor/best.pt")
     x.add_argument("-o", "--output", type=Path, required=True, help="the ONNX file to write")
     x.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     x.add_argument("--random", type=int, default=50, help="random inputs in the parity check (default 50)")
-    x.add_argument("--pairs", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json",
-                   help="pairs.json whose pairs of the model's profile join the parity check")
+    x.add_argument(
+        "--pairs",
+        type=Path,
+        default=Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pairs.json",
+        help="pairs.json whose pairs of the model's profile join the parity check",
+    )
     x.add_argument("--version", help="model_version metadata (default: <profile>-step<N>)")
-    x.add_argument("--pose-head", choices=["regression", "procrustes"],
-                   help="head whose pose the graph outputs: the paper's decoder or the equivariant Procrustes "
-                        "head (default: the checkpoint's pose_head)")
+    x.add_argument(
+        "--pose-head",
+        choices=["regression", "procrustes"],
+        help="head whose pose the graph outputs: the paper's decoder or the equivariant Procrustes "
+        "head (default: the checkpoint's pose_head)",
+    )
     x.set_defaults(func=_export)
     return ap
 

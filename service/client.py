@@ -112,6 +112,7 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 #: is about 3 MB before compression; pool: waiting for a free connection of our own pool.
 DEFAULT_TIMEOUT = httpx.Timeout(connect=5.0, read=60.0, write=30.0, pool=30.0)
 
+
 def _headers(api_key: str | None, extra: Mapping[str, str] | None) -> dict[str, str]:
     h = {"User-Agent": f"equigspr-client/{__version__}", "Accept": "application/json"}
     if api_key:
@@ -124,8 +125,15 @@ class _Config:
     """What both clients share: the encoding, the retry policy and the route names."""
 
     def __init__(
-        self, url: str, api_key: str | None, timeout: httpx.Timeout | float, retry: RetryPolicy | int | None,
-        compression: str, dtype: str, api_prefix: str, seed: int | None,
+        self,
+        url: str,
+        api_key: str | None,
+        timeout: httpx.Timeout | float,
+        retry: RetryPolicy | int | None,
+        compression: str,
+        dtype: str,
+        api_prefix: str,
+        seed: int | None,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise ValueError(f"unknown compression {compression!r}; expected one of {list(COMPRESSIONS)}")
@@ -150,22 +158,40 @@ class _Config:
             if not self.retry.retries_exception(exc):
                 return None
             delay = self.retry.delay(attempt, None, self._rng)
-            log.info("%s; retrying in %.2f s (attempt %d of %d)", type(exc).__name__, delay, attempt + 1, self.retry.max_attempts)
+            log.info(
+                "%s; retrying in %.2f s (attempt %d of %d)",
+                type(exc).__name__,
+                delay,
+                attempt + 1,
+                self.retry.max_attempts,
+            )
             return delay
         assert resp is not None
         if resp.status_code not in self.retry.retry_statuses:
             return None
         delay = self.retry.delay(attempt, parse_retry_after(resp.headers.get("retry-after")), self._rng)
-        log.info("HTTP %d; retrying in %.2f s (attempt %d of %d)", resp.status_code, delay, attempt + 1, self.retry.max_attempts)
+        log.info(
+            "HTTP %d; retrying in %.2f s (attempt %d of %d)",
+            resp.status_code,
+            delay,
+            attempt + 1,
+            self.retry.max_attempts,
+        )
         return delay
 
     def _transport_error(self, exc: Exception, attempts: int, request_id: str) -> TransportError:
         what = "timed out" if isinstance(exc, httpx.TimeoutException) else "failed"
-        return TransportError(f"request to {self.url} {what}: {type(exc).__name__}: {exc}",
-                              code=type(exc).__name__, attempts=attempts, request_id=request_id)
+        return TransportError(
+            f"request to {self.url} {what}: {type(exc).__name__}: {exc}",
+            code=type(exc).__name__,
+            attempts=attempts,
+            request_id=request_id,
+        )
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}({self.url!r}, compression={self.encoding.compression}, dtype={self.encoding.dtype})"
+        return (
+            f"{type(self).__name__}({self.url!r}, compression={self.encoding.compression}, dtype={self.encoding.dtype})"
+        )
 
 
 # ----------------------------------------------------------------------------------
@@ -204,8 +230,12 @@ class Client(_Config):
         super().__init__(url, api_key, timeout, retry, compression, dtype, api_prefix, seed)
         self._sleep = sleep
         self._http = httpx.Client(
-            base_url=self.url, timeout=self.timeout, transport=transport, headers=_headers(api_key, headers),
-            limits=limits or httpx.Limits(max_connections=10, max_keepalive_connections=10), verify=verify,
+            base_url=self.url,
+            timeout=self.timeout,
+            transport=transport,
+            headers=_headers(api_key, headers),
+            limits=limits or httpx.Limits(max_connections=10, max_keepalive_connections=10),
+            verify=verify,
         )
 
     def __enter__(self) -> Client:
@@ -217,7 +247,9 @@ class Client(_Config):
     def close(self) -> None:
         self._http.close()
 
-    def _send(self, method: str, path: str, content: bytes | None = None, retry: bool = True) -> tuple[httpx.Response, int, str]:
+    def _send(
+        self, method: str, path: str, content: bytes | None = None, retry: bool = True
+    ) -> tuple[httpx.Response, int, str]:
         """Send with retries; returns (final response, attempts, request id); raises
         TransportError when no answer came back, the mapped error for a non-2xx answer."""
         rid = uuid.uuid4().hex  # one id for all attempts, so the service's logs show the retries
@@ -264,10 +296,15 @@ class Client(_Config):
         ``initial_guess`` (4x4 ``T_target_source``) and its gate (``max_deviation_deg``,
         ``max_deviation_m``, ``global_search``): the HTTP contract's fields of those names.
         """
-        guess = dict(initial_guess=initial_guess, max_deviation_deg=max_deviation_deg,
-                     max_deviation_m=max_deviation_m, global_search=global_search)
-        body, offset = register_body(source, target, profile, refine, solver, source_origin, target_origin,
-                                      self.encoding, guess)
+        guess = dict(
+            initial_guess=initial_guess,
+            max_deviation_deg=max_deviation_deg,
+            max_deviation_m=max_deviation_m,
+            global_search=global_search,
+        )
+        body, offset = register_body(
+            source, target, profile, refine, solver, source_origin, target_origin, self.encoding, guess
+        )
         resp, attempts, rid = self._send("POST", self._route("register"), dumps(body))
         return moved_back(parse_register(resp, attempts, rid), offset)
 
@@ -339,8 +376,12 @@ class AsyncClient(_Config):
         super().__init__(url, api_key, timeout, retry, compression, dtype, api_prefix, seed)
         self._sleep = sleep
         self._http = httpx.AsyncClient(
-            base_url=self.url, timeout=self.timeout, transport=transport, headers=_headers(api_key, headers),
-            limits=limits or httpx.Limits(max_connections=100, max_keepalive_connections=20), verify=verify,
+            base_url=self.url,
+            timeout=self.timeout,
+            transport=transport,
+            headers=_headers(api_key, headers),
+            limits=limits or httpx.Limits(max_connections=100, max_keepalive_connections=20),
+            verify=verify,
         )
 
     async def __aenter__(self) -> AsyncClient:
@@ -352,7 +393,9 @@ class AsyncClient(_Config):
     async def aclose(self) -> None:
         await self._http.aclose()
 
-    async def _send(self, method: str, path: str, content: bytes | None = None, retry: bool = True) -> tuple[httpx.Response, int, str]:
+    async def _send(
+        self, method: str, path: str, content: bytes | None = None, retry: bool = True
+    ) -> tuple[httpx.Response, int, str]:
         rid = uuid.uuid4().hex
         headers = {"X-Request-ID": rid}
         if content is not None:
@@ -391,12 +434,17 @@ class AsyncClient(_Config):
         global_search: bool = False,
     ) -> RegistrationResponse:
         """See ``Client.register``."""
-        guess = dict(initial_guess=initial_guess, max_deviation_deg=max_deviation_deg,
-                     max_deviation_m=max_deviation_m, global_search=global_search)
+        guess = dict(
+            initial_guess=initial_guess,
+            max_deviation_deg=max_deviation_deg,
+            max_deviation_m=max_deviation_m,
+            global_search=global_search,
+        )
 
         def encode() -> tuple[bytes, np.ndarray | None]:
-            body, offset = register_body(source, target, profile, refine, solver, source_origin, target_origin,
-                                          self.encoding, guess)
+            body, offset = register_body(
+                source, target, profile, refine, solver, source_origin, target_origin, self.encoding, guess
+            )
             return dumps(body), offset
 
         content, offset = await asyncio.to_thread(encode)

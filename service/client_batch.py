@@ -43,7 +43,6 @@ __all__ = [
 ]
 
 
-
 def read_done(out_path: str | Path, repair: bool = True) -> dict[str, dict]:
     """Records already in a results file, by id (the last record of an id wins).
 

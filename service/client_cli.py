@@ -43,10 +43,12 @@ def add_client_commands(subparsers: Any) -> None:
     Each sets ``func`` to a function ``(args) -> int`` (the exit status).
     """
     r = subparsers.add_parser(
-        "register", help="register one pair (through the service with --url, else in-process)",
+        "register",
+        help="register one pair (through the service with --url, else in-process)",
         description="Register SRC onto TGT and print T_target_source (maps SRC points into TGT's frame). "
-                    "A pair in map coordinates (more than 10 km from the origin, as LAS / LAZ surveys are) is "
-                    "moved near the origin in float64 before it is sent, and the pose moved back.")
+        "A pair in map coordinates (more than 10 km from the origin, as LAS / LAZ surveys are) is "
+        "moved near the origin in float64 before it is sent, and the pose moved back.",
+    )
     r.add_argument("source", type=Path, help=f"source cloud ({CLOUD_FORMATS})")
     r.add_argument("target", type=Path, help="target cloud (same formats)")
     add_pipeline_args(r, None, "sensor profile (default: inferred from the clouds)")
@@ -74,8 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def format_result(res: Any) -> str:
     """Human-readable lines of a ``RegistrationResponse``."""
-    T = np.array2string(res.T_target_source, precision=6, suppress_small=True, floatmode="fixed",
-                        max_line_width=120)
+    T = np.array2string(res.T_target_source, precision=6, suppress_small=True, floatmode="fixed", max_line_width=120)
     t = np.asarray(res.translation)
     m = res.model
     timing_order = ["decode", "preprocess", "inference", "solve", "refine", "score", "total"]
@@ -116,8 +117,15 @@ def cmd_register(args: argparse.Namespace) -> int:
         src_o, tgt_o = (None if o is None else np.asarray(o) - offset for o in (src_o, tgt_o))
     try:
         with registrar(args) as reg:
-            res = reg.register(send_src, send_tgt, profile=args.profile, refine=not args.no_refine,
-                               solver=args.solver, source_origin=src_o, target_origin=tgt_o)
+            res = reg.register(
+                send_src,
+                send_tgt,
+                profile=args.profile,
+                refine=not args.no_refine,
+                solver=args.solver,
+                source_origin=src_o,
+                target_origin=tgt_o,
+            )
     except EquiGSPRError as exc:
         err(str(exc))
         return 1
@@ -128,8 +136,13 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.plot:
         from .client_plots import plot_alignment
 
-        plot_alignment(src, tgt, res.T_target_source, args.plot,
-                       title=f"{args.source.name} -> {args.target.name}  fitness {res.fitness:.3f}")
+        plot_alignment(
+            src,
+            tgt,
+            res.T_target_source,
+            args.plot,
+            title=f"{args.source.name} -> {args.target.name}  fitness {res.fitness:.3f}",
+        )
         if not args.json:
             print(f"plot         {args.plot}")
     return 0

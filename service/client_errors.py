@@ -60,8 +60,12 @@ class EquiGSPRError(Exception):
     def as_dict(self) -> dict[str, Any]:
         """A JSON-ready summary (what the batch command writes for a failed pair)."""
         return {
-            "type": type(self).__name__, "status": self.status, "code": self.code,
-            "message": self.message, "field": self.field, "attempts": self.attempts,
+            "type": type(self).__name__,
+            "status": self.status,
+            "code": self.code,
+            "message": self.message,
+            "field": self.field,
+            "attempts": self.attempts,
             "request_id": self.request_id,
         }
 

@@ -32,8 +32,12 @@ def _figure(figsize: tuple[float, float]):
 
 
 def plot_alignment(
-    source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray, path: str | Path,
-    max_points: int = 20000, title: str | None = None,
+    source: np.ndarray,
+    target: np.ndarray,
+    T_target_source: np.ndarray,
+    path: str | Path,
+    max_points: int = 20000,
+    title: str | None = None,
 ) -> Path:
     """PNG of the source moved by T (orange) over the target (blue): top view (x-y) and
     side view (x-z). Each cloud is subsampled to ``max_points`` for speed."""
@@ -45,8 +49,16 @@ def plot_alignment(
     axes = fig.subplots(1, 2)
     for ax, (i, j), name in zip(axes, [(0, 1), (0, 2)], ["top view (x-y)", "side view (x-z)"]):
         ax.scatter(tgt[:, i], tgt[:, j], s=0.4, c="tab:blue", alpha=0.6, linewidths=0, label="target", rasterized=True)
-        ax.scatter(moved[:, i], moved[:, j], s=0.4, c="tab:orange", alpha=0.6, linewidths=0,
-                   label="source (aligned)", rasterized=True)
+        ax.scatter(
+            moved[:, i],
+            moved[:, j],
+            s=0.4,
+            c="tab:orange",
+            alpha=0.6,
+            linewidths=0,
+            label="source (aligned)",
+            rasterized=True,
+        )
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(name)
         ax.set_xlabel("xyz"[i] + " (m)")
@@ -60,7 +72,9 @@ def plot_alignment(
     return path
 
 
-def plot_trajectory(poses: np.ndarray, path: str | Path, gt: np.ndarray | None = None, title: str | None = None) -> Path:
+def plot_trajectory(
+    poses: np.ndarray, path: str | Path, gt: np.ndarray | None = None, title: str | None = None
+) -> Path:
     """PNG of the trajectory, x-y top view (and the ground truth, when given)."""
     fig = _figure((7.5, 7))
     ax = fig.subplots()

@@ -17,9 +17,22 @@ from model.geometry.transforms import matrix_to_quaternion, rotation_angle_deg, 
 __all__ = ["RegistrationResponse"]
 
 _KNOWN_FIELDS = {
-    "T_target_source", "rotation_wxyz", "translation", "fitness", "inlier_rmse", "solver",
-    "refined", "model", "timings_ms", "profile", "request_id", "confidence", "winner",
-    "information", "covariance", "guess",
+    "T_target_source",
+    "rotation_wxyz",
+    "translation",
+    "fitness",
+    "inlier_rmse",
+    "solver",
+    "refined",
+    "model",
+    "timings_ms",
+    "profile",
+    "request_id",
+    "confidence",
+    "winner",
+    "information",
+    "covariance",
+    "guess",
 }
 
 
@@ -78,7 +91,9 @@ class RegistrationResponse:
     guess: dict[str, Any] | None = None
 
     @classmethod
-    def from_json(cls, body: Mapping[str, Any], request_id: str | None = None, attempts: int = 1) -> RegistrationResponse:
+    def from_json(
+        cls, body: Mapping[str, Any], request_id: str | None = None, attempts: int = 1
+    ) -> RegistrationResponse:
         """Parse a response body; ValueError if it is not a registration result."""
         if not isinstance(body, Mapping) or "T_target_source" not in body:
             raise ValueError("response has no T_target_source")
@@ -90,18 +105,24 @@ class RegistrationResponse:
         t = body.get("translation")
         t = T[:3, 3].copy() if t is None else np.asarray(t, dtype=np.float64)
         return cls(
-            T_target_source=T, rotation_wxyz=q, translation=t,
+            T_target_source=T,
+            rotation_wxyz=q,
+            translation=t,
             fitness=_float(body.get("fitness")),
             # null when no source point had a target point within tau
             inlier_rmse=_float(body.get("inlier_rmse")),
-            solver=str(body.get("solver", "")), refined=bool(body.get("refined", False)),
+            solver=str(body.get("solver", "")),
+            refined=bool(body.get("refined", False)),
             model=dict(body.get("model") or {}),
             timings_ms={str(k): float(v) for k, v in (body.get("timings_ms") or {}).items()},
-            request_id=body.get("request_id") or request_id, profile=body.get("profile"),
+            request_id=body.get("request_id") or request_id,
+            profile=body.get("profile"),
             attempts=attempts,
             extra={k: v for k, v in body.items() if k not in _KNOWN_FIELDS},
-            confidence=_float(body.get("confidence")), winner=str(body.get("winner") or ""),
-            information=_matrix6(body.get("information")), covariance=_matrix6(body.get("covariance")),
+            confidence=_float(body.get("confidence")),
+            winner=str(body.get("winner") or ""),
+            information=_matrix6(body.get("information")),
+            covariance=_matrix6(body.get("covariance")),
             guess=dict(body["guess"]) if isinstance(body.get("guess"), Mapping) else None,
         )
 
@@ -121,9 +142,15 @@ class RegistrationResponse:
             "rotation_wxyz": np.asarray(self.rotation_wxyz).tolist(),
             "translation": np.asarray(self.translation).tolist(),
             # NaN is not JSON: an unknown value goes out as null, as the service sends it
-            "fitness": _json_float(self.fitness), "inlier_rmse": _json_float(self.inlier_rmse), "solver": self.solver,
-            "refined": self.refined, "model": self.model, "timings_ms": self.timings_ms,
-            "request_id": self.request_id, "confidence": _json_float(self.confidence), "winner": self.winner,
+            "fitness": _json_float(self.fitness),
+            "inlier_rmse": _json_float(self.inlier_rmse),
+            "solver": self.solver,
+            "refined": self.refined,
+            "model": self.model,
+            "timings_ms": self.timings_ms,
+            "request_id": self.request_id,
+            "confidence": _json_float(self.confidence),
+            "winner": self.winner,
             "information": None if self.information is None else self.information.tolist(),
             "covariance": None if self.covariance is None else self.covariance.tolist(),
             "guess": self.guess,

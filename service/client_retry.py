@@ -42,8 +42,13 @@ def parse_retry_after(value: str | None, now: float | None = None) -> float | No
 # Transport failures where the request certainly did not complete on the server, or
 # where repeating it is harmless (registration is idempotent).
 _RETRIED_EXCEPTIONS: tuple[type[Exception], ...] = (
-    httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout, httpx.WriteTimeout,
-    httpx.WriteError, httpx.ReadError, httpx.RemoteProtocolError,
+    httpx.ConnectError,
+    httpx.ConnectTimeout,
+    httpx.PoolTimeout,
+    httpx.WriteTimeout,
+    httpx.WriteError,
+    httpx.ReadError,
+    httpx.RemoteProtocolError,
 )
 
 

@@ -58,8 +58,15 @@ def _folder_stamps(folder: Path, names: list[str], times: Path | None) -> tuple[
 
 
 def open_scans(
-    path: Path, *, glob: str = "*.bin", max_scans: int | None = None, topic: str | None = None,
-    start: float | None = None, end: float | None = None, stride: int = 1, times: Path | None = None,
+    path: Path,
+    *,
+    glob: str = "*.bin",
+    max_scans: int | None = None,
+    topic: str | None = None,
+    start: float | None = None,
+    end: float | None = None,
+    stride: int = 1,
+    times: Path | None = None,
     scratch: Path | None = None,
 ) -> ScanSequence:
     """The scans of a folder (``glob``, natural name order) or of a bag (``topic``, time
@@ -86,8 +93,10 @@ def open_scans(
             stamps.append(scan.stamp)
         return ScanSequence(files, names, stamps, "message header stamps", f"bag {path}")
     if not path.is_dir():
-        raise ValueError(f"{path} is neither a folder of scans nor a ROS bag (a rosbag2 folder with "
-                         "metadata.yaml, a .mcap / .db3 file or a ROS 1 .bag)")
+        raise ValueError(
+            f"{path} is neither a folder of scans nor a ROS bag (a rosbag2 folder with "
+            "metadata.yaml, a .mcap / .db3 file or a ROS 1 .bag)"
+        )
     if topic is not None or start is not None or end is not None:
         raise ValueError("--topic, --start and --end are for bags; a folder takes --glob, --stride, --max-scans")
     scans = sorted((p for p in path.glob(glob) if p.is_file()), key=_natural_key)[::stride]

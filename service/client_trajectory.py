@@ -14,8 +14,14 @@ import numpy as np
 
 from model.geometry.transforms import matrix_to_quaternion
 
-__all__ = ["chain_poses", "write_kitti_poses", "write_tum_poses", "read_tum_poses", "trajectory_drift",
-           "ground_truth_for"]
+__all__ = [
+    "chain_poses",
+    "write_kitti_poses",
+    "write_tum_poses",
+    "read_tum_poses",
+    "trajectory_drift",
+    "ground_truth_for",
+]
 
 
 def chain_poses(relative: Sequence[np.ndarray]) -> np.ndarray:
@@ -50,13 +56,19 @@ def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(stamps (K,), poses (K, 4, 4)) of a TUM file; '#' comment lines are skipped."""
     from model.geometry.transforms import make_transform, quaternion_to_matrix
 
-    rows = [line.split() for line in Path(path).read_text(encoding="ascii").splitlines()
-            if line.strip() and not line.lstrip().startswith("#")]
+    rows = [
+        line.split()
+        for line in Path(path).read_text(encoding="ascii").splitlines()
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
     if any(len(r) != 8 for r in rows):
         raise ValueError(f"{path}: a TUM line has 8 numbers: timestamp tx ty tz qx qy qz qw")
     a = np.array(rows, dtype=np.float64).reshape(-1, 8)
-    poses = np.stack([make_transform(quaternion_to_matrix(np.array([r[7], r[4], r[5], r[6]])), r[1:4]) for r in a]) \
-        if len(a) else np.empty((0, 4, 4))
+    poses = (
+        np.stack([make_transform(quaternion_to_matrix(np.array([r[7], r[4], r[5], r[6]])), r[1:4]) for r in a])
+        if len(a)
+        else np.empty((0, 4, 4))
+    )
     return a[:, 0], poses
 
 
@@ -87,7 +99,7 @@ def trajectory_drift(est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
         "final_translation_m": float(pos_err[-1]),
         "final_translation_pct": float(100.0 * pos_err[-1] / path_len) if path_len > 0 else float("nan"),
         "final_rotation_deg": _rot_err_deg(final[:3, :3]),
-        "ate_rmse_m": float(np.sqrt(np.mean(pos_err ** 2))),
+        "ate_rmse_m": float(np.sqrt(np.mean(pos_err**2))),
         "path_length_m": path_len,
         "step_translation_median_m": float(np.median(rel_t)) if rel_t else float("nan"),
         "step_translation_max_m": float(np.max(rel_t)) if rel_t else float("nan"),

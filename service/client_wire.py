@@ -20,8 +20,19 @@ from .client_errors import AuthenticationError, EquiGSPRError, OverloadedError, 
 from .client_points import PointsLike, encode_points, load_points64, shared_offset, uncentre
 from .client_response import RegistrationResponse
 
-__all__ = ["Encoding", "register_body", "pair_bodies", "moved_back", "batch_moved_back", "dumps",
-           "read_body", "error_from_response", "ok_json", "parse_register", "parse_batch"]
+__all__ = [
+    "Encoding",
+    "register_body",
+    "pair_bodies",
+    "moved_back",
+    "batch_moved_back",
+    "dumps",
+    "read_body",
+    "error_from_response",
+    "ok_json",
+    "parse_register",
+    "parse_batch",
+]
 
 
 @dataclass(frozen=True)
@@ -31,8 +42,15 @@ class Encoding:
 
 
 def register_body(
-    source: PointsLike, target: PointsLike, profile: str, refine: bool, solver: str | None,
-    source_origin: Any, target_origin: Any, enc: Encoding, guess: Mapping[str, Any] | None = None,
+    source: PointsLike,
+    target: PointsLike,
+    profile: str,
+    refine: bool,
+    solver: str | None,
+    source_origin: Any,
+    target_origin: Any,
+    enc: Encoding,
+    guess: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, Any], np.ndarray | None]:
     """The JSON body of one registration, and the shift applied to both clouds (None: none).
 
@@ -47,14 +65,25 @@ def register_body(
     if offset is not None:
         # drop invalid rows before the shift moves (0, 0, 0) "no return" rows off zero
         src, tgt = (_valid_rows(a) - offset for a in (src, tgt))
-        source_origin, target_origin = (None if o is None else np.asarray(o, np.float64) - offset
-                                        for o in (source_origin, target_origin))
+        source_origin, target_origin = (
+            None if o is None else np.asarray(o, np.float64) - offset for o in (source_origin, target_origin)
+        )
         drop = False
     body: dict[str, Any] = {
-        "source": encode_points(src, dtype=enc.dtype, compression=enc.compression, origin=source_origin,  # type: ignore[arg-type]
-                                drop_invalid=drop),
-        "target": encode_points(tgt, dtype=enc.dtype, compression=enc.compression, origin=target_origin,  # type: ignore[arg-type]
-                                drop_invalid=drop),
+        "source": encode_points(
+            src,
+            dtype=enc.dtype,
+            compression=enc.compression,
+            origin=source_origin,  # type: ignore[arg-type]
+            drop_invalid=drop,
+        ),
+        "target": encode_points(
+            tgt,
+            dtype=enc.dtype,
+            compression=enc.compression,
+            origin=target_origin,  # type: ignore[arg-type]
+            drop_invalid=drop,
+        ),
         "profile": profile,
         "refine": bool(refine),
     }
@@ -92,21 +121,29 @@ def _valid_rows(points: np.ndarray) -> np.ndarray:
     return points if keep.all() else points[keep]
 
 
-def _pair_body(item: Any, profile: str, refine: bool, solver: str | None, enc: Encoding
-               ) -> tuple[dict[str, Any], np.ndarray | None]:
+def _pair_body(
+    item: Any, profile: str, refine: bool, solver: str | None, enc: Encoding
+) -> tuple[dict[str, Any], np.ndarray | None]:
     """One pair of ``register_batch``: (source, target) or a dict with register()'s names."""
     if isinstance(item, Mapping):
         return register_body(
-            item["source"], item["target"], item.get("profile", profile), item.get("refine", refine),
-            item.get("solver", solver), item.get("source_origin"), item.get("target_origin"), enc,
+            item["source"],
+            item["target"],
+            item.get("profile", profile),
+            item.get("refine", refine),
+            item.get("solver", solver),
+            item.get("source_origin"),
+            item.get("target_origin"),
+            enc,
             {k: item.get(k) for k in GUESS_FIELDS},
         )
     src, tgt = item
     return register_body(src, tgt, profile, refine, solver, None, None, enc)
 
 
-def pair_bodies(pairs: Iterable[Any], profile: str, refine: bool, solver: str | None, enc: Encoding
-                 ) -> tuple[list[dict[str, Any]], list[np.ndarray | None]]:
+def pair_bodies(
+    pairs: Iterable[Any], profile: str, refine: bool, solver: str | None, enc: Encoding
+) -> tuple[list[dict[str, Any]], list[np.ndarray | None]]:
     built = [_pair_body(p, profile, refine, solver, enc) for p in pairs]
     return [b for b, _ in built], [o for _, o in built]
 
@@ -147,12 +184,20 @@ def read_body(resp: httpx.Response) -> Any:
         return resp.text
 
 
-def error_from_response(resp: httpx.Response, attempts: int, request_id: str | None, retry_after: float | None = None) -> EquiGSPRError:
+def error_from_response(
+    resp: httpx.Response, attempts: int, request_id: str | None, retry_after: float | None = None
+) -> EquiGSPRError:
     status = resp.status_code
     body = read_body(resp)
     code, message, fld = _error_fields(body, f"HTTP {status} {resp.reason_phrase}".strip())
-    kw = dict(status=status, code=code or f"http_{status}", field=fld, attempts=attempts,
-              request_id=resp.headers.get("x-request-id") or request_id, body=body)
+    kw = dict(
+        status=status,
+        code=code or f"http_{status}",
+        field=fld,
+        attempts=attempts,
+        request_id=resp.headers.get("x-request-id") or request_id,
+        body=body,
+    )
     if status in (401, 403):
         return AuthenticationError(message, **kw)
     if status == 503:
@@ -166,9 +211,14 @@ def ok_json(resp: httpx.Response, attempts: int, request_id: str | None) -> Any:
     try:
         return resp.json()
     except (ValueError, UnicodeDecodeError):
-        raise ServerError(f"the service answered {resp.status_code} with a body that is not JSON",
-                          status=resp.status_code, code="bad_response", attempts=attempts,
-                          request_id=request_id, body=resp.text[:300]) from None
+        raise ServerError(
+            f"the service answered {resp.status_code} with a body that is not JSON",
+            status=resp.status_code,
+            code="bad_response",
+            attempts=attempts,
+            request_id=request_id,
+            body=resp.text[:300],
+        ) from None
 
 
 def parse_register(resp: httpx.Response, attempts: int, request_id: str | None) -> RegistrationResponse:
@@ -177,11 +227,19 @@ def parse_register(resp: httpx.Response, attempts: int, request_id: str | None) 
     try:
         return RegistrationResponse.from_json(body, request_id=rid, attempts=attempts)
     except (ValueError, TypeError) as exc:
-        raise ServerError(f"malformed registration response: {exc}", status=resp.status_code,
-                          code="bad_response", attempts=attempts, request_id=rid, body=body) from None
+        raise ServerError(
+            f"malformed registration response: {exc}",
+            status=resp.status_code,
+            code="bad_response",
+            attempts=attempts,
+            request_id=rid,
+            body=body,
+        ) from None
 
 
-def parse_batch(resp: httpx.Response, attempts: int, request_id: str | None, n: int) -> list[RegistrationResponse | EquiGSPRError]:
+def parse_batch(
+    resp: httpx.Response, attempts: int, request_id: str | None, n: int
+) -> list[RegistrationResponse | EquiGSPRError]:
     """Results of /register/batch in request order: a response per pair, or the pair's
     error as an exception *instance* (not raised), so one bad pair loses no others.
     Accepts ``{"results": [...]}`` (also "responses" / "pairs") or a bare list."""
@@ -191,8 +249,14 @@ def parse_batch(resp: httpx.Response, attempts: int, request_id: str | None, n: 
     if isinstance(body, Mapping):
         items = next((body[k] for k in ("results", "responses", "pairs") if isinstance(body.get(k), list)), None)
     if not isinstance(items, list) or len(items) != n:
-        raise ServerError(f"malformed batch response: expected a list of {n} results", status=resp.status_code,
-                          code="bad_response", attempts=attempts, request_id=rid, body=body)
+        raise ServerError(
+            f"malformed batch response: expected a list of {n} results",
+            status=resp.status_code,
+            code="bad_response",
+            attempts=attempts,
+            request_id=rid,
+            body=body,
+        )
     out: list[RegistrationResponse | EquiGSPRError] = []
     for k, item in enumerate(items):
         # the service's items are {"status": 200, "result": {...}} or {"status": 4xx, "error": {...}}
@@ -202,17 +266,35 @@ def parse_batch(resp: httpx.Response, attempts: int, request_id: str | None, n: 
             err = item["error"] if isinstance(item["error"], Mapping) else {"message": str(item["error"])}
             status = item.get("status") or err.get("status")
             cls = ServerError if isinstance(status, int) and status >= 500 else RequestError
-            out.append(cls(str(err.get("message") or "pair failed"), status=status, code=err.get("code"),
-                           field=err.get("field"), attempts=attempts, request_id=rid, body=item))
+            out.append(
+                cls(
+                    str(err.get("message") or "pair failed"),
+                    status=status,
+                    code=err.get("code"),
+                    field=err.get("field"),
+                    attempts=attempts,
+                    request_id=rid,
+                    body=item,
+                )
+            )
             continue
         try:
             out.append(RegistrationResponse.from_json(item, request_id=rid, attempts=attempts))
         except (ValueError, TypeError) as exc:
-            out.append(ServerError(f"malformed result {k}: {exc}", status=resp.status_code, code="bad_response",
-                                   attempts=attempts, request_id=rid, body=item))
+            out.append(
+                ServerError(
+                    f"malformed result {k}: {exc}",
+                    status=resp.status_code,
+                    code="bad_response",
+                    attempts=attempts,
+                    request_id=rid,
+                    body=item,
+                )
+            )
     return out
 
 
-def batch_moved_back(results: list[RegistrationResponse | EquiGSPRError], offsets: Sequence[np.ndarray | None]
-                      ) -> list[RegistrationResponse | EquiGSPRError]:
+def batch_moved_back(
+    results: list[RegistrationResponse | EquiGSPRError], offsets: Sequence[np.ndarray | None]
+) -> list[RegistrationResponse | EquiGSPRError]:
     return [r if isinstance(r, EquiGSPRError) else moved_back(r, o) for r, o in zip(results, offsets)]

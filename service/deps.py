@@ -15,8 +15,10 @@ from .settings import Settings
 
 __all__ = ["get_settings", "get_registrar", "get_metrics", "require_api_key"]
 
-_bearer = HTTPBearer(auto_error=False, description="`Authorization: Bearer <EQUIGSPR_API_KEY>`, "
-                     "needed only when the server has an API key configured")
+_bearer = HTTPBearer(
+    auto_error=False,
+    description="`Authorization: Bearer <EQUIGSPR_API_KEY>`, needed only when the server has an API key configured",
+)
 
 
 def get_settings(request: Request) -> Settings:
@@ -42,5 +44,10 @@ async def require_api_key(
     given = credentials.credentials.encode() if credentials is not None else b""
     # constant-time comparison: no timing oracle on the key
     if credentials is None or not secrets.compare_digest(given, expected):
-        raise ApiError(401, "unauthorized", "missing API key" if credentials is None else "wrong API key",
-                       None, {"WWW-Authenticate": "Bearer"})
+        raise ApiError(
+            401,
+            "unauthorized",
+            "missing API key" if credentials is None else "wrong API key",
+            None,
+            {"WWW-Authenticate": "Bearer"},
+        )

@@ -37,17 +37,27 @@ __all__ = [
 log = logging.getLogger("equigspr.errors")
 
 _HTTP_CODES = {
-    400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
-    406: "not_acceptable", 413: "body_too_large", 415: "unsupported_media_type", 422: "validation_error",
-    429: "too_many_requests", 500: "internal_error", 503: "unavailable",
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    406: "not_acceptable",
+    413: "body_too_large",
+    415: "unsupported_media_type",
+    422: "validation_error",
+    429: "too_many_requests",
+    500: "internal_error",
+    503: "unavailable",
 }
 
 
 class ApiError(Exception):
     """An error answer: HTTP status, stable code, message, offending field, extra headers."""
 
-    def __init__(self, status: int, code: str, message: str, field: str | None = None,
-                 headers: dict[str, str] | None = None):
+    def __init__(
+        self, status: int, code: str, message: str, field: str | None = None, headers: dict[str, str] | None = None
+    ):
         super().__init__(message)
         self.status = status
         self.code = code
@@ -109,8 +119,12 @@ def from_validation_errors(errors: Sequence[dict[str, Any]], prefix: Sequence[An
     if kind == "json_invalid":
         ctx = e.get("ctx") or {}
         return ApiError(400, "invalid_json", f"body is not valid JSON: {ctx.get('error', msg)}", None)
-    code = {"missing": "missing_field", "extra_forbidden": "unknown_field", "literal_error": "invalid_choice",
-            "enum": "invalid_choice"}.get(kind, "validation_error")
+    code = {
+        "missing": "missing_field",
+        "extra_forbidden": "unknown_field",
+        "literal_error": "invalid_choice",
+        "enum": "invalid_choice",
+    }.get(kind, "validation_error")
     if kind == "extra_forbidden":
         msg = "unknown field (not part of the API)"
     more = f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""

@@ -32,9 +32,13 @@ def check_json_structure(body: bytes, pairs: int = 1) -> None:
     for char, what in _KINDS:
         n = body.count(char)
         if n > limit:
-            raise ApiError(400, "json_too_complex", f"the JSON body has {n} {what} ({char.decode()!r}); a request "
-                           f"of at most {pairs} pair{'s' if pairs > 1 else ''} has at most {limit}. Unknown keys, "
-                           "long arrays and deep nesting are refused before validation")
+            raise ApiError(
+                400,
+                "json_too_complex",
+                f"the JSON body has {n} {what} ({char.decode()!r}); a request "
+                f"of at most {pairs} pair{'s' if pairs > 1 else ''} has at most {limit}. Unknown keys, "
+                "long arrays and deep nesting are refused before validation",
+            )
 
 
 def bounded(err: ApiError) -> ApiError:

@@ -102,8 +102,12 @@ class LocalRegistrar:
             RequestError: an unknown profile (``invalid_choice``, as the service).
         """
         if profile not in PROFILES:
-            raise RequestError(f"profile: unknown profile {profile!r}; expected one of {sorted(PROFILES)}",
-                               status=422, code="invalid_choice", field="profile")
+            raise RequestError(
+                f"profile: unknown profile {profile!r}; expected one of {sorted(PROFILES)}",
+                status=422,
+                code="invalid_choice",
+                field="profile",
+            )
         with self._lock:
             if profile not in self._engines:
                 import onnxruntime as ort  # only when a model is really needed
@@ -116,8 +120,9 @@ class LocalRegistrar:
                     # CPU-only build makes the engine warn on every command-line run
                     providers = [p for p in ("CUDAExecutionProvider",) if p in ort.get_available_providers()]
                     providers.append("CPUExecutionProvider")
-                self._engines[profile] = OnnxEngine(self.models_dir / f"{profile}.onnx",
-                                                    providers=providers, threads=self.threads)
+                self._engines[profile] = OnnxEngine(
+                    self.models_dir / f"{profile}.onnx", providers=providers, threads=self.threads
+                )
             return self._engines[profile]
 
     def register(
@@ -147,11 +152,20 @@ class LocalRegistrar:
         engine = self.engine(profile)
         try:
             res = register(
-                src, tgt, engine, profile, solver or default_solver(profile), refine,
+                src,
+                tgt,
+                engine,
+                profile,
+                solver or default_solver(profile),
+                refine,
                 None if source_origin is None else np.asarray(source_origin, np.float64),
                 None if target_origin is None else np.asarray(target_origin, np.float64),
-                config=self.config, min_fitness=self.min_fitness, deadline=Deadline(self.deadline_s),
-                initial_guess=initial_guess, max_deviation_deg=max_deviation_deg, max_deviation_m=max_deviation_m,
+                config=self.config,
+                min_fitness=self.min_fitness,
+                deadline=Deadline(self.deadline_s),
+                initial_guess=initial_guess,
+                max_deviation_deg=max_deviation_deg,
+                max_deviation_m=max_deviation_m,
                 global_search=global_search,
             )
         except RegistrationError as exc:  # as the service answers it
@@ -160,16 +174,32 @@ class LocalRegistrar:
         timings["total"] = decode_ms + res.timings_ms.get("total", 0.0)
         info = engine.info
         return RegistrationResponse(
-            T_target_source=res.T_target_source, rotation_wxyz=res.rotation_wxyz, translation=res.translation,
-            fitness=float(res.fitness), inlier_rmse=float(res.inlier_rmse), solver=res.solver,
-            refined=bool(res.refined), confidence=float(res.confidence), winner=res.winner,
-            information=res.information, covariance=res.covariance,
+            T_target_source=res.T_target_source,
+            rotation_wxyz=res.rotation_wxyz,
+            translation=res.translation,
+            fitness=float(res.fitness),
+            inlier_rmse=float(res.inlier_rmse),
+            solver=res.solver,
+            refined=bool(res.refined),
+            confidence=float(res.confidence),
+            winner=res.winner,
+            information=res.information,
+            covariance=res.covariance,
             guess=None if res.guess is None else res.guess.as_dict(),
-            model={"name": info.name, "version": info.version, "execution_provider": info.provider,
-                   "profile": info.profile},
-            timings_ms=timings, request_id=uuid.uuid4().hex, profile=res.profile,
-            extra={"n_correspondences": res.n_correspondences, "inlier_ratio": res.inlier_ratio,
-                   "candidate": res.candidate},
+            model={
+                "name": info.name,
+                "version": info.version,
+                "execution_provider": info.provider,
+                "profile": info.profile,
+            },
+            timings_ms=timings,
+            request_id=uuid.uuid4().hex,
+            profile=res.profile,
+            extra={
+                "n_correspondences": res.n_correspondences,
+                "inlier_ratio": res.inlier_ratio,
+                "candidate": res.candidate,
+            },
         )
 
     def register_batch(
@@ -183,10 +213,14 @@ class LocalRegistrar:
         out: list[RegistrationResponse | EquiGSPRError] = []
         for item in pairs:
             if isinstance(item, Mapping):
-                kw = dict(profile=item.get("profile", profile), refine=item.get("refine", refine),
-                          solver=item.get("solver", solver), source_origin=item.get("source_origin"),
-                          target_origin=item.get("target_origin"),
-                          **{k: item[k] for k in GUESS_FIELDS if item.get(k) is not None})
+                kw = dict(
+                    profile=item.get("profile", profile),
+                    refine=item.get("refine", refine),
+                    solver=item.get("solver", solver),
+                    source_origin=item.get("source_origin"),
+                    target_origin=item.get("target_origin"),
+                    **{k: item[k] for k in GUESS_FIELDS if item.get(k) is not None},
+                )
                 src, tgt = item["source"], item["target"]
             else:
                 (src, tgt), kw = item, dict(profile=profile, refine=refine, solver=solver)

@@ -15,7 +15,12 @@ from typing import Any
 
 __all__ = ["configure_logging", "JsonFormatter", "access_log"]
 
-_STD = set(vars(logging.LogRecord("x", 0, "x", 0, "x", None, None))) | {"message", "asctime", "taskName", "color_message"}
+_STD = set(vars(logging.LogRecord("x", 0, "x", 0, "x", None, None))) | {
+    "message",
+    "asctime",
+    "taskName",
+    "color_message",
+}
 access_log = logging.getLogger("equigspr.access")
 
 
@@ -74,6 +79,7 @@ def configure_logging(fmt: str = "json", level: str = "INFO", stream=None) -> No
         logger.setLevel(level)
         logger.propagate = False
     # uvicorn.error propagates into uvicorn by default: keep one copy of each line
-    logging.getLogger("uvicorn.error").handlers = [h for h in logging.getLogger("uvicorn.error").handlers
-                                                   if not getattr(h, _HANDLER_TAG, False)]
+    logging.getLogger("uvicorn.error").handlers = [
+        h for h in logging.getLogger("uvicorn.error").handlers if not getattr(h, _HANDLER_TAG, False)
+    ]
     logging.getLogger("uvicorn.error").propagate = True

@@ -91,14 +91,17 @@ class RequestContextMiddleware:
                 state["error_code"] = refusal[1]
                 # past the connection limit, shed the connection; a body over the limit is
                 # drained (and discarded) by the protocol, so the client reads its 413
-                await self._send_error(send_wrapper, *refusal,
-                                       headers=[_CLOSE] if refusal[1] == "too_many_connections" else None)
+                await self._send_error(
+                    send_wrapper, *refusal, headers=[_CLOSE] if refusal[1] == "too_many_connections" else None
+                )
                 return
             await self._run(scope, receive, send_wrapper, status)
         except (ClientDisconnect, ClientClosed) as exc:
             state["error_code"] = "client_closed"
-            log.info("client closed the connection", extra={"request_id": rid, "path": scope.get("path"),
-                                                            "reason": str(exc) or type(exc).__name__})
+            log.info(
+                "client closed the connection",
+                extra={"request_id": rid, "path": scope.get("path"), "reason": str(exc) or type(exc).__name__},
+            )
             if not status["started"]:
                 status["code"] = 499
         except asyncio.CancelledError:
@@ -106,17 +109,25 @@ class RequestContextMiddleware:
             if task is not None:
                 task.uncancel()  # answered below: the cancellation ends here
             state["error_code"] = "shutting_down"
-            log.warning("request cancelled by the server (shutdown grace over)",
-                        extra={"request_id": rid, "path": scope.get("path")})
+            log.warning(
+                "request cancelled by the server (shutdown grace over)",
+                extra={"request_id": rid, "path": scope.get("path")},
+            )
             if not status["started"]:
-                await self._send_error(send_wrapper, 503, "shutting_down", "the server is shutting down; retry on "
-                                       "another replica", headers=[_CLOSE, (b"retry-after", b"1")])
+                await self._send_error(
+                    send_wrapper,
+                    503,
+                    "shutting_down",
+                    "the server is shutting down; retry on another replica",
+                    headers=[_CLOSE, (b"retry-after", b"1")],
+                )
         except Exception:
             log.exception("unhandled error", extra={"request_id": rid, "path": scope.get("path")})
             state["error_code"] = "internal_error"
             if not status["started"]:
-                await self._send_error(send_wrapper, 500, "internal_error",
-                                       f"internal error; quote request id {rid} when reporting it")
+                await self._send_error(
+                    send_wrapper, 500, "internal_error", f"internal error; quote request id {rid} when reporting it"
+                )
             else:  # the response is half sent: nothing valid can follow, let the server close it
                 raise
         finally:
@@ -135,8 +146,11 @@ class RequestContextMiddleware:
             except ValueError:
                 too_long = False  # the server's HTTP parser rejects a malformed length
             if too_long:
-                return 413, "body_too_large", (f"request body of {length} bytes is over the limit of "
-                                               f"{self.max_body_bytes} bytes")
+                return (
+                    413,
+                    "body_too_large",
+                    (f"request body of {length} bytes is over the limit of {self.max_body_bytes} bytes"),
+                )
         return None
 
     async def _run(self, scope: Scope, receive: Receive, send: Send, status: dict[str, Any]) -> None:
@@ -195,12 +209,21 @@ class RequestContextMiddleware:
                 watcher.cancel()
 
     @staticmethod
-    async def _send_error(send: Send, status: int, code: str, message: str,
-                          headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    async def _send_error(
+        send: Send, status: int, code: str, message: str, headers: list[tuple[bytes, bytes]] | None = None
+    ) -> None:
         body = json.dumps(error_payload(code, message, None)).encode()
-        await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                *(headers or [])]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": status,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    *(headers or []),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
     def _record(self, scope: Scope, state: dict[str, Any], code: int, seconds: float) -> None:
@@ -217,8 +240,12 @@ class RequestContextMiddleware:
         if code >= 400:
             self.metrics.errors.labels(route, str(code), err or f"http_{code}").inc()
         extra: dict[str, Any] = {
-            "request_id": state.get("request_id"), "method": method, "route": route, "path": scope.get("path"),
-            "status": code, "duration_ms": round(seconds * 1e3, 2),
+            "request_id": state.get("request_id"),
+            "method": method,
+            "route": route,
+            "path": scope.get("path"),
+            "status": code,
+            "duration_ms": round(seconds * 1e3, 2),
         }
         if err:
             extra["error_code"] = err

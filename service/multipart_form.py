@@ -23,8 +23,18 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from .schemas import PointArray, RegisterRequest
 
-__all__ = ["CLOUD_FIELDS", "FILE_CARRIES", "FormFieldError", "MultipartForm", "REGISTER_FORM", "RegisterUpload", "UploadOptions",
-           "form_field_names", "max_text_parts", "read_form_fields"]
+__all__ = [
+    "CLOUD_FIELDS",
+    "FILE_CARRIES",
+    "FormFieldError",
+    "MultipartForm",
+    "REGISTER_FORM",
+    "RegisterUpload",
+    "UploadOptions",
+    "form_field_names",
+    "max_text_parts",
+    "read_form_fields",
+]
 
 #: the request fields that are clouds: file parts in the form
 CLOUD_FIELDS: tuple[str, ...] = ("source", "target")
@@ -59,8 +69,13 @@ class MultipartForm:
             element of an array field of bounded length).
     """
 
-    def __init__(self, request: type[BaseModel], cloud: type[BaseModel], cloud_fields: Sequence[str] = CLOUD_FIELDS,
-                 file_help: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        request: type[BaseModel],
+        cloud: type[BaseModel],
+        cloud_fields: Sequence[str] = CLOUD_FIELDS,
+        file_help: Mapping[str, str] | None = None,
+    ) -> None:
         texts: dict[str, tuple[Any, Any]] = {}
         for name, info in request.model_fields.items():
             if name in cloud_fields:
@@ -72,14 +87,17 @@ class MultipartForm:
         config = ConfigDict(**{**request.model_config, "extra": "forbid"})
         self.cloud_fields = tuple(cloud_fields)
         self.options_model: type[BaseModel] = create_model(f"{request.__name__}FormFields", __config__=config, **texts)
-        files = {name: (bytes, Field(json_schema_extra={"format": "binary"}, description=(file_help or {}).get(name)))
-                 for name in cloud_fields}
+        files = {
+            name: (bytes, Field(json_schema_extra={"format": "binary"}, description=(file_help or {}).get(name)))
+            for name in cloud_fields
+        }
         self.upload_model: type[BaseModel] = create_model("RegisterUpload", __config__=config, **files, **texts)
         self.field_names: tuple[str, ...] = (*self.cloud_fields, *texts)
         self._schemas = self.options_model.model_json_schema()["properties"]
         self.max_text_parts = sum(
             max([int(o.get("maxItems", 1)) for o in s.get("anyOf", [s]) if o.get("type") == "array"] or [1])
-            for s in self._schemas.values())
+            for s in self._schemas.values()
+        )
 
     def _value(self, name: str, text: str) -> Any:
         text = text.strip()
@@ -120,13 +138,19 @@ class MultipartForm:
 
 
 #: the form of ``POST /register`` and ``/register/upload``
-REGISTER_FORM = MultipartForm(RegisterRequest, PointArray, file_help={
-    "source": "source cloud file: .ply, .pcd, .npy, KITTI .bin, .las or .laz (by extension, else sniffed)",
-    "target": "target cloud file, as `source`",
-})
+REGISTER_FORM = MultipartForm(
+    RegisterRequest,
+    PointArray,
+    file_help={
+        "source": "source cloud file: .ply, .pcd, .npy, KITTI .bin, .las or .laz (by extension, else sniffed)",
+        "target": "target cloud file, as `source`",
+    },
+)
 RegisterUpload = REGISTER_FORM.upload_model
-RegisterUpload.__doc__ = ("`POST /register/upload` (and `/register`) as multipart/form-data: two cloud files and "
-                          "the JSON request's other fields as text parts")
+RegisterUpload.__doc__ = (
+    "`POST /register/upload` (and `/register`) as multipart/form-data: two cloud files and "
+    "the JSON request's other fields as text parts"
+)
 UploadOptions = REGISTER_FORM.options_model
 
 

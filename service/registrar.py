@@ -51,13 +51,24 @@ __all__ = ["Registrar", "PairInput", "load_engines", "fake_model_info"]
 log = logging.getLogger("equigspr.registrar")
 
 
-def fake_model_info(profile: str, name: str = "injected", providers: tuple[str, ...] = ("injected",),
-                    needs_descriptors: bool = False) -> ModelInfo:
+def fake_model_info(
+    profile: str, name: str = "injected", providers: tuple[str, ...] = ("injected",), needs_descriptors: bool = False
+) -> ModelInfo:
     """A ModelInfo for an injected engine that has none (tests, alternative backends)."""
     prof = PROFILES[profile]
-    return ModelInfo(path="", name=name, version="0", profile=profile, voxel_size=prof.voxel_size,
-                     n_points=N_POINTS, k=16, opset=0, metadata={}, providers=providers,
-                     needs_descriptors=needs_descriptors)
+    return ModelInfo(
+        path="",
+        name=name,
+        version="0",
+        profile=profile,
+        voxel_size=prof.voxel_size,
+        n_points=N_POINTS,
+        k=16,
+        opset=0,
+        metadata={},
+        providers=providers,
+        needs_descriptors=needs_descriptors,
+    )
 
 
 def load_engines(settings: Settings) -> dict[str, OnnxEngine]:
@@ -68,12 +79,16 @@ def load_engines(settings: Settings) -> dict[str, OnnxEngine]:
         raise ProviderError(
             "EQUIGSPR_REQUIRE_CUDA is set but this onnxruntime build has no CUDAExecutionProvider "
             f"(available: {ort.get_available_providers()}); install onnxruntime-gpu and the CUDA libraries, "
-            "or unset EQUIGSPR_REQUIRE_CUDA to run on CPU")
+            "or unset EQUIGSPR_REQUIRE_CUDA to run on CPU"
+        )
     engines: dict[str, OnnxEngine] = {}
     for profile, path in settings.model_paths().items():
         engines[profile] = OnnxEngine(
-            Path(path), providers=list(settings.providers), threads=settings.intra_op_threads or None,
-            require=CUDA if settings.require_cuda else None, allow_spinning=settings.intra_op_spinning,
+            Path(path),
+            providers=list(settings.providers),
+            threads=settings.intra_op_threads or None,
+            require=CUDA if settings.require_cuda else None,
+            allow_spinning=settings.intra_op_spinning,
         )
     return engines
 
@@ -94,8 +109,9 @@ class PairInput:
 class Registrar:
     """Owns the engines, their micro-batchers and the thread pools; registers pairs."""
 
-    def __init__(self, settings: Settings, engines: Mapping[str, Callable] | None = None,
-                 metrics: Metrics | None = None):
+    def __init__(
+        self, settings: Settings, engines: Mapping[str, Callable] | None = None, metrics: Metrics | None = None
+    ):
         self.settings = settings
         self.metrics = metrics or Metrics()
         self._injected = dict(engines) if engines is not None else None
@@ -137,25 +153,41 @@ class Registrar:
                 raise ValueError(f"no profile {profile!r}; expected one of {sorted(PROFILES)}")
             info = getattr(engine, "info", None)
             if not isinstance(info, ModelInfo):
-                info = fake_model_info(profile, type(engine).__name__,
-                                       needs_descriptors=bool(getattr(engine, "needs_descriptors", False)))
+                info = fake_model_info(
+                    profile, type(engine).__name__, needs_descriptors=bool(getattr(engine, "needs_descriptors", False))
+                )
             self.pipelines[profile] = Pipeline.for_model(profile, info, self.settings.registration)
             self.infos[profile] = info
-            log.info("model ready to serve", extra={
-                "profile": profile, "model": info.name, "version": info.version,
-                "execution_provider": info.provider, "providers": list(info.providers),
-                "requested_providers": list(self.settings.providers)})
+            log.info(
+                "model ready to serve",
+                extra={
+                    "profile": profile,
+                    "model": info.name,
+                    "version": info.version,
+                    "execution_provider": info.provider,
+                    "providers": list(info.providers),
+                    "requested_providers": list(self.settings.providers),
+                },
+            )
             self.metrics.model.labels(profile, info.name, info.version, info.provider).set(1)
         # one inference thread for all profiles: on CPU a session already uses every
         # intra-op thread, two sessions at once would only fight over the cores
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="equigspr-infer")
-        self._solver_pool = concurrent.futures.ThreadPoolExecutor(self.settings.cpu_threads,
-                                                                 thread_name_prefix="equigspr-solve")
+        self._solver_pool = concurrent.futures.ThreadPoolExecutor(
+            self.settings.cpu_threads, thread_name_prefix="equigspr-solve"
+        )
         # one counter for every pair: while other pairs' halves take every thread, run inline
         self._solver_submit_fn = inline_when_busy(submitter(self._solver_pool), self.settings.cpu_threads)
         for profile, engine in self.engines.items():
-            b = MicroBatcher(engine, self._executor, self.settings.batch_max_size, self.settings.batch_max_wait_ms,
-                             name=profile, on_batch=self._on_batch(profile), wait_for_announced=True)
+            b = MicroBatcher(
+                engine,
+                self._executor,
+                self.settings.batch_max_size,
+                self.settings.batch_max_wait_ms,
+                name=profile,
+                on_batch=self._on_batch(profile),
+                wait_for_announced=True,
+            )
             b.start()
             self.batchers[profile] = b
         if self.settings.warmup:
@@ -225,6 +257,7 @@ class Registrar:
         def record(size: int, run_s: float) -> None:
             self.metrics.batch_size.labels(profile).observe(size)
             self.metrics.batch_run.labels(profile).observe(run_s)
+
         return record
 
     def models(self) -> dict[str, dict[str, Any]]:
@@ -233,8 +266,9 @@ class Registrar:
             d = info.as_dict()
             d["file"] = Path(d.pop("path")).name if d.get("path") else None
             d["requested_providers"] = list(self.settings.providers)
-            d["fallback"] = bool(self.settings.providers) and info.provider != self.settings.providers[0] \
-                and self._injected is None
+            d["fallback"] = (
+                bool(self.settings.providers) and info.provider != self.settings.providers[0] and self._injected is None
+            )
             out[profile] = d
         return out
 
@@ -243,14 +277,23 @@ class Registrar:
         """503 (with Retry-After) unless the models are loaded and warmed."""
         if self.state != "ready":
             reason = self.error or "the models are warming up"
-            raise ApiError(503, "not_ready", f"the service is not ready ({reason})", None,
-                           {"Retry-After": str(self.settings.retry_after_s)})
+            raise ApiError(
+                503,
+                "not_ready",
+                f"the service is not ready ({reason})",
+                None,
+                {"Retry-After": str(self.settings.retry_after_s)},
+            )
 
     def check_available(self, profile: str) -> None:
         self.check_ready()
         if profile not in self.batchers:
-            raise ApiError(422, "profile_unavailable", f"profile {profile!r} is not served here "
-                           f"(served: {sorted(self.batchers)})", "profile")
+            raise ApiError(
+                422,
+                "profile_unavailable",
+                f"profile {profile!r} is not served here (served: {sorted(self.batchers)})",
+                "profile",
+            )
 
     async def run_cpu(self, fn: Callable, *args: Any) -> Any:
         """Run a blocking CPU stage in the worker pool (``cpu_threads``, plus threads lent while
@@ -259,10 +302,19 @@ class Registrar:
 
     _cpu = run_cpu
 
-    async def register(self, pair: PairInput, profile: str | None, solver: str, refine_pose: bool,
-                       deadline: Deadline | None = None, *, initial_guess: Any = None,
-                       max_deviation_deg: float | None = None, max_deviation_m: float | None = None,
-                       global_search: bool = False) -> dict[str, Any]:
+    async def register(
+        self,
+        pair: PairInput,
+        profile: str | None,
+        solver: str,
+        refine_pose: bool,
+        deadline: Deadline | None = None,
+        *,
+        initial_guess: Any = None,
+        max_deviation_deg: float | None = None,
+        max_deviation_m: float | None = None,
+        global_search: bool = False,
+    ) -> dict[str, Any]:
         """Register one decoded pair; returns the response fields (less request_id,
         decode and total timings, which the route adds). ``initial_guess`` and its gate:
         ``Options`` (the fast path skips the micro-batcher). ``profile`` None: inferred
@@ -290,9 +342,15 @@ class Registrar:
         deadline = deadline if deadline is not None else Deadline()
         try:
             get_solver(solver)
-            options = Options(solver, refine_pose, deadline=deadline, initial_guess=initial_guess,
-                              max_deviation_deg=max_deviation_deg, max_deviation_m=max_deviation_m,
-                              global_search=global_search)
+            options = Options(
+                solver,
+                refine_pose,
+                deadline=deadline,
+                initial_guess=initial_guess,
+                max_deviation_deg=max_deviation_deg,
+                max_deviation_m=max_deviation_m,
+                global_search=global_search,
+            )
             return await self._register(pair, pipe, info, options, survey.frame, time.perf_counter() - t_survey)
         except NoPoseError as exc:
             self.metrics.pairs.labels(profile, solver, "failed").inc()
@@ -304,8 +362,15 @@ class Registrar:
             deadline.cancel()
             raise
 
-    async def _register(self, pair: PairInput, pipe: Pipeline, info: ModelInfo, options: Options,
-                        frame: LocalFrame, survey_s: float = 0.0) -> dict[str, Any]:
+    async def _register(
+        self,
+        pair: PairInput,
+        pipe: Pipeline,
+        info: ModelInfo,
+        options: Options,
+        frame: LocalFrame,
+        survey_s: float = 0.0,
+    ) -> dict[str, Any]:
         timings: dict[str, float] = {}
         # prepare both clouds at once (two worker threads), each with its descriptors
         t0 = time.perf_counter() - survey_s  # the survey counts as preprocessing
@@ -339,21 +404,27 @@ class Registrar:
         x = both.inputs
         try:
             batched = await self.batchers[pipe.profile.name].submit(
-                x.source_points[0], x.target_points[0],
+                x.source_points[0],
+                x.target_points[0],
                 None if x.source_descriptors is None else x.source_descriptors[0],
-                None if x.target_descriptors is None else x.target_descriptors[0])
+                None if x.target_descriptors is None else x.target_descriptors[0],
+            )
         except BatcherClosed as exc:
-            raise ApiError(503, "shutting_down", str(exc), None, {"Retry-After": str(self.settings.retry_after_s)}) from None
+            raise ApiError(
+                503, "shutting_down", str(exc), None, {"Retry-After": str(self.settings.retry_after_s)}
+            ) from None
         options.deadline.check("inference")
         t2 = time.perf_counter()
         timings["inference"] = (t2 - t1) * 1e3
 
-        result: RegistrationResult = await self.run_cpu(pipe.finish, both, batched.output, options,
-                                                        self._solver_submit(), cache)
+        result: RegistrationResult = await self.run_cpu(
+            pipe.finish, both, batched.output, options, self._solver_submit(), cache
+        )
         return self._response(result, timings, info, batched.batch_size)
 
-    def _response(self, result: RegistrationResult, timings: dict[str, float], info: ModelInfo,
-                  batch_size: int) -> dict[str, Any]:
+    def _response(
+        self, result: RegistrationResult, timings: dict[str, float], info: ModelInfo, batch_size: int
+    ) -> dict[str, Any]:
         """The response fields of a result (``timings`` holds preprocess and inference)."""
         timings["solve"] = result.timings_ms["solve"]
         timings["refine"] = result.timings_ms["refine"]

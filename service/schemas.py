@@ -44,16 +44,23 @@ class PointArray(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    data: str = Field(description="base64 (standard alphabet, padded) of the (count, 3) little-endian "
-                      "row-major array, compressed as `compression` says",
-                      json_schema_extra={"contentEncoding": "base64"})
+    data: str = Field(
+        description="base64 (standard alphabet, padded) of the (count, 3) little-endian "
+        "row-major array, compressed as `compression` says",
+        json_schema_extra={"contentEncoding": "base64"},
+    )
     dtype: Literal["float32", "float16"] = Field("float32", description="element type of the array")
     count: int = Field(ge=0, description="number of points (rows)")
     compression: Literal["none", "zstd", "lz4"] = Field(
-        "none", description="compression of the raw bytes before base64 (lz4 = lz4 frame format)")
+        "none", description="compression of the raw bytes before base64 (lz4 = lz4 frame format)"
+    )
     origin: Optional[list[FiniteFloat]] = Field(
-        None, min_length=3, max_length=3, description="sensor origin [x, y, z] in m, in the cloud's frame; points are ordered by "
-        "distance from it (default [0, 0, 0]); each |value| at most the server's `max_abs_coordinate`")
+        None,
+        min_length=3,
+        max_length=3,
+        description="sensor origin [x, y, z] in m, in the cloud's frame; points are ordered by "
+        "distance from it (default [0, 0, 0]); each |value| at most the server's `max_abs_coordinate`",
+    )
 
 
 class RegisterOptions(BaseModel):
@@ -62,28 +69,46 @@ class RegisterOptions(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     profile: Optional[ProfileName] = Field(
-        None, description="sensor profile (voxel size, thresholds); omitted: the server's `default_profile`, "
+        None,
+        description="sensor profile (voxel size, thresholds); omitted: the server's `default_profile`, "
         "unset by default: inferred from the clouds (extent, point pattern; docs/decisions.md). A profile that "
-        "clearly does not fit the clouds is refused (422 `profile_mismatch`)")
+        "clearly does not fit the clouds is refused (422 `profile_mismatch`)",
+    )
     refine: Optional[bool] = Field(
-        None, description="run ICP refinement after the solver; default: the server's `refine_default`")
+        None, description="run ICP refinement after the solver; default: the server's `refine_default`"
+    )
     solver: Optional[SolverName] = Field(
-        None, description="pose solver; default: the server's `default_solver`, else the profile's ("
-        + ", ".join(f"`{s}` for {p}" for p, s in DEFAULT_SOLVERS.items()) + ")")
+        None,
+        description="pose solver; default: the server's `default_solver`, else the profile's ("
+        + ", ".join(f"`{s}` for {p}" for p, s in DEFAULT_SOLVERS.items())
+        + ")",
+    )
     initial_guess: Optional[list[Matrix4Row]] = Field(
-        None, min_length=4, max_length=4, description="a guess of `T_target_source` (4x4, row-major, rigid; "
+        None,
+        min_length=4,
+        max_length=4,
+        description="a guess of `T_target_source` (4x4, row-major, rigid; "
         "422 `invalid_initial_guess` otherwise): where it verifies (ICP from it, inside the gate, fitness at least "
         "the server's `guess.accept_fitness`) the pose comes from ICP alone, without the network; otherwise the "
-        "whole pipeline runs and a pose outside the gate is refused (422 `guess_mismatch`) unless `global_search`")
+        "whole pipeline runs and a pose outside the gate is refused (422 `guess_mismatch`) unless `global_search`",
+    )
     max_deviation_deg: Optional[FiniteFloat] = Field(
-        None, gt=0, description="gate of `initial_guess`: the most the pose's rotation may differ from the guess's, "
-        "in degrees; default: the server's `guess.max_deviation_deg`")
+        None,
+        gt=0,
+        description="gate of `initial_guess`: the most the pose's rotation may differ from the guess's, "
+        "in degrees; default: the server's `guess.max_deviation_deg`",
+    )
     max_deviation_m: Optional[FiniteFloat] = Field(
-        None, gt=0, description="gate of `initial_guess`: the farthest the pose may put the source's centroid from "
-        "where the guess puts it, in m; default: the server's `guess.max_deviation_m`")
+        None,
+        gt=0,
+        description="gate of `initial_guess`: the farthest the pose may put the source's centroid from "
+        "where the guess puts it, in m; default: the server's `guess.max_deviation_m`",
+    )
     global_search: Optional[bool] = Field(
-        None, description="with `initial_guess`: return the pipeline's pose even outside the gate (the guess "
-        "then only offers the fast path); default false")
+        None,
+        description="with `initial_guess`: return the pipeline's pose even outside the gate (the guess "
+        "then only offers the fast path); default false",
+    )
 
 
 class RegisterRequest(RegisterOptions):
@@ -102,11 +127,14 @@ class BatchRequest(BaseModel):
 class GuessReport(BaseModel):
     """How the returned pose relates to the request's ``initial_guess``."""
 
-    verified: bool = Field(description="the guess verified: the pose comes from ICP started at it, without the "
-                           "network or the solver (the fast path)")
+    verified: bool = Field(
+        description="the guess verified: the pose comes from ICP started at it, without the "
+        "network or the solver (the fast path)"
+    )
     rotation_deviation_deg: float = Field(description="rotation between the pose and the guess, degrees")
-    translation_deviation_m: float = Field(description="distance between where the pose and the guess put the "
-                                           "source's centroid, m")
+    translation_deviation_m: float = Field(
+        description="distance between where the pose and the guess put the source's centroid, m"
+    )
 
 
 class ModelRef(BaseModel):
@@ -129,34 +157,50 @@ class Timings(BaseModel):
 
 class RegisterResponse(BaseModel):
     T_target_source: list[list[float]] = Field(
-        description="4x4 rigid transform mapping source points into the target frame (row-major)")
+        description="4x4 rigid transform mapping source points into the target frame (row-major)"
+    )
     rotation_wxyz: list[float] = Field(description="the rotation as a unit quaternion (w, x, y, z), w >= 0")
     translation: list[float] = Field(description="the translation in m")
-    fitness: float = Field(description="share of the source's voxels with a target voxel within the "
-                           "profile's tau after alignment (0..1); measured on at most 5000 of them, evenly "
-                           "strided (standard error under 0.01)")
+    fitness: float = Field(
+        description="share of the source's voxels with a target voxel within the "
+        "profile's tau after alignment (0..1); measured on at most 5000 of them, evenly "
+        "strided (standard error under 0.01)"
+    )
     inlier_rmse: Optional[float] = Field(description="RMS distance over those inliers in m; null when there is none")
-    confidence: float = Field(ge=0.0, le=1.0, description="calibrated probability that the pose is right "
-                              "(the verification stage: docs/verification.md); under its threshold no pose "
-                              "is returned (422 no_overlap / ambiguous)")
+    confidence: float = Field(
+        ge=0.0,
+        le=1.0,
+        description="calibrated probability that the pose is right "
+        "(the verification stage: docs/verification.md); under its threshold no pose "
+        "is returned (422 no_overlap / ambiguous)",
+    )
     winner: Literal["network", "classical", "initial_guess"] = Field(
         description="which candidate the pose is: the network's correspondences, the classical FPFH candidate, "
-        "or ICP from the request's `initial_guess`")
+        "or ICP from the request's `initial_guess`"
+    )
     information: Optional[list[Matrix6Row]] = Field(
-        None, description="6x6 information matrix of the pose (the inverse of `covariance`), in GTSAM `Pose3` local "
+        None,
+        description="6x6 information matrix of the pose (the inverse of `covariance`), in GTSAM `Pose3` local "
         "coordinates: a pose near T is T * Exp(xi), xi = (rotation rad, translation m) in the source frame, rotation "
         "first (right perturbation; g2o orders translation first). From the final ICP's point-to-plane residuals "
-        "(docs/information.md); counts sensor noise, not a wrong match")
+        "(docs/information.md); counts sensor noise, not a wrong match",
+    )
     covariance: Optional[list[Matrix6Row]] = Field(
-        None, description="6x6 covariance of the pose in the same coordinates, for "
+        None,
+        description="6x6 covariance of the pose in the same coordinates, for "
         "`gtsam.noiseModel.Gaussian.Covariance` with `BetweenFactorPose3(target, source, T_target_source, ...)`; "
-        "null where a direction is unconstrained (the information matrix shows which)")
-    guess: Optional[GuessReport] = Field(None, description="with an `initial_guess`: whether it verified and how far "
-                                         "the pose lies from it; null without one")
+        "null where a direction is unconstrained (the information matrix shows which)",
+    )
+    guess: Optional[GuessReport] = Field(
+        None,
+        description="with an `initial_guess`: whether it verified and how far the pose lies from it; null without one",
+    )
     solver: SolverName
     profile: Optional[ProfileName] = Field(
-        None, description="the profile that ran: the request's, or inferred from the clouds where it named none "
-        "(docs/decisions.md, 'Profile inference')")
+        None,
+        description="the profile that ran: the request's, or inferred from the clouds where it named none "
+        "(docs/decisions.md, 'Profile inference')",
+    )
     refined: bool
     model: ModelRef
     timings_ms: Timings
@@ -166,8 +210,9 @@ class RegisterResponse(BaseModel):
 class ErrorBody(BaseModel):
     code: str = Field(description="stable machine-readable error code")
     message: str
-    field: Optional[str] = Field(description="the offending request field (e.g. `source.data`, "
-                                 "`pairs[3].source.count`), null when none")
+    field: Optional[str] = Field(
+        description="the offending request field (e.g. `source.data`, `pairs[3].source.count`), null when none"
+    )
 
 
 class ErrorResponse(BaseModel):

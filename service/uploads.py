@@ -69,17 +69,20 @@ class _Collector:
 
     def callbacks(self) -> dict:
         return {
-            "on_part_begin": self.part_begin, "on_header_field": self.header_field,
-            "on_header_value": self.header_value, "on_header_end": self.header_end,
-            "on_headers_finished": self.headers_finished, "on_part_data": self.part_data,
-            "on_part_end": self.part_end, "on_end": self.end,
+            "on_part_begin": self.part_begin,
+            "on_header_field": self.header_field,
+            "on_header_value": self.header_value,
+            "on_header_end": self.header_end,
+            "on_headers_finished": self.headers_finished,
+            "on_part_data": self.part_data,
+            "on_part_end": self.part_end,
+            "on_end": self.end,
         }
 
     def part_begin(self) -> None:
         self.parts += 1
         if self.parts > self.max_parts:
-            raise _invalid(f"more than {self.max_parts} parts (files {', '.join(self.file_fields)} and text "
-                           "fields)")
+            raise _invalid(f"more than {self.max_parts} parts (files {', '.join(self.file_fields)} and text fields)")
         self._headers = {}
         self._target = None
         self._text_name = None
@@ -119,23 +122,30 @@ class _Collector:
             self._target = bytearray()
         else:
             shown = name[:64]
-            raise ApiError(422, "unknown_field", f"{shown}: unknown form field (expected "
-                           f"{', '.join(self.file_fields + self.text_fields)})", shown)
+            raise ApiError(
+                422,
+                "unknown_field",
+                f"{shown}: unknown form field (expected {', '.join(self.file_fields + self.text_fields)})",
+                shown,
+            )
 
     def part_data(self, data: bytes, start: int, end: int) -> None:
         assert self._target is not None
         self._target += memoryview(data)[start:end]
         if self._text_name is not None and len(self._target) > MAX_TEXT_BYTES:
-            raise ApiError(422, "validation_error", f"{self._text_name}: a text field holds at most "
-                           f"{MAX_TEXT_BYTES} bytes", self._text_name)
+            raise ApiError(
+                422,
+                "validation_error",
+                f"{self._text_name}: a text field holds at most {MAX_TEXT_BYTES} bytes",
+                self._text_name,
+            )
 
     def part_end(self) -> None:
         if self._text_name is not None and self._target is not None:
             try:
                 self.form.texts.setdefault(self._text_name, []).append(self._target.decode("utf-8"))
             except UnicodeDecodeError:
-                raise ApiError(422, "validation_error", f"{self._text_name}: not UTF-8 text",
-                               self._text_name) from None
+                raise ApiError(422, "validation_error", f"{self._text_name}: not UTF-8 text", self._text_name) from None
         self._target = None
         self._text_name = None
 
@@ -143,8 +153,13 @@ class _Collector:
         self.ended = True
 
 
-async def read_form(chunks: AsyncIterator[bytes], content_type: str, file_fields: tuple[str, ...],
-                    text_fields: tuple[str, ...], max_parts: int) -> Form:
+async def read_form(
+    chunks: AsyncIterator[bytes],
+    content_type: str,
+    file_fields: tuple[str, ...],
+    text_fields: tuple[str, ...],
+    max_parts: int,
+) -> Form:
     """Parse a multipart/form-data body from its chunks (see the module for the rules).
 
     Args:
@@ -162,8 +177,9 @@ async def read_form(chunks: AsyncIterator[bytes], content_type: str, file_fields
         raise _invalid("the Content-Type has no boundary parameter")
     collector = _Collector(tuple(file_fields), tuple(text_fields), max_parts)
     try:
-        parser = MultipartParser(boundary, collector.callbacks(), max_header_count=16,
-                                 max_header_size=MAX_PART_HEADER_BYTES)
+        parser = MultipartParser(
+            boundary, collector.callbacks(), max_header_count=16, max_header_size=MAX_PART_HEADER_BYTES
+        )
     except FormParserError as exc:  # a boundary python-multipart refuses (too long...)
         raise _invalid(str(exc)) from None
     async for chunk in chunks:

@@ -39,8 +39,9 @@ def test_the_console_script_is_run_from_the_venv_it_was_installed_into() -> None
 
 def test_no_readme_command_overwrites_a_tracked_file_under_docs() -> None:
     """The measured docs (docs/results.json, ...) change only when a maintainer means it."""
-    tracked = set(subprocess.run(["git", "ls-files", "docs"], cwd=REPO, capture_output=True, text=True,
-                                 check=True).stdout.split())
+    tracked = set(
+        subprocess.run(["git", "ls-files", "docs"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    )
     assert "docs/results.json" in tracked
     text = (REPO / "README.md").read_text()
     written = []

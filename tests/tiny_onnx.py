@@ -46,8 +46,9 @@ def _pose_nodes(src: str, tgt: str, prefix: str) -> list[onnx.NodeProto]:
     ]
 
 
-def _feature_nodes(points: str, descriptors: str | None, out: str, prefix: str, W: np.ndarray,
-                   F: np.ndarray) -> list[onnx.NodeProto]:
+def _feature_nodes(
+    points: str, descriptors: str | None, out: str, prefix: str, W: np.ndarray, F: np.ndarray
+) -> list[onnx.NodeProto]:
     """out (B, N, FEATURES): descriptors @ W, or [sin, cos](points @ F) @ W."""
     if descriptors is not None:
         return [_const(f"{prefix}W", W), helper.make_node("MatMul", [descriptors, f"{prefix}W"], [out])]
@@ -75,40 +76,69 @@ def _save(graph: onnx.GraphProto, path: Path, meta: dict[str, str]) -> None:
     onnx.save(model, str(path))
 
 
-def write_model(path: Path, profile: str = "indoor", descriptors: bool = True, split: bool = False,
-                descriptor_dim: int = DIM, seed: int = 0) -> Path:
+def write_model(
+    path: Path,
+    profile: str = "indoor",
+    descriptors: bool = True,
+    split: bool = False,
+    descriptor_dim: int = DIM,
+    seed: int = 0,
+) -> Path:
     """Write the tiny model (module docstring) to ``path``; returns ``path``."""
     path = Path(path)
     rng = np.random.default_rng(seed)
     width = descriptor_dim if descriptors else 2 * 16
     W = rng.normal(size=(width, FEATURES)).astype(np.float32)
     F = (rng.normal(size=(3, 16)) / (4 * PROFILES[profile].voxel_size)).astype(np.float32)
-    meta = {"model_name": "tiny", "model_version": f"tiny-{'desc' if descriptors else 'points'}", "profile": profile,
-            "voxel_size": str(PROFILES[profile].voxel_size), "n_points": "1024", "k": "16", "opset": "17"}
+    meta = {
+        "model_name": "tiny",
+        "model_version": f"tiny-{'desc' if descriptors else 'points'}",
+        "profile": profile,
+        "voxel_size": str(PROFILES[profile].voxel_size),
+        "n_points": "1024",
+        "k": "16",
+        "opset": "17",
+    }
     if split:
         meta["split_id"] = uuid.uuid4().hex
     inputs = [_io("source_points", 3), _io("target_points", 3)]
     if descriptors:
         inputs += [_io("source_descriptors", descriptor_dim), _io("target_descriptors", descriptor_dim)]
-    outputs = [helper.make_tensor_value_info("quaternion", TensorProto.FLOAT, ["batch", 4]),
-               helper.make_tensor_value_info("translation", TensorProto.FLOAT, ["batch", 3]),
-               _io("source_features", FEATURES), _io("target_features", FEATURES)]
-    nodes = (_pose_nodes("source_points", "target_points", "p_")
-             + _feature_nodes("source_points", "source_descriptors" if descriptors else None, "source_features",
-                              "s_", W, F)
-             + _feature_nodes("target_points", "target_descriptors" if descriptors else None, "target_features",
-                              "t_", W, F))
+    outputs = [
+        helper.make_tensor_value_info("quaternion", TensorProto.FLOAT, ["batch", 4]),
+        helper.make_tensor_value_info("translation", TensorProto.FLOAT, ["batch", 3]),
+        _io("source_features", FEATURES),
+        _io("target_features", FEATURES),
+    ]
+    nodes = (
+        _pose_nodes("source_points", "target_points", "p_")
+        + _feature_nodes("source_points", "source_descriptors" if descriptors else None, "source_features", "s_", W, F)
+        + _feature_nodes("target_points", "target_descriptors" if descriptors else None, "target_features", "t_", W, F)
+    )
     _save(helper.make_graph(nodes, "tiny", inputs, outputs), path, meta)
     if split:
         enc_in = [_io("points", 3)] + ([_io("descriptors", descriptor_dim)] if descriptors else [])
         enc_nodes = _feature_nodes("points", "descriptors" if descriptors else None, "features", "e_", W, F) + [
-            helper.make_node("Concat", ["features", "points"], ["H"], axis=-1)]
-        _save(helper.make_graph(enc_nodes, "tiny-encoder", enc_in, [_io("features", FEATURES), _io("H", FEATURES + 3)]),
-              path.with_name(f"{path.stem}.encoder.onnx"), {**meta, "split_role": "encoder"})
+            helper.make_node("Concat", ["features", "points"], ["H"], axis=-1)
+        ]
+        _save(
+            helper.make_graph(enc_nodes, "tiny-encoder", enc_in, [_io("features", FEATURES), _io("H", FEATURES + 3)]),
+            path.with_name(f"{path.stem}.encoder.onnx"),
+            {**meta, "split_role": "encoder"},
+        )
         starts, ends, axes = (np.array([v], np.int64) for v in (FEATURES, FEATURES + 3, 2))
-        head_nodes = [_const("st", starts), _const("en", ends), _const("ax", axes),
-                      helper.make_node("Slice", ["source_H", "st", "en", "ax"], ["sp"]),
-                      helper.make_node("Slice", ["target_H", "st", "en", "ax"], ["tp"])] + _pose_nodes("sp", "tp", "h_")
-        _save(helper.make_graph(head_nodes, "tiny-head", [_io("source_H", FEATURES + 3), _io("target_H", FEATURES + 3)],
-                                outputs[:2]), path.with_name(f"{path.stem}.head.onnx"), {**meta, "split_role": "head"})
+        head_nodes = [
+            _const("st", starts),
+            _const("en", ends),
+            _const("ax", axes),
+            helper.make_node("Slice", ["source_H", "st", "en", "ax"], ["sp"]),
+            helper.make_node("Slice", ["target_H", "st", "en", "ax"], ["tp"]),
+        ] + _pose_nodes("sp", "tp", "h_")
+        _save(
+            helper.make_graph(
+                head_nodes, "tiny-head", [_io("source_H", FEATURES + 3), _io("target_H", FEATURES + 3)], outputs[:2]
+            ),
+            path.with_name(f"{path.stem}.head.onnx"),
+            {**meta, "split_role": "head"},
+        )
     return path

@@ -58,7 +58,9 @@ def random_motion(rng: np.random.Generator, profile: str, max_translation: float
         axis = np.array([*rng.normal(size=2), 0.0])
         axis /= np.linalg.norm(axis)
         tilt = np.radians(rng.uniform(0, 5.0))
-        R = quaternion_to_matrix(np.r_[np.cos(tilt / 2), np.sin(tilt / 2) * axis]) @ yaw_rotation(rng.uniform(-np.pi, np.pi))
+        R = quaternion_to_matrix(np.r_[np.cos(tilt / 2), np.sin(tilt / 2) * axis]) @ yaw_rotation(
+            rng.uniform(-np.pi, np.pi)
+        )
     d = rng.normal(size=3)
     return make_transform(R, d / np.linalg.norm(d) * rng.uniform(0, max_translation))
 
@@ -76,6 +78,14 @@ def real_cases(
         rng = np.random.default_rng([seed, sum(map(ord, s.id))])  # stable across processes
         for k in range(motions):
             M = np.eye(4) if k == 0 else random_motion(rng, s.profile, max_translation)
-            cases.append(Case(f"{s.id}#{k}", s.profile, s.source_path, s.target_path, M,
-                              compose(s.T_target_source, invert_transform(M))))
+            cases.append(
+                Case(
+                    f"{s.id}#{k}",
+                    s.profile,
+                    s.source_path,
+                    s.target_path,
+                    M,
+                    compose(s.T_target_source, invert_transform(M)),
+                )
+            )
     return cases

@@ -104,11 +104,16 @@ class ThreeDMatchPairs(_SampleList):
                 continue
             frag_dir = self.root / scene if (self.root / scene).is_dir() else log.parent
             for i, j, T in parse_gt_log(log.read_text()):
-                self.samples.append(RegistrationSample(
-                    id=f"{scene}/{j}-{i}", profile="indoor",
-                    source_path=frag_dir / f"cloud_bin_{j}.ply", target_path=frag_dir / f"cloud_bin_{i}.ply",
-                    T_target_source=T, meta={"scene": scene},
-                ))
+                self.samples.append(
+                    RegistrationSample(
+                        id=f"{scene}/{j}-{i}",
+                        profile="indoor",
+                        source_path=frag_dir / f"cloud_bin_{j}.ply",
+                        target_path=frag_dir / f"cloud_bin_{i}.ply",
+                        T_target_source=T,
+                        meta={"scene": scene},
+                    )
+                )
 
 
 def read_kitti_calib(path: str | Path) -> np.ndarray:
@@ -165,7 +170,7 @@ class KittiOdometryPairs(_SampleList):
             centres = L[frames, :3, 3]
             i = 0
             while i < len(frames):
-                d = np.linalg.norm(centres[i + 1:] - centres[i], axis=1)
+                d = np.linalg.norm(centres[i + 1 :] - centres[i], axis=1)
                 nxt = np.flatnonzero(d >= min_distance)
                 if not len(nxt):
                     break
@@ -174,11 +179,16 @@ class KittiOdometryPairs(_SampleList):
                     fi, fj = frames[i], frames[j]
                     # T maps scan fj (source) into scan fi (target): Tr^-1 P_i^-1 P_j Tr
                     T = compose(invert_transform(Tr), invert_transform(P[fi]), P[fj], Tr)
-                    self.samples.append(RegistrationSample(
-                        id=f"{seq}/{fj:06d}-{fi:06d}", profile="outdoor",
-                        source_path=velo[j], target_path=velo[i], T_target_source=T,
-                        meta={"sequence": seq, "distance_m": float(d[nxt[0]]), "refined": False},
-                    ))
+                    self.samples.append(
+                        RegistrationSample(
+                            id=f"{seq}/{fj:06d}-{fi:06d}",
+                            profile="outdoor",
+                            source_path=velo[j],
+                            target_path=velo[i],
+                            T_target_source=T,
+                            meta={"sequence": seq, "distance_m": float(d[nxt[0]]), "refined": False},
+                        )
+                    )
                 i = j
 
     def __getitem__(self, k: int) -> RegistrationSample:
@@ -200,8 +210,9 @@ class KittiOdometryPairs(_SampleList):
         src, tgt = s.load()
         S, _ = voxel_downsample(clean_points(src), 0.3)
         T_, _ = voxel_downsample(clean_points(tgt), 0.3)
-        res = point_to_plane_icp(S, T_, s.T_target_source, max_distance=2.0, min_distance=0.3,
-                                 iterations=50, max_source_points=20000)
+        res = point_to_plane_icp(
+            S, T_, s.T_target_source, max_distance=2.0, min_distance=0.3, iterations=50, max_source_points=20000
+        )
         self._cache[s.id] = res.T.tolist()
         if self.cache_file:
             self.cache_file.parent.mkdir(parents=True, exist_ok=True)
@@ -217,8 +228,10 @@ class JsonPairs(_SampleList):
         entries = json.loads(self.path.read_text())
         self.samples = [
             RegistrationSample(
-                id=e["id"], profile=e["profile"],
-                source_path=self.path.parent / e["source"], target_path=self.path.parent / e["target"],
+                id=e["id"],
+                profile=e["profile"],
+                source_path=self.path.parent / e["source"],
+                target_path=self.path.parent / e["target"],
                 T_target_source=np.asarray(e["T_target_source"], dtype=np.float64),
                 meta={k: v for k, v in e.items() if k not in ("source", "target", "T_target_source")},
             )

@@ -91,8 +91,9 @@ def generalisation_sets(profile: str) -> dict[str, dict[str, Any]]:
     return sets
 
 
-def synthetic_cases(profile: str, per_set: int = 10, seed: int = 0, sets: list[str] | None = None,
-                    max_translation: float = 2.0) -> list[SyntheticCase]:
+def synthetic_cases(
+    profile: str, per_set: int = 10, seed: int = 0, sets: list[str] | None = None, max_translation: float = 2.0
+) -> list[SyntheticCase]:
     """``per_set`` cases of every generalisation set of ``profile`` (or of ``sets``)."""
     out = []
     for k, (name, make) in enumerate(sorted(generalisation_sets(profile).items())):
@@ -101,6 +102,7 @@ def synthetic_cases(profile: str, per_set: int = 10, seed: int = 0, sets: list[s
         rng = np.random.default_rng([seed, sum(map(ord, name))])
         for i in range(per_set):
             s = SEED_BASE + 10_000 * k + i
-            out.append(SyntheticCase(f"{name}#{i}", profile, name, s, make,
-                                     random_motion(rng, profile, max_translation)))
+            out.append(
+                SyntheticCase(f"{name}#{i}", profile, name, s, make, random_motion(rng, profile, max_translation))
+            )
     return out

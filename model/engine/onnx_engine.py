@@ -264,7 +264,13 @@ class OnnxEngine:
         ft, ht = target.result()
         # the head file's inputs say which head it is: the decoder takes H, the
         # Procrustes head the points and features (export/onnx_export.py)
-        available = {"source_H": hs, "target_H": ht, "source_points": src, "target_points": tgt,
-                     "source_features": fs, "target_features": ft}
+        available = {
+            "source_H": hs,
+            "target_H": ht,
+            "source_points": src,
+            "target_points": tgt,
+            "source_features": fs,
+            "target_features": ft,
+        }
         q, t = self._head.run(HEAD_OUTPUTS, {name: available[name] for name in self._head_inputs})
         return EngineOutput(q, t, fs, ft)

@@ -88,10 +88,10 @@ def _best_partner(
     for r0 in range(0, len(a), step):
         if check is not None:
             check()
-        S = a[r0:r0 + step] @ b.T  # (rows, m)
+        S = a[r0 : r0 + step] @ b.T  # (rows, m)
         jb = np.argmax(S, axis=1)
-        best[r0:r0 + len(S)] = jb
-        value[r0:r0 + len(S)] = S[np.arange(len(S)), jb]
+        best[r0 : r0 + len(S)] = jb
+        value[r0 : r0 + len(S)] = S[np.arange(len(S)), jb]
     return best, value
 
 
@@ -180,7 +180,7 @@ def _count_inliers(T: np.ndarray, src: np.ndarray, tgt: np.ndarray, thr: float) 
     moved = (src.astype(np.float32) @ Rt).reshape(len(src), M, 3)  # (K, M, 3)
     moved += T[None, :, :3, 3].astype(np.float32)
     moved -= tgt[:, None, :].astype(np.float32)
-    return (np.einsum("kmd,kmd->mk", moved, moved) < thr * thr)
+    return np.einsum("kmd,kmd->mk", moved, moved) < thr * thr
 
 
 def _random_triplets(rng: np.random.Generator, K: int, n: int) -> np.ndarray:
@@ -308,5 +308,8 @@ def correspondence_pose(
     est = consistent_pose(
         source_points[i], target_points[j], inlier_threshold=1.5 * spacing, weights=np.maximum(sim, 1e-3)
     )
-    return est.T, {"n_correspondences": est.n_correspondences, "inlier_ratio": est.inlier_ratio,
-                   "second_inliers": est.second_inliers}
+    return est.T, {
+        "n_correspondences": est.n_correspondences,
+        "inlier_ratio": est.inlier_ratio,
+        "second_inliers": est.second_inliers,
+    }

@@ -35,8 +35,7 @@ from scipy.spatial import cKDTree
 
 from .icp import smallest_eigenvectors
 
-__all__ = ["DIM", "SUPPORT_GRID", "RADIUS", "NEIGHBOURS", "NORMAL_NEIGHBOURS", "keypoint_descriptors",
-           "support_points"]
+__all__ = ["DIM", "SUPPORT_GRID", "RADIUS", "NEIGHBOURS", "NORMAL_NEIGHBOURS", "keypoint_descriptors", "support_points"]
 
 #: support grid, in profile voxels
 SUPPORT_GRID = 3.0
@@ -65,8 +64,9 @@ def _normals(points: np.ndarray, tree: cKDTree, queries: np.ndarray) -> np.ndarr
     return smallest_eigenvectors(np.swapaxes(nb, 1, 2) @ nb)
 
 
-def _histogram(rows: np.ndarray, values: np.ndarray, bins: int, lo: float, hi: float, weight: np.ndarray,
-               m: int) -> np.ndarray:
+def _histogram(
+    rows: np.ndarray, values: np.ndarray, bins: int, lo: float, hi: float, weight: np.ndarray, m: int
+) -> np.ndarray:
     b = np.clip(((values - lo) * (bins / (hi - lo))).astype(np.int64), 0, bins - 1)
     return np.bincount(rows * bins + b, weights=weight, minlength=m * bins).reshape(m, bins)
 
@@ -125,8 +125,11 @@ def keypoint_descriptors(keypoints: np.ndarray, voxels: np.ndarray, voxel_size: 
     rows = np.broadcast_to(np.arange(m)[:, None], ok.shape)
     rb = np.clip((radial * _RADIAL_BINS).astype(np.int64), 0, _RADIAL_BINS - 1)
     hb = np.clip(((h + 1.0) * (_HEIGHT_BINS / 2)).astype(np.int64), 0, _HEIGHT_BINS - 1)
-    spin = np.bincount((rows * (_RADIAL_BINS * _HEIGHT_BINS) + rb * _HEIGHT_BINS + hb).ravel(), weights=w.ravel(),
-                       minlength=m * _RADIAL_BINS * _HEIGHT_BINS).reshape(m, -1)
+    spin = np.bincount(
+        (rows * (_RADIAL_BINS * _HEIGHT_BINS) + rb * _HEIGHT_BINS + hb).ravel(),
+        weights=w.ravel(),
+        minlength=m * _RADIAL_BINS * _HEIGHT_BINS,
+    ).reshape(m, -1)
     bend = _histogram(rows.ravel(), c.ravel(), _ANGLE_BINS, 0.0, 1.0, w.ravel(), m)
     face = _histogram(rows.ravel(), facing.ravel(), _ANGLE_BINS, -1.0, 1.0, w.ravel(), m)
     out[:] = np.sqrt(np.concatenate([spin, bend, face], axis=1))

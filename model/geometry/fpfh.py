@@ -32,7 +32,11 @@ def _bins(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def fpfh(
-    points: np.ndarray, normals: np.ndarray, radius: float, max_neighbours: int = 32, tree: cKDTree | None = None,
+    points: np.ndarray,
+    normals: np.ndarray,
+    radius: float,
+    max_neighbours: int = 32,
+    tree: cKDTree | None = None,
 ) -> np.ndarray:
     """FPFH descriptors (m, 33) float32 of ``points`` (m, 3) with unit ``normals`` (m, 3).
 
@@ -50,7 +54,9 @@ def fpfh(
     keep = np.isfinite(dist) & (dist > 0)  # in radius; coincident points carry no direction
     i, j, dist = row[keep], nb[keep], dist[keep]  # directed pairs p_i -> p_j, (E,)
     # np.take: faster than fancy indexing for these (E, 3) row gathers
-    d = (np.take(P, j, axis=0) - np.take(P, i, axis=0)) / dist[:, None]  # (E, 3) unit directions (float64: the swap below is a near-tie on planes)
+    d = (np.take(P, j, axis=0) - np.take(P, i, axis=0)) / dist[
+        :, None
+    ]  # (E, 3) unit directions (float64: the swap below is a near-tie on planes)
     n = np.asarray(normals, np.float64)
     ni, nj = np.take(n, i, axis=0), np.take(n, j, axis=0)
 
@@ -76,8 +82,9 @@ def fpfh(
     w_pair = (100.0 / np.maximum(count, 1))[io]
     spfh = np.zeros((m, 3 * BINS))
     for part, (vals, lo, hi) in enumerate(((theta, -np.pi, np.pi), (alpha, -1.0, 1.0), (phi, -1.0, 1.0))):
-        spfh[:, part * BINS:(part + 1) * BINS] = np.bincount(
-            io * BINS + _bins(vals[ok], lo, hi), weights=w_pair, minlength=m * BINS).reshape(m, BINS)
+        spfh[:, part * BINS : (part + 1) * BINS] = np.bincount(
+            io * BINS + _bins(vals[ok], lo, hi), weights=w_pair, minlength=m * BINS
+        ).reshape(m, BINS)
 
     # FPFH: own SPFH + normalised 1/d^2-weighted sum of the neighbours' SPFHs
     # the pairs come grouped by i (the query's rows), each (i, j) once: CSR directly,

@@ -130,7 +130,11 @@ def _skew_rotation(w: np.ndarray) -> np.ndarray:
 
 
 def _normal_equations(
-    moved: np.ndarray, index: "TargetIndex", dist: float, scale: float, target_normals: np.ndarray | None,
+    moved: np.ndarray,
+    index: "TargetIndex",
+    dist: float,
+    scale: float,
+    target_normals: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """One Gauss-Newton system of the moved source points (q, 3): (A (6, 6), b (6,),
     matched count), matches within ``dist``, Geman-McClure weights of scale ``scale``."""

@@ -75,10 +75,14 @@ def las_header(data: bytes | bytearray | memoryview) -> LasHeaderInfo:
         with laspy.open(io.BytesIO(raw)) as reader:
             h = reader.header
             return LasHeaderInfo(
-                point_count=int(h.point_count), compressed=bool(h.are_points_compressed),
-                point_format=int(h.point_format.id), version=str(h.version),
-                scales=np.asarray(h.scales, np.float64), offsets=np.asarray(h.offsets, np.float64),
-                mins=np.asarray(h.mins, np.float64), maxs=np.asarray(h.maxs, np.float64),
+                point_count=int(h.point_count),
+                compressed=bool(h.are_points_compressed),
+                point_format=int(h.point_format.id),
+                version=str(h.version),
+                scales=np.asarray(h.scales, np.float64),
+                offsets=np.asarray(h.offsets, np.float64),
+                mins=np.asarray(h.mins, np.float64),
+                maxs=np.asarray(h.maxs, np.float64),
             )
     except PointCloudFormatError:
         raise
@@ -99,8 +103,7 @@ def read_las_xyz(data: bytes | bytearray | memoryview, max_points: int | None = 
     """
     info = las_header(data)
     if max_points is not None and info.point_count > max_points:
-        raise _error(f"the header declares {info.point_count} points, over the limit of {max_points}",
-                     info.compressed)
+        raise _error(f"the header declares {info.point_count} points, over the limit of {max_points}", info.compressed)
     raw = _as_bytes(data)
     try:
         with laspy.open(io.BytesIO(raw)) as reader:
@@ -109,16 +112,20 @@ def read_las_xyz(data: bytes | bytearray | memoryview, max_points: int | None = 
                 # laspy reads what is there; a short body must not pass as a smaller cloud
                 need = h.offset_to_point_data + info.point_count * h.point_format.size
                 if len(raw) < need:
-                    raise _error(f"truncated: the header declares {info.point_count} points "
-                                 f"({need} bytes with the header), the file has {len(raw)} bytes", False)
+                    raise _error(
+                        f"truncated: the header declares {info.point_count} points "
+                        f"({need} bytes with the header), the file has {len(raw)} bytes",
+                        False,
+                    )
             points = reader.read_points(info.point_count)
     except PointCloudFormatError:
         raise
     except (laspy.errors.LaspyException, ValueError, OSError, EOFError, RuntimeError) as exc:
         raise _error(f"corrupt point data: {exc}", info.compressed) from exc
     if len(points) != info.point_count:
-        raise _error(f"truncated: the header declares {info.point_count} points, "
-                     f"the file holds {len(points)}", info.compressed)
+        raise _error(
+            f"truncated: the header declares {info.point_count} points, the file holds {len(points)}", info.compressed
+        )
     xyz = np.empty((len(points), 3), np.float64)
     # laspy's scaled views compute X * scale + offset in float64
     xyz[:, 0], xyz[:, 1], xyz[:, 2] = points.x, points.y, points.z
@@ -130,8 +137,9 @@ def read_las(view: bytes | bytearray | memoryview) -> np.ndarray:
     return read_las_xyz(view).astype(np.float32)
 
 
-def write_las(path, points: np.ndarray, *, compress: bool | None = None, scale: float = 0.001,
-              offset: np.ndarray | None = None) -> None:
+def write_las(
+    path, points: np.ndarray, *, compress: bool | None = None, scale: float = 0.001, offset: np.ndarray | None = None
+) -> None:
     """Write x, y, z (float64 is kept to ``scale`` metres) as LAS 1.4 point format 6.
 
     Args:
@@ -144,8 +152,11 @@ def write_las(path, points: np.ndarray, *, compress: bool | None = None, scale: 
         raise ValueError(f"points must have shape (n, 3), got {pts.shape}")
     header = laspy.LasHeader(point_format=6, version="1.4")
     header.scales = np.full(3, scale)
-    header.offsets = np.floor(pts.min(axis=0)) if offset is None and len(pts) else (
-        np.zeros(3) if offset is None else np.asarray(offset, np.float64))
+    header.offsets = (
+        np.floor(pts.min(axis=0))
+        if offset is None and len(pts)
+        else (np.zeros(3) if offset is None else np.asarray(offset, np.float64))
+    )
     las = laspy.LasData(header)
     las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
     if compress is None:

@@ -67,7 +67,10 @@ class PairMetrics:
 
 
 def fitness_and_rmse(
-    source: np.ndarray, target: np.ndarray, T: np.ndarray, tau: float,
+    source: np.ndarray,
+    target: np.ndarray,
+    T: np.ndarray,
+    tau: float,
     target_tree: cKDTree | None = None,
 ) -> tuple[float, float]:
     """(fitness, inlier RMSE) of pose T: share of source points within tau of the target

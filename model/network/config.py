@@ -40,9 +40,10 @@ class NetworkConfig(BaseModel):
     graph: Literal["knn", "ball"] = Field("knn", description="kNN graph or ball query padded to k")
     radius: float = Field(0.3, gt=0, description="ball-query radius in metres")
     length_scale: float = Field(
-        0.1, gt=0,
+        0.1,
+        gt=0,
         description="metres per unit of local geometry (descriptor, edge invariants, "
-                    "frame guards, coordinate steps); about radius / 3",
+        "frame guards, coordinate steps); about radius / 3",
     )
     coord_scale: float = Field(
         1.0, gt=0, description="metres per unit of the LRFT coordinate channels and the translation"
@@ -61,25 +62,30 @@ class NetworkConfig(BaseModel):
     edge_hidden: int = Field(32, ge=1, description="hidden width of the message MLP phi_m")
     node_hidden: int = Field(32, ge=1, description="hidden width of the node MLP phi_h")
     max_coord_step: float = Field(
-        1.0, gt=0,
+        1.0,
+        gt=0,
         description="bound (in length_scale units) of each frame coefficient of a "
-                    "coordinate update: coefficients are max_coord_step * tanh(.)",
+        "coordinate update: coefficients are max_coord_step * tanh(.)",
     )
     frame_eps: float = Field(
-        1e-6, gt=0,
+        1e-6,
+        gt=0,
         description="eps of the smooth normalisation v / sqrt(|v|^2 + eps) and of smooth "
-                    "norms, in length_scale^2 units",
+        "norms, in length_scale^2 units",
     )
 
     # --- LRFT and similarity (eqs. 7-9) ---------------------------------------------
     rank: int = Field(35, ge=1, description="r, inner rank of LRFT and the regulariser's target rank")
     n_prime: int = Field(128, ge=7, description="N', rows after LRFT (similarity is N' x N')")
     temperature: float = Field(
-        0.05, gt=0,
+        0.05,
+        gt=0,
         description="softmax temperature of the row normalisation of S (cosines in [-1, 1])",
     )
     det_threshold: float = Field(
-        1e-3, ge=0, le=1,
+        1e-3,
+        ge=0,
+        le=1,
         description="rows whose window |det| (in [0, 1]) is below this are zeroed",
     )
     min_rank: int = Field(16, ge=1, description="if fewer rows pass the check, keep all (supplement)")
@@ -89,8 +95,10 @@ class NetworkConfig(BaseModel):
 
     # --- pose heads ---------------------------------------------------------------
     pose_head: Literal["regression", "procrustes"] = Field(
-        "regression", description="head whose pose the exported graph outputs: the paper's decoder or "
-                                  "the equivariant Procrustes head (model.network.procrustes_head)")
+        "regression",
+        description="head whose pose the exported graph outputs: the paper's decoder or "
+        "the equivariant Procrustes head (model.network.procrustes_head)",
+    )
     head_candidates: int = Field(256, ge=3, description="Procrustes head: feature matches kept")
     head_seeds: int = Field(32, ge=1, description="Procrustes head: hypotheses")
     head_inlier_factor: float = Field(1.5, gt=0, description="Procrustes head: inlier threshold / sample spacing")

@@ -43,9 +43,7 @@ class PoseDecoder(nn.Module):
     def __init__(self, in_dim: int = 35, hidden: int = 128, coord_scale: float = 1.0) -> None:
         super().__init__()
         self.coord_scale = coord_scale
-        self.mlp = nn.Sequential(
-            nn.Linear(2 * in_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU()
-        )
+        self.mlp = nn.Sequential(nn.Linear(2 * in_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU())
         self.fc = nn.Linear(2 * hidden, hidden)
         self.out = nn.Linear(hidden, 7)
         nn.init.xavier_uniform_(self.out.weight, gain=1e-2)

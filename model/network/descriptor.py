@@ -96,8 +96,12 @@ def point_invariants_cf(p: Tensor, p_nb: Tensor, centre: Tensor, mask: Tensor | 
     bsz, n, k = p_nb.shape[1], p_nb.shape[2], p_nb.shape[3]
     valid = None if mask is None else mask.permute(2, 0, 1).reshape(k, -1).to(p.dtype)
     out = _point_invariants_slots(
-        tuple(p.reshape(3, -1).unbind(0)), tuple(p_nb.permute(0, 3, 1, 2).reshape(3, k, -1).unbind(0)),
-        tuple(centre.reshape(3, -1).unbind(0)), valid, eps, k,
+        tuple(p.reshape(3, -1).unbind(0)),
+        tuple(p_nb.permute(0, 3, 1, 2).reshape(3, k, -1).unbind(0)),
+        tuple(centre.reshape(3, -1).unbind(0)),
+        valid,
+        eps,
+        k,
     )
     return out.reshape(bsz, n, N_POINT_INVARIANTS)
 
@@ -245,9 +249,7 @@ class SuppliedDescriptor(PointDescriptor):
     def __init__(self, in_dim: int = 33, out_dim: int = 32, hidden: int = 32) -> None:
         super().__init__()
         self.out_dim = out_dim
-        self.mlp = nn.Sequential(
-            nn.LayerNorm(in_dim), nn.Linear(in_dim, hidden), nn.SiLU(), nn.Linear(hidden, out_dim)
-        )
+        self.mlp = nn.Sequential(nn.LayerNorm(in_dim), nn.Linear(in_dim, hidden), nn.SiLU(), nn.Linear(hidden, out_dim))
 
     def forward(
         self,

@@ -170,9 +170,7 @@ class EquivariantGraphLayer(nn.Module):
         # phi_x: 3 frame coefficients + 1 attention logit
         self.coord_head = nn.Linear(channels, 4)
         # phi_h on [h_i, mean_k m_ik]
-        self.node_mlp = nn.Sequential(
-            nn.Linear(2 * channels, node_hidden), nn.SiLU(), nn.Linear(node_hidden, channels)
-        )
+        self.node_mlp = nn.Sequential(nn.Linear(2 * channels, node_hidden), nn.SiLU(), nn.Linear(node_hidden, channels))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:

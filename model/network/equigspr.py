@@ -45,8 +45,14 @@ from .procrustes_head import ProcrustesHead
 from .similarity import SimilarityMatcher
 
 __all__ = [
-    "NetworkOutput", "EncoderOutput", "EquiGSPREncoder", "EquiGSPR", "OnnxWrapper", "OnnxEncoderWrapper",
-    "OnnxHeadWrapper", "count_parameters",
+    "NetworkOutput",
+    "EncoderOutput",
+    "EquiGSPREncoder",
+    "EquiGSPR",
+    "OnnxWrapper",
+    "OnnxEncoderWrapper",
+    "OnnxHeadWrapper",
+    "count_parameters",
 ]
 
 
@@ -133,8 +139,9 @@ class EquiGSPR(nn.Module):
         self.lrft = LowRankFeatureTransform(config.n_points, config.rank, config.n_prime)
         self.matcher = SimilarityMatcher(config.temperature, config.rank, config.det_threshold, config.min_rank)
         self.decoder = PoseDecoder(config.lrft_width, config.decoder_hidden, config.coord_scale)
-        self.procrustes = ProcrustesHead(config.head_candidates, config.head_seeds, config.head_inlier_factor,
-                                         config.head_min_spacing)
+        self.procrustes = ProcrustesHead(
+            config.head_candidates, config.head_seeds, config.head_inlier_factor, config.head_min_spacing
+        )
 
     def forward(
         self,

@@ -98,9 +98,7 @@ def neighbourhood_centre(x: Tensor, x_nb: Tensor, mask: Tensor | None) -> Tensor
     return (x + (x_nb * w).sum(2)) / (1.0 + w.sum(2))
 
 
-def edge_frames(
-    x: Tensor, x_nb: Tensor, centre: Tensor, eps: float
-) -> tuple[Tensor, Tensor, Tensor]:
+def edge_frames(x: Tensor, x_nb: Tensor, centre: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:
     """The frame (a, b, c) of every edge (i, k).
 
     Args:

@@ -169,9 +169,7 @@ def _pad_candidates(ya: Tensor, order: Tensor, groups: int) -> tuple[Tensor, Ten
     return ya, torch.cat([order, order.new_zeros(pad)])
 
 
-def _nearest_others(
-    x: Tensor, k: int, ordered: bool = True, ceiling: float | None = None
-) -> tuple[Tensor, Tensor]:
+def _nearest_others(x: Tensor, k: int, ordered: bool = True, ceiling: float | None = None) -> tuple[Tensor, Tensor]:
     """(idx (B, N, k) long, sq. distances (B, N, k)) of the k nearest points j != i.
 
     Self is excluded by index, so a duplicate of i at distance 0 is a neighbour while i

@@ -107,7 +107,9 @@ def _sample_spacing(x: Tensor, floor: float, stride: int = 4) -> Tensor:
     q = x[:, ::stride]  # (B, Q, 3)
     sq_q, sq = (q * q).sum(-1), (x * x).sum(-1)
     d2 = sq_q.unsqueeze(-1) + sq.unsqueeze(-2) - 2.0 * q @ x.transpose(-1, -2)  # (B, Q, N)
-    self_hit = (torch.arange(q.shape[1], device=x.device) * stride).unsqueeze(-1) == torch.arange(x.shape[1], device=x.device)
+    self_hit = (torch.arange(q.shape[1], device=x.device) * stride).unsqueeze(-1) == torch.arange(
+        x.shape[1], device=x.device
+    )
     d2 = torch.where(self_hit, torch.finfo(x.dtype).max, d2)
     nn_d2 = d2.clamp_min(0.0).amin(dim=-1)  # (B, Q)
     valid = (nn_d2 > (1e-6 * floor) ** 2).to(x.dtype)
@@ -129,8 +131,15 @@ class ProcrustesHead(nn.Module):
     Shapes: see the module docstring.
     """
 
-    def __init__(self, candidates: int = 256, seeds: int = 32, inlier_factor: float = 1.5,
-                 min_spacing: float = 0.05, refine: int = 3, squarings: int = 10) -> None:
+    def __init__(
+        self,
+        candidates: int = 256,
+        seeds: int = 32,
+        inlier_factor: float = 1.5,
+        min_spacing: float = 0.05,
+        refine: int = 3,
+        squarings: int = 10,
+    ) -> None:
         super().__init__()
         if seeds > candidates:
             raise ValueError(f"seeds={seeds} must be <= candidates={candidates}")

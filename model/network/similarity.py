@@ -152,7 +152,9 @@ class SimilarityMatcher(nn.Module):
     Shapes: forward(hs (B, N', C), ht (B, N', C)) -> SimilarityOutput.
     """
 
-    def __init__(self, temperature: float = 0.05, rank: int = 35, det_threshold: float = 1e-3, min_rank: int = 16) -> None:
+    def __init__(
+        self, temperature: float = 0.05, rank: int = 35, det_threshold: float = 1e-3, min_rank: int = 16
+    ) -> None:
         super().__init__()
         self.temperature = temperature
         self.rank = rank

@@ -32,8 +32,16 @@ from .errors import LowFitnessError
 if TYPE_CHECKING:
     from .pair_cache import PairCache
 
-__all__ = ["Ambiguity", "score", "confirms", "poses_apart", "ambiguity", "check_fitness", "check_overlap",
-           "nearest_rigid"]
+__all__ = [
+    "Ambiguity",
+    "score",
+    "confirms",
+    "poses_apart",
+    "ambiguity",
+    "check_fitness",
+    "check_overlap",
+    "nearest_rigid",
+]
 
 
 @dataclass(frozen=True)

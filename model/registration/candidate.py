@@ -52,5 +52,6 @@ class Candidate:
 def no_pose(chosen: str, refine_ms: float = 0.0, ambiguity: Ambiguity | None = None) -> Candidate:
     """A candidate without a pose (NaN), e.g. a refusal for ambiguity."""
     nan = np.full((4, 4), np.nan)
-    return Candidate(nan, chosen, T_refined=nan if ambiguity is not None else None, refine_ms=refine_ms,
-                     ambiguity=ambiguity)
+    return Candidate(
+        nan, chosen, T_refined=nan if ambiguity is not None else None, refine_ms=refine_ms, ambiguity=ambiguity
+    )

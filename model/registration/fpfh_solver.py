@@ -175,7 +175,13 @@ def fpfh_pose(pair: PreparedPair, cache: PairCache, config: FpfhConfig) -> Candi
     check()
     # centroids of two independent grids: true partners lie up to about a cell apart,
     # plus the noise of the centroids
-    est = consistent_pose(S[i], T[j], inlier_threshold=2.25 * grid, weights=np.maximum(sim, 1e-3), n_seeds=128,
-                          n_random=512)
-    return Candidate(est.T, "fpfh", n_correspondences=est.n_correspondences, inlier_ratio=est.inlier_ratio,
-                     second_inliers=est.second_inliers)
+    est = consistent_pose(
+        S[i], T[j], inlier_threshold=2.25 * grid, weights=np.maximum(sim, 1e-3), n_seeds=128, n_random=512
+    )
+    return Candidate(
+        est.T,
+        "fpfh",
+        n_correspondences=est.n_correspondences,
+        inlier_ratio=est.inlier_ratio,
+        second_inliers=est.second_inliers,
+    )

@@ -75,7 +75,16 @@ from .verification import verify as verify_pose
 from .verification import winner_of
 from .worker_pool import Submit, geometry_pool, submitter
 
-__all__ = ["Options", "CloudInputs", "Prepared", "RegistrationResult", "Pipeline", "register", "survey_pair", "PairSurvey"]
+__all__ = [
+    "Options",
+    "CloudInputs",
+    "Prepared",
+    "RegistrationResult",
+    "Pipeline",
+    "register",
+    "survey_pair",
+    "PairSurvey",
+]
 
 log = logging.getLogger("equigspr.pipeline")
 _NUMERICAL = (ValueError, FloatingPointError, np.linalg.LinAlgError)
@@ -98,7 +107,9 @@ def _profile(profile: Profile | str) -> Profile:
     try:
         return PROFILES[profile]
     except KeyError:
-        raise InvalidOptionError(f"unknown profile {profile!r}; expected one of {sorted(PROFILES)}", "profile") from None
+        raise InvalidOptionError(
+            f"unknown profile {profile!r}; expected one of {sorted(PROFILES)}", "profile"
+        ) from None
 
 
 class Pipeline:
@@ -152,8 +163,12 @@ class Pipeline:
 
     # -- prepare ------------------------------------------------------------------------
     def prepare_cloud(
-        self, points: np.ndarray, origin: np.ndarray | None = None, field: str = "source",
-        deadline: Deadline | None = None, frame_origin: np.ndarray | None = None,
+        self,
+        points: np.ndarray,
+        origin: np.ndarray | None = None,
+        field: str = "source",
+        deadline: Deadline | None = None,
+        frame_origin: np.ndarray | None = None,
     ) -> CloudInputs:
         """Preprocess one cloud in its local frame, refuse a degenerate one, and describe
         its N points when the model takes descriptors.
@@ -225,8 +240,11 @@ class Pipeline:
             tgt, tgt_error = self.prepare_cloud(target, target_origin, fields[1], deadline, ft), None
         except RegistrationError as exc:
             tgt, tgt_error = None, exc
-        src = pending.result() if pending is not None else self.prepare_cloud(
-            source, source_origin, fields[0], deadline, fs)
+        src = (
+            pending.result()
+            if pending is not None
+            else self.prepare_cloud(source, source_origin, fields[0], deadline, fs)
+        )
         if tgt_error is not None:
             raise tgt_error
         assert tgt is not None
@@ -330,12 +348,19 @@ class Pipeline:
         cfg = self.config.guess
         rot, dist = deviation(T, pair.to_local(options.initial_guess), pair.source.local_centroid)
         if not options.global_search:
-            check_gate(rot, dist, options.max_deviation_deg or cfg.max_deviation_deg,
-                       options.max_deviation_m or cfg.max_deviation_m)
+            check_gate(
+                rot,
+                dist,
+                options.max_deviation_deg or cfg.max_deviation_deg,
+                options.max_deviation_m or cfg.max_deviation_m,
+            )
         return GuessCheck(rot, dist, verified)
 
     def finish_from_guess(
-        self, prepared: Prepared | PreparedPair, options: Options, submit: Submit | None = None,
+        self,
+        prepared: Prepared | PreparedPair,
+        options: Options,
+        submit: Submit | None = None,
         cache: PairCache | None = None,
     ) -> RegistrationResult | None:
         """The fast path of an initial guess (``guess``): ICP from it, no network, no solver.
@@ -360,20 +385,36 @@ class Pipeline:
         max_deg = options.max_deviation_deg or cfg.max_deviation_deg
         max_m = options.max_deviation_m or cfg.max_deviation_m
         if not refined or fitness < cfg.accept_fitness or rot > max_deg or dist > max_m:
-            log.info("initial guess did not verify", extra={"fitness": fitness, "rotation_deg": rot, "distance_m": dist})
+            log.info(
+                "initial guess did not verify", extra={"fitness": fitness, "rotation_deg": rot, "distance_m": dist}
+            )
             return None
         t2 = time.perf_counter()
         reporting = self.config.verification.model_copy(update={"refuse": False})
         confidence, cues = verify_pose(pair, T, start, cache.target_index, origins, reporting)
         t3 = time.perf_counter()
         info = self.information(pair, T, cache)
-        timings = {"solve": 0.0, "refine": (t1 - t0) * 1e3, "score": (t2 - t1) * 1e3, "verify": (t3 - t2) * 1e3,
-                   "information": (time.perf_counter() - t3) * 1e3}
+        timings = {
+            "solve": 0.0,
+            "refine": (t1 - t0) * 1e3,
+            "score": (t2 - t1) * 1e3,
+            "verify": (t3 - t2) * 1e3,
+            "information": (time.perf_counter() - t3) * 1e3,
+        }
         return RegistrationResult(
-            T_target_source=pair.from_local(T), fitness=float(fitness), inlier_rmse=float(rmse),
-            solver=options.solver or default_solver(self.profile.name), candidate="initial_guess", refined=True,
-            profile=self.profile.name, timings_ms=timings, confidence=float(confidence), winner="initial_guess",
-            cues=cues, information=info.information, covariance=info.covariance,
+            T_target_source=pair.from_local(T),
+            fitness=float(fitness),
+            inlier_rmse=float(rmse),
+            solver=options.solver or default_solver(self.profile.name),
+            candidate="initial_guess",
+            refined=True,
+            profile=self.profile.name,
+            timings_ms=timings,
+            confidence=float(confidence),
+            winner="initial_guess",
+            cues=cues,
+            information=info.information,
+            covariance=info.covariance,
             guess=GuessCheck(rot, dist, True),
         )
 
@@ -412,7 +453,9 @@ class Pipeline:
             raise SolverFailedError(f"the {solver} solver found no valid pose for this pair")
         return nearest_rigid(candidate.T)
 
-    def refine(self, pair: PreparedPair, T: np.ndarray, candidate: Candidate, cache: PairCache) -> tuple[np.ndarray, bool]:
+    def refine(
+        self, pair: PreparedPair, T: np.ndarray, candidate: Candidate, cache: PairCache
+    ) -> tuple[np.ndarray, bool]:
         """(pose, refined): ICP from ``T``, or the solver's refined pose; ``T`` itself
         (refined False) where ICP fails or diverges."""
         cache.deadline.check("refine")
@@ -480,18 +523,30 @@ def register(
     t0 = time.perf_counter()  # the survey counts as preprocessing
     survey = survey_pair(source, target, named)
     prof = profile if isinstance(profile, Profile) else _profile(survey.profile)
-    options = Options(solver or default_solver(prof.name), refine_pose, min_fitness, deadline or Deadline(),
-                      initial_guess, max_deviation_deg, max_deviation_m, global_search)
+    options = Options(
+        solver or default_solver(prof.name),
+        refine_pose,
+        min_fitness,
+        deadline or Deadline(),
+        initial_guess,
+        max_deviation_deg,
+        max_deviation_m,
+        global_search,
+    )
     get_solver(options.solver)  # an unknown solver fails before any work
     info = getattr(engine, "info", None)
     if isinstance(info, ModelInfo) and n_points is None:
-        pipe = Pipeline.for_model(prof.name, info, config) if not isinstance(profile, Profile) else Pipeline(
-            prof, config, info.n_points, info.needs_descriptors)
+        pipe = (
+            Pipeline.for_model(prof.name, info, config)
+            if not isinstance(profile, Profile)
+            else Pipeline(prof, config, info.n_points, info.needs_descriptors)
+        )
     else:
         pipe = Pipeline(prof, config, n_points or N_POINTS, needs_descriptors(engine))
     submit = submitter(geometry_pool())
-    prepared = pipe.prepare(source, target, source_origin, target_origin, deadline=options.deadline, submit=submit,
-                            frame=survey.frame)
+    prepared = pipe.prepare(
+        source, target, source_origin, target_origin, deadline=options.deadline, submit=submit, frame=survey.frame
+    )
     t1 = time.perf_counter()
     cache = PairCache(prepared.pair, submit, options.deadline)  # shared by the guess's path and the solver's
     res = pipe.finish_from_guess(prepared, options, submit, cache)
@@ -502,6 +557,10 @@ def register(
         options.deadline.check("inference")
         infer_ms = (time.perf_counter() - t_infer) * 1e3
         res = pipe.finish(prepared, outputs, options, submit, cache)
-    timings = {"preprocess": (t1 - t0) * 1e3, "inference": infer_ms, **res.timings_ms,
-               "total": (time.perf_counter() - t0) * 1e3}
+    timings = {
+        "preprocess": (t1 - t0) * 1e3,
+        "inference": infer_ms,
+        **res.timings_ms,
+        "total": (time.perf_counter() - t0) * 1e3,
+    }
     return dataclasses.replace(res, timings_ms=timings)

@@ -94,8 +94,9 @@ def correspondence(pair: PreparedPair, out: EngineOutput, cache: PairCache, conf
         pair.profile.voxel_size,
         cache.source_spacing,
     )
-    return Candidate(T, "correspondence", info["n_correspondences"], info["inlier_ratio"],
-                     second_inliers=info["second_inliers"])
+    return Candidate(
+        T, "correspondence", info["n_correspondences"], info["inlier_ratio"], second_inliers=info["second_inliers"]
+    )
 
 
 @_register("auto", uses="features")
@@ -136,9 +137,13 @@ def hybrid(pair: PreparedPair, out: EngineOutput, cache: PairCache, config: Regi
     best = max(candidates, key=lambda c: c.fitness_refined)
     for other in candidates:
         if other is not best:
-            amb = ambiguity(pair.profile, (best.chosen, best.T_refined, best.fitness_refined),
-                            (other.chosen, other.T_refined, other.fitness_refined), pair.source.local_centroid,
-                            config.acceptance)
+            amb = ambiguity(
+                pair.profile,
+                (best.chosen, best.T_refined, best.fitness_refined),
+                (other.chosen, other.T_refined, other.fitness_refined),
+                pair.source.local_centroid,
+                config.acceptance,
+            )
             if amb is not None:
                 return no_pose("hybrid", refine_ms, amb)
     others = tuple(float(c.fitness_refined) for c in candidates if c is not best)

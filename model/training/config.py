@@ -29,8 +29,10 @@ class TrainConfig(BaseSettings):
     data_root: Path | None = None
     cache_dir: Path = Path("runs/cache")
     pool_dir: Path | None = Field(
-        None, description="directory of grown synthetic shards (python -m model.training.pool); "
-                          "when set, training reads every 'train' shard there instead of building train_pairs")
+        None,
+        description="directory of grown synthetic shards (python -m model.training.pool); "
+        "when set, training reads every 'train' shard there instead of building train_pairs",
+    )
     pool_reload_every: int = Field(500, ge=1, description="steps between rereads of pool_dir (new shards join)")
     train_pairs: int = Field(2000, ge=1, description="synthetic pairs in the training pool")
     val_pairs: int = Field(64, ge=1, description="synthetic pairs held out (other seeds)")
@@ -49,16 +51,23 @@ class TrainConfig(BaseSettings):
     # loss: the paper's L_rot + L_trans + beta L_reg, plus an optional feature-matching
     # term on the per-point invariant features (InfoNCE over ground-truth partners)
     beta: float = 0.05
-    trans_weight: float = Field(1.0, description="weight of L_trans; outdoor uses 0.01, i.e. the squared error in units of 10 m, so metres-scale offsets do not drown the other terms")
+    trans_weight: float = Field(
+        1.0,
+        description="weight of L_trans; outdoor uses 0.01, i.e. the squared error in units of 10 m, so metres-scale offsets do not drown the other terms",
+    )
     feature_weight: float = Field(1.0, ge=0, description="0 trains the paper's loss alone")
     detach_regression: bool = Field(
-        False, description="train the paper's pose decoder on the encoder's output without letting its loss "
-                           "flow back into the encoder (the feature term alone shapes the features)")
+        False,
+        description="train the paper's pose decoder on the encoder's output without letting its loss "
+        "flow back into the encoder (the feature term alone shapes the features)",
+    )
     feature_temperature: float = 0.07
     match_radius_factor: float = Field(1.5, description="partners within factor * max(voxel, spacing)")
     objective: Literal["exact", "radius"] = Field(
-        "exact", description="feature term: InfoNCE on the nearest partner ('exact') or multi-positive "
-                             "InfoNCE with every target point within the partner radius ('radius')")
+        "exact",
+        description="feature term: InfoNCE on the nearest partner ('exact') or multi-positive "
+        "InfoNCE with every target point within the partner radius ('radius')",
+    )
     safe_factor: float = Field(2.0, ge=1.0, description="radius objective: negatives lie beyond this x the radius")
 
     # augmentation (applied on the fly in the canonical frame)

@@ -49,8 +49,12 @@ def _rotations(rng: np.random.Generator, n: int, mode: str, max_tilt_deg: float)
 
 
 def augment_batch(
-    pool: PairPool, idx: np.ndarray, rng: np.random.Generator, mode: str,
-    max_tilt_deg: float = 5.0, jitter_m: float = 0.0,
+    pool: PairPool,
+    idx: np.ndarray,
+    rng: np.random.Generator,
+    mode: str,
+    max_tilt_deg: float = 5.0,
+    jitter_m: float = 0.0,
 ) -> Batch:
     """The entries ``idx`` of ``pool``, each cloud rotated at random (see module doc)."""
     B = len(idx)
@@ -68,5 +72,12 @@ def augment_batch(
     cs, ct = src.mean(axis=1, keepdims=True), tgt.mean(axis=1, keepdims=True)
     src, tgt = src - cs, tgt - ct
     T[:, :3, 3] += np.einsum("bij,bj->bi", T[:, :3, :3], cs[:, 0]) - ct[:, 0]
-    return Batch(src.astype(np.float32), tgt.astype(np.float32), T, pool.labels[idx], pool.radius[idx],
-                 pool.source_desc[idx].astype(np.float32), pool.target_desc[idx].astype(np.float32))
+    return Batch(
+        src.astype(np.float32),
+        tgt.astype(np.float32),
+        T,
+        pool.labels[idx],
+        pool.radius[idx],
+        pool.source_desc[idx].astype(np.float32),
+        pool.target_desc[idx].astype(np.float32),
+    )

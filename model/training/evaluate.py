@@ -58,14 +58,19 @@ class TorchEngine:
         if threads:
             torch.set_num_threads(threads)
 
-    def __call__(self, source_points: np.ndarray, target_points: np.ndarray,
-                 source_descriptors: np.ndarray | None = None,
-                 target_descriptors: np.ndarray | None = None) -> EngineOutput:
+    def __call__(
+        self,
+        source_points: np.ndarray,
+        target_points: np.ndarray,
+        source_descriptors: np.ndarray | None = None,
+        target_descriptors: np.ndarray | None = None,
+    ) -> EngineOutput:
         t = lambda a: None if a is None else self.torch.from_numpy(np.ascontiguousarray(a, np.float32))  # noqa: E731
         with self.torch.no_grad():
             o = self.net(t(source_points), t(target_points), t(source_descriptors), t(target_descriptors))
-        return EngineOutput(o.quaternion.numpy(), o.translation.numpy(),
-                            o.source_features.numpy(), o.target_features.numpy())
+        return EngineOutput(
+            o.quaternion.numpy(), o.translation.numpy(), o.source_features.numpy(), o.target_features.numpy()
+        )
 
 
 def pipeline_for(profile: str, engine) -> Pipeline:
@@ -103,10 +108,30 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
         except RegistrationError as exc:  # refused before the network (e.g. degenerate_geometry): no method answers
             ms = (time.perf_counter() - t0) * 1e3
             nan = float("nan")
-            rows += [{"case": case.id, "profile": case.profile, "method": method, "re_deg": nan, "te_m": nan,
-                      "success": False, "rmse_m": nan, "precision": 0.0, "recall": 0.0, "f1": 0.0,
-                      "n_gt_correspondences": 0, "fitness": nan, "time_ms": ms, "network_ms": 0.0, "solve_ms": 0.0,
-                      "icp_ms": 0.0, "candidate": "", "scale": scale, "refused": exc.code} for method in methods]
+            rows += [
+                {
+                    "case": case.id,
+                    "profile": case.profile,
+                    "method": method,
+                    "re_deg": nan,
+                    "te_m": nan,
+                    "success": False,
+                    "rmse_m": nan,
+                    "precision": 0.0,
+                    "recall": 0.0,
+                    "f1": 0.0,
+                    "n_gt_correspondences": 0,
+                    "fitness": nan,
+                    "time_ms": ms,
+                    "network_ms": 0.0,
+                    "solve_ms": 0.0,
+                    "icp_ms": 0.0,
+                    "candidate": "",
+                    "scale": scale,
+                    "refused": exc.code,
+                }
+                for method in methods
+            ]
             continue
         t1 = time.perf_counter()
         out = pipe.infer(engines[scale], prepared)
@@ -125,18 +150,28 @@ def evaluate_cases(cases: list[Case], engines: dict, methods=METHODS, progress: 
                 m, fit = _refused(case.T_target_source, pair, prof, tree), float("nan")
                 solve_ms, icp_ms, candidate = (time.perf_counter() - t3) * 1e3, 0.0, ""
             else:
-                m = evaluate_pair(res.T_target_source, case.T_target_source, pair.source.voxels, pair.target.voxels,
-                                  prof, tree)
+                m = evaluate_pair(
+                    res.T_target_source, case.T_target_source, pair.source.voxels, pair.target.voxels, prof, tree
+                )
                 fit = res.fitness  # the service's fitness (<= 5000 source voxels)
                 # ICP inside a solver (hybrid) counts as ICP, not as solving
                 solve_ms, icp_ms = res.timings_ms["solve"], res.timings_ms["refine"]
                 candidate = res.candidate
-            rows.append({
-                "case": case.id, "profile": case.profile, "method": method, **m.as_dict(), "fitness": fit,
-                "time_ms": (t2 - t0) * 1e3 + solve_ms + icp_ms,
-                "network_ms": (t2 - t1) * 1e3, "solve_ms": solve_ms, "icp_ms": icp_ms, "candidate": candidate,
-                "scale": scale,
-            })
+            rows.append(
+                {
+                    "case": case.id,
+                    "profile": case.profile,
+                    "method": method,
+                    **m.as_dict(),
+                    "fitness": fit,
+                    "time_ms": (t2 - t0) * 1e3 + solve_ms + icp_ms,
+                    "network_ms": (t2 - t1) * 1e3,
+                    "solve_ms": solve_ms,
+                    "icp_ms": icp_ms,
+                    "candidate": candidate,
+                    "scale": scale,
+                }
+            )
     return rows
 
 
@@ -155,8 +190,9 @@ def _refused(T_gt: np.ndarray, pair, prof, tree: cKDTree) -> PairMetrics:
     (F1 0), and the case's ground-truth correspondence count."""
     n_gt = evaluate_pair(T_gt, T_gt, pair.source.voxels, pair.target.voxels, prof, tree).n_gt_correspondences
     nan = float("nan")
-    return PairMetrics(re_deg=nan, te_m=nan, success=False, rmse_m=nan, precision=0.0, recall=0.0, f1=0.0,
-                       n_gt_correspondences=n_gt)
+    return PairMetrics(
+        re_deg=nan, te_m=nan, success=False, rmse_m=nan, precision=0.0, recall=0.0, f1=0.0, n_gt_correspondences=n_gt
+    )
 
 
 def summarise(rows: list[dict], group: str = "") -> list[dict]:
@@ -166,20 +202,28 @@ def summarise(rows: list[dict], group: str = "") -> list[dict]:
     out = []
     for (profile, method), rs in sorted(by.items()):
         ok = [r for r in rs if r["success"]]
-        out.append({
-            "set": group, "profile": profile, "method": method, "cases": len(rs),
-            "RE_deg": float(np.mean([r["re_deg"] for r in ok])) if ok else float("nan"),
-            "TE_cm": float(np.mean([r["te_m"] for r in ok]) * 100) if ok else float("nan"),
-            "RR": float(np.mean([r["success"] for r in rs])),
-            "F1": float(np.mean([r["f1"] for r in rs])),
-            "time_ms": float(np.median([r["time_ms"] for r in rs])),
-            "time_p90_ms": float(np.percentile([r["time_ms"] for r in rs], 90)),
-            # the issue's budget: network plus solver (preprocessing and ICP excluded)
-            **_net_solve(rs),
-            # share of the cases answered by the classical candidate (hybrid's fallback)
-            "fpfh_share": (float(np.mean([r.get("candidate") == "fpfh" for r in rs]))
-                           if all("candidate" in r for r in rs) else float("nan")),
-        })
+        out.append(
+            {
+                "set": group,
+                "profile": profile,
+                "method": method,
+                "cases": len(rs),
+                "RE_deg": float(np.mean([r["re_deg"] for r in ok])) if ok else float("nan"),
+                "TE_cm": float(np.mean([r["te_m"] for r in ok]) * 100) if ok else float("nan"),
+                "RR": float(np.mean([r["success"] for r in rs])),
+                "F1": float(np.mean([r["f1"] for r in rs])),
+                "time_ms": float(np.median([r["time_ms"] for r in rs])),
+                "time_p90_ms": float(np.percentile([r["time_ms"] for r in rs], 90)),
+                # the issue's budget: network plus solver (preprocessing and ICP excluded)
+                **_net_solve(rs),
+                # share of the cases answered by the classical candidate (hybrid's fallback)
+                "fpfh_share": (
+                    float(np.mean([r.get("candidate") == "fpfh" for r in rs]))
+                    if all("candidate" in r for r in rs)
+                    else float("nan")
+                ),
+            }
+        )
     return out
 
 
@@ -203,10 +247,17 @@ def fitness_separation(rows: list[dict]) -> list[dict]:
         ok = [r["fitness"] for r in rs if r["success"]]
         bad = [r["fitness"] for r in rs if not r["success"] and np.isfinite(r["fitness"])]
         refused = sum(not np.isfinite(r["fitness"]) for r in rs)  # no pose returned: nothing to score
-        out.append({"profile": profile, "method": method, "successes": len(ok), "failures": len(bad),
-                    "refused": refused,
-                    "min_fitness_success": min(ok) if ok else float("nan"),
-                    "max_fitness_failure": max(bad) if bad else float("nan")})
+        out.append(
+            {
+                "profile": profile,
+                "method": method,
+                "successes": len(ok),
+                "failures": len(bad),
+                "refused": refused,
+                "min_fitness_success": min(ok) if ok else float("nan"),
+                "max_fitness_failure": max(bad) if bad else float("nan"),
+            }
+        )
     return out
 
 
@@ -214,15 +265,19 @@ def markdown_table(summary: list[dict]) -> str:
     def ms(v: float | None) -> str:
         return "-" if v is None or v != v else f"{v:.0f}"
 
-    lines = ["| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time p50 / p90 (ms) "
-             "| network + solver p50 / p90 (ms) | FPFH pose (%) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| set | profile | method | cases | RE (deg) | TE (cm) | RR (%) | F1 (%) | time p50 / p90 (ms) "
+        "| network + solver p50 / p90 (ms) | FPFH pose (%) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for s in summary:
-        lines.append(f"| {s['set']} | {s['profile']} | {s['method']} | {s['cases']} | {s['RE_deg']:.2f} | "
-                     f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | "
-                     f"{ms(s['time_ms'])} / {ms(s.get('time_p90_ms'))} | "
-                     f"{ms(s.get('net_solve_ms'))} / {ms(s.get('net_solve_p90_ms'))} | "
-                     f"{ms(100 * s.get('fpfh_share', float('nan')))} |")
+        lines.append(
+            f"| {s['set']} | {s['profile']} | {s['method']} | {s['cases']} | {s['RE_deg']:.2f} | "
+            f"{s['TE_cm']:.1f} | {100 * s['RR']:.1f} | {100 * s['F1']:.1f} | "
+            f"{ms(s['time_ms'])} / {ms(s.get('time_p90_ms'))} | "
+            f"{ms(s.get('net_solve_ms'))} / {ms(s.get('net_solve_p90_ms'))} | "
+            f"{ms(100 * s.get('fpfh_share', float('nan')))} |"
+        )
     return "\n".join(lines)
 
 
@@ -282,7 +337,9 @@ def main(args: argparse.Namespace) -> int:
             f"`{args.pairs.name}`, each under {args.motions} known random rigid motions of the source, the first "
             "being the identity; `model.data.cases`). RE and TE are averaged over the successful cases, F1 over all "
             "(definitions in `model/geometry/metrics.py`); time is the median per pair: preprocessing, network, "
-            "solver and ICP where named, on this machine's CPU.\n\n" + table + "\n"
+            "solver and ICP where named, on this machine's CPU.\n\n"
+            + table
+            + "\n"
             + "\n## Fitness of successes and failures\n\nThe service returns `fitness` (share of source voxels, at most 5000 of them evenly strided, "
             "with a target voxel within tau after alignment). Where the lowest fitness of a success is above the "
             "highest fitness of a failure, a threshold between them rejects every wrong pose here.\n\n"
@@ -290,23 +347,37 @@ def main(args: argparse.Namespace) -> int:
             "failures; here they are not among the failures, which all returned a pose.\n\n"
             "| profile | method | successes | failures | refused | min fitness of a success | max fitness of a failure |\n"
             "|---|---|---|---|---|---|---|\n"
-            + "".join(f"| {f['profile']} | {f['method']} | {f['successes']} | {f['failures']} | {f['refused']} | "
-                      f"{f['min_fitness_success']:.3f} | {f['max_fitness_failure']:.3f} |\n"
-                      for f in fitness_separation(rows))
-            + ("" if not synthetic_table else
-               f"\n## Generalisation: synthetic cases the training never saw\n\n{args.synthetic} cases per set "
-               "(`model/data/synthetic_cases.py`): sensors of the heldout split (never drawn in training), indoor "
-               "fragments overlapping by 25-40 %, outdoor scans 10-15 m apart with any heading change, and each "
-               "scene type, each pair under a random rigid motion. Seeds start at 50,000,000, far from every "
-               "training seed.\n\n" + synthetic_table + "\n")
+            + "".join(
+                f"| {f['profile']} | {f['method']} | {f['successes']} | {f['failures']} | {f['refused']} | "
+                f"{f['min_fitness_success']:.3f} | {f['max_fitness_failure']:.3f} |\n"
+                for f in fitness_separation(rows)
+            )
+            + (
+                ""
+                if not synthetic_table
+                else f"\n## Generalisation: synthetic cases the training never saw\n\n{args.synthetic} cases per set "
+                "(`model/data/synthetic_cases.py`): sensors of the heldout split (never drawn in training), indoor "
+                "fragments overlapping by 25-40 %, outdoor scans 10-15 m apart with any heading change, and each "
+                "scene type, each pair under a random rigid motion. Seeds start at 50,000,000, far from every "
+                "training seed.\n\n" + synthetic_table + "\n"
+            )
             + f"\nLoad average when the run ended: {os.getloadavg()[0]:.2f} ({os.cpu_count()} CPUs).\n"
-            + (f"\n{NOTES_MARKER}{notes}" if notes else ""))
+            + (f"\n{NOTES_MARKER}{notes}" if notes else "")
+        )
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items() if k != "func"},
-                                   "summary": summary, "synthetic_summary": synthetic_summary, "rows": rows},
-                                  indent=1))
+        out.write_text(
+            json.dumps(
+                {
+                    "args": {k: str(v) for k, v in vars(args).items() if k != "func"},
+                    "summary": summary,
+                    "synthetic_summary": synthetic_summary,
+                    "rows": rows,
+                },
+                indent=1,
+            )
+        )
     return 0
 
 
@@ -323,8 +394,14 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--markdown", type=Path, help="write the table and the command to this markdown file")
     ap.add_argument("--peer", type=Path, action="append", help="JSON of benchmarks/open3d_peer.py to add to the table")
     ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--synthetic", type=int, default=0, metavar="N",
-                    help="also N cases of every generalisation set (model.data.synthetic_cases: heldout sensors, "
-                         "low overlap, long baselines, each scene type), in their own table")
-    ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
-                    help="methods to run (default: all)")
+    ap.add_argument(
+        "--synthetic",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also N cases of every generalisation set (model.data.synthetic_cases: heldout sensors, "
+        "low overlap, long baselines, each scene type), in their own table",
+    )
+    ap.add_argument(
+        "--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods to run (default: all)"
+    )

@@ -38,8 +38,19 @@ from model.geometry import descriptors
 from model.geometry.preprocess import N_POINTS, TooFewPointsError, prepare_pair
 from model.geometry.profiles import get_profile
 
-__all__ = ["POOL_VERSION", "RawPair", "PairPool", "partner_labels", "sample_spacing", "prepare_entries",
-           "build_pool", "grow_pool", "load_pool", "shard_key", "version_key"]
+__all__ = [
+    "POOL_VERSION",
+    "RawPair",
+    "PairPool",
+    "partner_labels",
+    "sample_spacing",
+    "prepare_entries",
+    "build_pool",
+    "grow_pool",
+    "load_pool",
+    "shard_key",
+    "version_key",
+]
 
 #: part of every shard key: 3 since entries carry descriptors and the positive radius
 POOL_VERSION = 3
@@ -114,9 +125,17 @@ def prepare_entries(raw: RawPair, profile: str, seeds: Iterable[int], radius_fac
         radius = radius_factor * max(prof.voxel_size, sample_spacing(pair.source.points))
         ds = descriptors.keypoint_descriptors(pair.source.caller_points, pair.source.voxels, prof.voxel_size)
         dt = descriptors.keypoint_descriptors(pair.target.caller_points, pair.target.voxels, prof.voxel_size)
-        out.append((pair.source.points, pair.target.points, Tc,
-                    partner_labels(pair.source.points, pair.target.points, Tc, radius), np.float32(radius),
-                    ds.astype(np.float16), dt.astype(np.float16)))
+        out.append(
+            (
+                pair.source.points,
+                pair.target.points,
+                Tc,
+                partner_labels(pair.source.points, pair.target.points, Tc, radius),
+                np.float32(radius),
+                ds.astype(np.float16),
+                dt.astype(np.float16),
+            )
+        )
     return out
 
 
@@ -145,15 +164,18 @@ def version_key() -> str:
     return hashlib.sha256(recipe.encode()).hexdigest()[:8]
 
 
-def shard_key(tag: str, profile: str, first: int, count: int, samples: int, radius_factor: float,
-              options: dict | None = None) -> str:
+def shard_key(
+    tag: str, profile: str, first: int, count: int, samples: int, radius_factor: float, options: dict | None = None
+) -> str:
     """Content key of a shard: the version key, the generator version and the recipe."""
     try:
         from model.data.synthetic import GENERATOR_VERSION
     except ImportError:  # pragma: no cover
         GENERATOR_VERSION = "?"
-    recipe = (f"{version_key()}|{GENERATOR_VERSION}|{tag}|{profile}|{first}|{count}|{samples}|{radius_factor}|"
-              f"{sorted((options or {}).items())}")
+    recipe = (
+        f"{version_key()}|{GENERATOR_VERSION}|{tag}|{profile}|{first}|{count}|{samples}|{radius_factor}|"
+        f"{sorted((options or {}).items())}"
+    )
     return hashlib.sha256(recipe.encode()).hexdigest()[:10]
 
 
@@ -190,8 +212,10 @@ def build_pool(
     if loader is None:
         job = _SyntheticJob(profile, samples_per_pair, radius_factor, options or {})
     else:
+
         def job(s: int) -> list[tuple]:
             return prepare_entries(loader(s), profile, range(samples_per_pair), radius_factor)
+
     entries = [e for batch in _entries(seeds, job, workers if loader is None else 1) for e in batch]
     if not entries:
         raise RuntimeError("no usable pairs for the pool")
@@ -214,8 +238,16 @@ class _SyntheticJob:
 
 
 def grow_pool(
-    directory: Path, profile: str, first: int, count: int, shard: int = 200, samples_per_pair: int = 2,
-    radius_factor: float = 1.5, workers: int = 1, tag: str = "train", options: dict | None = None,
+    directory: Path,
+    profile: str,
+    first: int,
+    count: int,
+    shard: int = 200,
+    samples_per_pair: int = 2,
+    radius_factor: float = 1.5,
+    workers: int = 1,
+    tag: str = "train",
+    options: dict | None = None,
     log: Callable[[str], None] = print,
 ) -> list[Path]:
     """Write synthetic shards for seeds [first, first + count), ``shard`` seeds each;
@@ -245,8 +277,10 @@ def load_pool(directory: Path, profile: str, tag: str = "train") -> PairPool | N
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description="Grow the synthetic training pool (shards on disk). With several "
-                                             "profiles, shards are written alternately, one of each in turn.")
+    ap = argparse.ArgumentParser(
+        description="Grow the synthetic training pool (shards on disk). With several "
+        "profiles, shards are written alternately, one of each in turn."
+    )
     ap.add_argument("--profile", nargs="+", choices=["indoor", "outdoor"], required=True, help="sensor profile(s)")
     ap.add_argument("--first", type=int, default=0, help="first generator seed")
     ap.add_argument("--count", type=int, required=True, help="number of seeds (pairs) per profile")
@@ -258,8 +292,9 @@ def main(argv: list[str] | None = None) -> None:
     for start in range(args.first, args.first + args.count, args.shard):
         n = min(args.shard, args.first + args.count - start)
         for profile in args.profile:
-            grow_pool(args.dir, profile, start, n, n, args.samples, workers=args.workers,
-                      log=lambda m: print(m, flush=True))
+            grow_pool(
+                args.dir, profile, start, n, n, args.samples, workers=args.workers, log=lambda m: print(m, flush=True)
+            )
 
 
 if __name__ == "__main__":

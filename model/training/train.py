@@ -47,16 +47,43 @@ __all__ = ["train", "load_checkpoint", "validate", "git_commit", "LOG_FIELDS"]
 
 VAL_SEED_OFFSET = 1_000_000
 
-LOG_FIELDS = ["kind", "step", "time_s", "lr", "total", "rot", "trans", "reg", "feature", "feature_acc",
-              "regression_rr", "regression_re_med", "regression_te_med",
-              "correspondence_rr", "correspondence_re_med", "correspondence_te_med",
-              "procrustes_rr", "procrustes_re_med", "procrustes_te_med", "inlier_ratio", "pool_size"]
+LOG_FIELDS = [
+    "kind",
+    "step",
+    "time_s",
+    "lr",
+    "total",
+    "rot",
+    "trans",
+    "reg",
+    "feature",
+    "feature_acc",
+    "regression_rr",
+    "regression_re_med",
+    "regression_te_med",
+    "correspondence_rr",
+    "correspondence_re_med",
+    "correspondence_te_med",
+    "procrustes_rr",
+    "procrustes_re_med",
+    "procrustes_te_med",
+    "inlier_ratio",
+    "pool_size",
+]
 
 
 def git_commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parents[2], timeout=5).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"],
+                capture_output=True,
+                text=True,
+                cwd=Path(__file__).resolve().parents[2],
+                timeout=5,
+            ).stdout.strip()
+            or "unknown"
+        )
     except Exception:
         return "unknown"
 
@@ -74,12 +101,14 @@ def forward(net: EquiGSPR, batch: Batch, detach_head: bool = False):
     """The network on a batch (with its descriptors when the network takes them)."""
     src, tgt = torch.from_numpy(batch.source), torch.from_numpy(batch.target)
     if net.config.descriptor == "supplied":
-        return net(src, tgt, torch.from_numpy(batch.source_desc), torch.from_numpy(batch.target_desc),
-                   detach_head=detach_head)
+        return net(
+            src, tgt, torch.from_numpy(batch.source_desc), torch.from_numpy(batch.target_desc), detach_head=detach_head
+        )
     return net(src, tgt, detach_head=detach_head)
 
 
 # --- 1. the run ---------------------------------------------------------------------
+
 
 def prepare_run(cfg: TrainConfig) -> Path:
     """Output folder with the effective configuration; threads and seeds set."""
@@ -87,13 +116,22 @@ def prepare_run(cfg: TrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(
-        {"train": cfg.model_dump(mode="json"), "network": cfg.network_config().model_dump(mode="json"),
-         "digest": cfg.digest(), "git_commit": git_commit()}, indent=2))
+    (out / "config.json").write_text(
+        json.dumps(
+            {
+                "train": cfg.model_dump(mode="json"),
+                "network": cfg.network_config().model_dump(mode="json"),
+                "digest": cfg.digest(),
+                "git_commit": git_commit(),
+            },
+            indent=2,
+        )
+    )
     return out
 
 
 # --- 2. model, optimiser, resume ----------------------------------------------------
+
 
 @dataclass
 class State:
@@ -126,20 +164,35 @@ def resume(cfg: TrainConfig, net: EquiGSPR, opt: torch.optim.Optimizer, last: Pa
     return state
 
 
-def save_checkpoint(path: Path, net: EquiGSPR, opt: torch.optim.Optimizer, cfg: TrainConfig, state: State,
-                    metrics: dict | None = None) -> None:
+def save_checkpoint(
+    path: Path, net: EquiGSPR, opt: torch.optim.Optimizer, cfg: TrainConfig, state: State, metrics: dict | None = None
+) -> None:
     tmp = path.with_suffix(".tmp")
-    torch.save({
-        "model": net.state_dict(), "optimizer": opt.state_dict(), "step": state.step, "best": state.best,
-        "rng": state.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-        "network_config": net.config.model_dump(mode="json"), "train_config": cfg.model_dump(mode="json"),
-        "config_digest": cfg.digest(), "git_commit": git_commit(), "metrics": metrics or {},
-        "profile": cfg.profile, "data": cfg.data, "pool_size": state.pool_size, "elapsed_s": state.elapsed_s,
-    }, tmp)
+    torch.save(
+        {
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": state.step,
+            "best": state.best,
+            "rng": state.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "network_config": net.config.model_dump(mode="json"),
+            "train_config": cfg.model_dump(mode="json"),
+            "config_digest": cfg.digest(),
+            "git_commit": git_commit(),
+            "metrics": metrics or {},
+            "profile": cfg.profile,
+            "data": cfg.data,
+            "pool_size": state.pool_size,
+            "elapsed_s": state.elapsed_s,
+        },
+        tmp,
+    )
     os.replace(tmp, path)
 
 
 # --- 3. data ------------------------------------------------------------------------
+
 
 def _real_pools(cfg: TrainConfig) -> tuple[PairPool, PairPool]:
     from model.data.datasets import JsonPairs, KittiOdometryPairs, ThreeDMatchPairs
@@ -149,8 +202,9 @@ def _real_pools(cfg: TrainConfig) -> tuple[PairPool, PairPool]:
     if cfg.data == "3dmatch":
         ds = ThreeDMatchPairs(cfg.data_root)
     elif cfg.data == "kitti":
-        ds = KittiOdometryPairs(cfg.data_root, [f"{s:02d}" for s in range(6)],
-                                cache_file=cfg.cache_dir / "kitti-refined.json")
+        ds = KittiOdometryPairs(
+            cfg.data_root, [f"{s:02d}" for s in range(6)], cache_file=cfg.cache_dir / "kitti-refined.json"
+        )
     else:
         ds = JsonPairs(cfg.data_root, profiles=[cfg.profile])
 
@@ -163,10 +217,18 @@ def _real_pools(cfg: TrainConfig) -> tuple[PairPool, PairPool]:
     n_val = max(1, min(cfg.val_pairs, n // 10))
     order = np.random.default_rng(cfg.seed).permutation(n)
     val_idx, train_idx = sorted(order[:n_val].tolist()), sorted(order[n_val:].tolist()) or sorted(order.tolist())
-    train = build_pool(cfg.profile, train_idx, cfg.samples_per_pair, cfg.match_radius_factor, cfg.cache_dir,
-                       loader=loader, tag=cfg.data)
-    val = build_pool(cfg.profile, val_idx, 1, cfg.match_radius_factor, cfg.cache_dir, loader=loader,
-                     tag=cfg.data + "-val")
+    train = build_pool(
+        cfg.profile,
+        train_idx,
+        cfg.samples_per_pair,
+        cfg.match_radius_factor,
+        cfg.cache_dir,
+        loader=loader,
+        tag=cfg.data,
+    )
+    val = build_pool(
+        cfg.profile, val_idx, 1, cfg.match_radius_factor, cfg.cache_dir, loader=loader, tag=cfg.data + "-val"
+    )
     return train, val
 
 
@@ -175,11 +237,18 @@ def train_pool(cfg: TrainConfig) -> PairPool:
     if cfg.pool_dir is not None:
         pool = load_pool(cfg.pool_dir, cfg.profile, "train")
         if pool is None:
-            raise FileNotFoundError(f"no training shards for {cfg.profile} in {cfg.pool_dir} "
-                                    f"(grow them with python -m model.training.pool)")
+            raise FileNotFoundError(
+                f"no training shards for {cfg.profile} in {cfg.pool_dir} (grow them with python -m model.training.pool)"
+            )
         return pool
-    return build_pool(cfg.profile, list(range(cfg.train_pairs)), cfg.samples_per_pair, cfg.match_radius_factor,
-                      cfg.cache_dir, cfg.workers)
+    return build_pool(
+        cfg.profile,
+        list(range(cfg.train_pairs)),
+        cfg.samples_per_pair,
+        cfg.match_radius_factor,
+        cfg.cache_dir,
+        cfg.workers,
+    )
 
 
 def load_pools(cfg: TrainConfig) -> tuple[PairPool, list[Batch]]:
@@ -188,11 +257,19 @@ def load_pools(cfg: TrainConfig) -> tuple[PairPool, list[Batch]]:
         train, val = _real_pools(cfg)
     else:
         train = train_pool(cfg)
-        val = build_pool(cfg.profile, list(range(VAL_SEED_OFFSET, VAL_SEED_OFFSET + cfg.val_pairs)), 1,
-                         cfg.match_radius_factor, cfg.cache_dir, cfg.workers)
+        val = build_pool(
+            cfg.profile,
+            list(range(VAL_SEED_OFFSET, VAL_SEED_OFFSET + cfg.val_pairs)),
+            1,
+            cfg.match_radius_factor,
+            cfg.cache_dir,
+            cfg.workers,
+        )
     vrng = np.random.default_rng(12345)
-    batches = [augment_batch(val, np.arange(i, min(i + 16, len(val))), vrng, rotation_mode(cfg), cfg.max_tilt_deg)
-               for i in range(0, len(val), 16)]
+    batches = [
+        augment_batch(val, np.arange(i, min(i + 16, len(val))), vrng, rotation_mode(cfg), cfg.max_tilt_deg)
+        for i in range(0, len(val), 16)
+    ]
     print(f"pool: {len(train)} train entries, {len(val)} val entries", flush=True)
     return train, batches
 
@@ -202,6 +279,7 @@ def rotation_mode(cfg: TrainConfig) -> str:
 
 
 # --- 4. the step --------------------------------------------------------------------
+
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
     """Linear warm-up, then cosine decay to 5 % of ``lr``."""
@@ -221,16 +299,31 @@ def losses_of(cfg: TrainConfig, out, batch: Batch) -> dict[str, torch.Tensor]:
     if cfg.feature_weight > 0:
         if cfg.objective == "radius":
             f_loss, f_acc = radius_matching_loss(
-                out.source_features, out.target_features, torch.from_numpy(batch.source),
-                torch.from_numpy(batch.target), torch.from_numpy(batch.T).float(), torch.from_numpy(batch.radius),
-                cfg.feature_temperature, cfg.safe_factor)
+                out.source_features,
+                out.target_features,
+                torch.from_numpy(batch.source),
+                torch.from_numpy(batch.target),
+                torch.from_numpy(batch.T).float(),
+                torch.from_numpy(batch.radius),
+                cfg.feature_temperature,
+                cfg.safe_factor,
+            )
         else:
-            f_loss, f_acc = feature_matching_loss(out.source_features, out.target_features,
-                                                  torch.from_numpy(batch.labels.astype(np.int64)),
-                                                  cfg.feature_temperature)
+            f_loss, f_acc = feature_matching_loss(
+                out.source_features,
+                out.target_features,
+                torch.from_numpy(batch.labels.astype(np.int64)),
+                cfg.feature_temperature,
+            )
         total = total + cfg.feature_weight * f_loss
-    return {"total": total, "rot": terms["rot"], "trans": terms["trans"], "reg": terms["reg"], "feature": f_loss,
-            "feature_acc": f_acc}
+    return {
+        "total": total,
+        "rot": terms["rot"],
+        "trans": terms["trans"],
+        "reg": terms["reg"],
+        "feature": f_loss,
+        "feature_acc": f_acc,
+    }
 
 
 def train_step(cfg: TrainConfig, net: EquiGSPR, opt: torch.optim.Optimizer, batch: Batch) -> dict[str, float]:
@@ -263,8 +356,9 @@ def validate(net: EquiGSPR, batches: list[Batch], profile: str) -> dict[str, flo
         out = forward(net, batch)
         q = out.quaternion.double().numpy()
         t = out.translation.double().numpy()
-        qp, tp = net.procrustes(torch.from_numpy(batch.source), torch.from_numpy(batch.target),
-                                out.source_features, out.target_features)
+        qp, tp = net.procrustes(
+            torch.from_numpy(batch.source), torch.from_numpy(batch.target), out.source_features, out.target_features
+        )
         qp, tp = qp.double().numpy(), tp.double().numpy()
         fs, ft = out.source_features.numpy(), out.target_features.numpy()
         for b in range(len(batch.source)):
@@ -346,6 +440,7 @@ def _open_log(path: Path, fresh: bool):
 
 
 # --- 5. the loop ---------------------------------------------------------------------
+
 
 class Run:
     """One training run's output folder, log and clock: what the loop's steps write to."""

@@ -78,13 +78,18 @@ def declared_points(req: RegisterRequest, settings: Settings, prefix: str = "") 
     for name in CLOUD_FIELDS:
         count = getattr(req, name).count
         if count > settings.max_points:
-            raise ApiError(422, "too_many_points", f"{prefix}{name}: count {count} is over the limit of "
-                           f"{settings.max_points} points per cloud", f"{prefix}{name}.count")
+            raise ApiError(
+                422,
+                "too_many_points",
+                f"{prefix}{name}: count {count} is over the limit of {settings.max_points} points per cloud",
+                f"{prefix}{name}.count",
+            )
     return req.source.count + req.target.count
 
 
-def reserve_points(reservation: Reservation, body_bytes: int, points: int, extra: int, settings: Settings,
-                   registrar: Registrar) -> None:
+def reserve_points(
+    reservation: Reservation, body_bytes: int, points: int, extra: int, settings: Settings, registrar: Registrar
+) -> None:
     """Grow the request's reservation to its body, ``points`` input points and ``extra``
     decode bytes (when that is more than admission took), or 503."""
     if not reservation.grow_to(body_cost(body_bytes) + points_cost(points) + extra):
@@ -94,26 +99,40 @@ def reserve_points(reservation: Reservation, body_bytes: int, points: int, extra
 
 def _decode_array(arr: PointArray, name: str, settings: Settings) -> tuple[np.ndarray, np.ndarray | None]:
     try:
-        pts = decode_point_array(arr.data, arr.count, arr.dtype, arr.compression,
-                                 max_points=settings.max_points, max_abs=settings.max_abs_coordinate)
+        pts = decode_point_array(
+            arr.data,
+            arr.count,
+            arr.dtype,
+            arr.compression,
+            max_points=settings.max_points,
+            max_abs=settings.max_abs_coordinate,
+        )
     except CodecError as exc:
-        raise ApiError(exc.status, exc.code, f"{name}: {exc.message}", f"{name}.{exc.field}" if exc.field else name) from None
+        raise ApiError(
+            exc.status, exc.code, f"{name}: {exc.message}", f"{name}.{exc.field}" if exc.field else name
+        ) from None
     origin = None
     if arr.origin is not None:
         origin = np.asarray(arr.origin, np.float64)
         if np.abs(origin).max() > settings.max_abs_coordinate:
-            raise ApiError(422, "coordinate_out_of_range", f"{name}: an origin coordinate of "
-                           f"{float(np.abs(origin).max()):.4g} m is over the limit of {settings.max_abs_coordinate:g} m",
-                           f"{name}.origin")
+            raise ApiError(
+                422,
+                "coordinate_out_of_range",
+                f"{name}: an origin coordinate of "
+                f"{float(np.abs(origin).max()):.4g} m is over the limit of {settings.max_abs_coordinate:g} m",
+                f"{name}.origin",
+            )
     return pts, origin
 
 
 async def decode_json_pair(registrar: Registrar, req: RegisterRequest, settings: Settings) -> PairInput:
     """Both clouds of a request, decoded at the same time in two worker threads (zstd,
     lz4 and numpy release the GIL); a bad source is reported before a bad target."""
-    src, tgt = await asyncio.gather(registrar.run_cpu(_decode_array, req.source, "source", settings),
-                                    registrar.run_cpu(_decode_array, req.target, "target", settings),
-                                    return_exceptions=True)
+    src, tgt = await asyncio.gather(
+        registrar.run_cpu(_decode_array, req.source, "source", settings),
+        registrar.run_cpu(_decode_array, req.target, "target", settings),
+        return_exceptions=True,
+    )
     for r in (src, tgt):
         if isinstance(r, BaseException):
             raise r
@@ -131,8 +150,10 @@ def form_options(form: Form) -> tuple[RegisterOptions, list[np.ndarray | None]]:
         raise ApiError(422, "validation_error", str(exc), exc.field) from None
     except ValidationError as exc:
         raise bounded(from_validation_error(exc)) from None
-    origins = [None if o is None else np.asarray(o, np.float64)
-               for o in (getattr(fields, "source_origin", None), getattr(fields, "target_origin", None))]
+    origins = [
+        None if o is None else np.asarray(o, np.float64)
+        for o in (getattr(fields, "source_origin", None), getattr(fields, "target_origin", None))
+    ]
     return options_of(fields), origins
 
 
@@ -148,8 +169,9 @@ def _probe(name: str, upload: Upload, settings: Settings) -> CloudHeader:
     except PointCloudFormatError as exc:
         raise ApiError(400, "invalid_file", f"{name}: {exc}", name) from None
     if header.points > settings.max_points:
-        raise ApiError(422, "too_many_points", f"{name}: {TooManyPointsError(fmt, header.points, settings.max_points)}",
-                       name)
+        raise ApiError(
+            422, "too_many_points", f"{name}: {TooManyPointsError(fmt, header.points, settings.max_points)}", name
+        )
     return header
 
 
@@ -173,13 +195,23 @@ def _read(name: str, upload: Upload, header: CloudHeader, settings: Settings) ->
     if finite.any():
         big = float(np.abs(pts[finite]).max())
         if big > settings.max_abs_coordinate:
-            raise ApiError(422, "coordinate_out_of_range", f"{name}: a coordinate of {big:.4g} m is over the limit "
-                           f"of {settings.max_abs_coordinate:g} m; re-centre the cloud before sending", name)
+            raise ApiError(
+                422,
+                "coordinate_out_of_range",
+                f"{name}: a coordinate of {big:.4g} m is over the limit "
+                f"of {settings.max_abs_coordinate:g} m; re-centre the cloud before sending",
+                name,
+            )
     return pts
 
 
-async def read_uploads(registrar: Registrar, form: Form, headers: dict[str, CloudHeader], settings: Settings,
-                       origins: list[np.ndarray | None]) -> PairInput:
+async def read_uploads(
+    registrar: Registrar,
+    form: Form,
+    headers: dict[str, CloudHeader],
+    settings: Settings,
+    origins: list[np.ndarray | None],
+) -> PairInput:
     """Both files read (one after the other: one decode buffer at a time), each file's bytes
     dropped as soon as it is read."""
     clouds = []
@@ -188,7 +220,11 @@ async def read_uploads(registrar: Registrar, form: Form, headers: dict[str, Clou
         form.files[name].data = bytearray()
     for name, origin in zip(CLOUD_FIELDS, origins):
         if origin is not None and np.abs(origin).max() > settings.max_abs_coordinate:
-            raise ApiError(422, "coordinate_out_of_range", f"{name}_origin: a coordinate of "
-                           f"{float(np.abs(origin).max()):.4g} m is over the limit of {settings.max_abs_coordinate:g} m",
-                           f"{name}_origin")
+            raise ApiError(
+                422,
+                "coordinate_out_of_range",
+                f"{name}_origin: a coordinate of "
+                f"{float(np.abs(origin).max()):.4g} m is over the limit of {settings.max_abs_coordinate:g} m",
+                f"{name}_origin",
+            )
     return PairInput(clouds[0], clouds[1], origins[0], origins[1], "source", "target")

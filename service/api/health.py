@@ -23,18 +23,29 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz", summary="Readiness: models loaded and warmed",
-            responses={503: {"model": ErrorResponse, "description": "loading, warming up or failed"}})
+@router.get(
+    "/readyz",
+    summary="Readiness: models loaded and warmed",
+    responses={503: {"model": ErrorResponse, "description": "loading, warming up or failed"}},
+)
 async def readyz(registrar: Registrar = Depends(get_registrar)) -> JSONResponse:
     if registrar.state != "ready":
         detail = f": {registrar.error}" if registrar.error else ""
-        raise ApiError(503, "not_ready", f"models are {registrar.state}{detail}", None,
-                       {"Retry-After": str(registrar.settings.retry_after_s)})
-    return JSONResponse({"status": "ready",
-                         "models": {p: i.provider for p, i in registrar.infos.items()}})
+        raise ApiError(
+            503,
+            "not_ready",
+            f"models are {registrar.state}{detail}",
+            None,
+            {"Retry-After": str(registrar.settings.retry_after_s)},
+        )
+    return JSONResponse({"status": "ready", "models": {p: i.provider for p, i in registrar.infos.items()}})
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
-            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}})
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}},
+)
 async def metrics(m: Metrics = Depends(get_metrics)) -> Response:
     return Response(m.render(), media_type=CONTENT_TYPE_LATEST)

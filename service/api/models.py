@@ -16,7 +16,8 @@ __all__ = ["router"]
 router = APIRouter(tags=["models"], dependencies=[Depends(require_api_key)])
 
 
-@router.get("/v1/models", summary="Served models and their execution providers",
-            responses={401: {"model": ErrorResponse}})
+@router.get(
+    "/v1/models", summary="Served models and their execution providers", responses={401: {"model": ErrorResponse}}
+)
 async def list_models(registrar: Registrar = Depends(get_registrar)) -> dict[str, Any]:
     return {"models": registrar.models(), "state": registrar.state}

@@ -62,16 +62,17 @@ log = logging.getLogger("equigspr.api")
 router = APIRouter(tags=["registration"], dependencies=[Depends(require_api_key)])
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorResponse, "description": desc} for code, desc in {
+    code: {"model": ErrorResponse, "description": desc}
+    for code, desc in {
         400: "malformed input: JSON (or JSON too complex: keys, items, nesting), base64, compression, byte "
-             "length, count, file content, multipart",
+        "length, count, file content, multipart",
         401: "API key missing or wrong (only when one is configured)",
         408: "the body did not arrive within `body_timeout_s`, or slower than `body_min_rate_bytes_s`",
         413: "request body over `max_body_bytes`, or a file that decodes to more than it may",
         415: "content type other than JSON or multipart, or a file of unknown format",
         422: "invalid field: unknown dtype/profile/solver, NaN/Inf, too few or too many points, ...",
         503: "overloaded (`max_in_flight` and as many waiting), over the memory budget, or not ready yet; see "
-             "Retry-After",
+        "Retry-After",
         504: "the registration did not finish within `request_timeout_s`",
     }.items()
 }
@@ -87,9 +88,15 @@ _REGISTER_BODY = {
 _UPLOAD_BODY = {
     "requestBody": {
         "required": True,
-        "content": {"multipart/form-data": {"schema": {"$ref": "#/components/schemas/RegisterUpload"},
-                                            "encoding": {"source": {"contentType": "application/octet-stream"},
-                                                         "target": {"contentType": "application/octet-stream"}}}},
+        "content": {
+            "multipart/form-data": {
+                "schema": {"$ref": "#/components/schemas/RegisterUpload"},
+                "encoding": {
+                    "source": {"contentType": "application/octet-stream"},
+                    "target": {"contentType": "application/octet-stream"},
+                },
+            }
+        },
     }
 }
 _BATCH_BODY = {
@@ -124,27 +131,49 @@ def _admission(request: Request) -> tuple[MemoryBudget, RegistrationSlots]:
 # ------------------------------------------------------------------------------------
 
 
-async def _register_pair(registrar: Registrar, settings: Settings, options: RegisterOptions, pair: PairInput,
-                         decode_ms: float, t_start: float, request_id: str,
-                         deadline: Deadline) -> tuple[dict[str, Any], int]:
+async def _register_pair(
+    registrar: Registrar,
+    settings: Settings,
+    options: RegisterOptions,
+    pair: PairInput,
+    decode_ms: float,
+    t_start: float,
+    request_id: str,
+    deadline: Deadline,
+) -> tuple[dict[str, Any], int]:
     profile = options.profile or settings.default_profile
     solver = options.solver or settings.default_solver or default_solver(profile)
     refine = settings.refine_default if options.refine is None else options.refine
-    res = await registrar.register(pair, profile, solver, refine, deadline=deadline,
-                                   initial_guess=options.initial_guess, max_deviation_deg=options.max_deviation_deg,
-                                   max_deviation_m=options.max_deviation_m, global_search=bool(options.global_search))
+    res = await registrar.register(
+        pair,
+        profile,
+        solver,
+        refine,
+        deadline=deadline,
+        initial_guess=options.initial_guess,
+        max_deviation_deg=options.max_deviation_deg,
+        max_deviation_m=options.max_deviation_m,
+        global_search=bool(options.global_search),
+    )
     batch_size = res.pop("batch_size", 1)
     t = res["timings_ms"]
-    timings = {"decode": decode_ms, "preprocess": t["preprocess"], "inference": t["inference"],
-               "solve": t["solve"], "refine": t["refine"], "total": (time.perf_counter() - t_start) * 1e3}
+    timings = {
+        "decode": decode_ms,
+        "preprocess": t["preprocess"],
+        "inference": t["inference"],
+        "solve": t["solve"],
+        "refine": t["refine"],
+        "total": (time.perf_counter() - t_start) * 1e3,
+    }
     res["timings_ms"] = {k: round(v, 3) for k, v in timings.items()}
     res["request_id"] = request_id
     registrar.metrics.observe_stages(res.get("profile") or profile or "unknown", timings)
     return res, batch_size
 
 
-async def _register_json(request: Request, settings: Settings, registrar: Registrar,
-                         res: Reservation) -> tuple[RegisterOptions, dict[str, Any], int]:
+async def _register_json(
+    request: Request, settings: Settings, registrar: Registrar, res: Reservation
+) -> tuple[RegisterOptions, dict[str, Any], int]:
     _, slots = _admission(request)
     body = await read_body(request, settings, res, settings.retry_after_s)
     t_start = time.perf_counter()
@@ -160,16 +189,23 @@ async def _register_json(request: Request, settings: Settings, registrar: Regist
         del req  # the base64 strings go as soon as both clouds are decoded
         res.shrink_to(points_cost(points))
         decode_ms = (time.perf_counter() - t_start) * 1e3
-        result, batch_size = await _register_pair(registrar, settings, options, pair, decode_ms, t_start,
-                                                  request.state.request_id, deadline)
+        result, batch_size = await _register_pair(
+            registrar, settings, options, pair, decode_ms, t_start, request.state.request_id, deadline
+        )
     return options, result, batch_size
 
 
-async def _register_form(request: Request, settings: Settings, registrar: Registrar,
-                         res: Reservation) -> tuple[RegisterOptions, dict[str, Any], int]:
+async def _register_form(
+    request: Request, settings: Settings, registrar: Registrar, res: Reservation
+) -> tuple[RegisterOptions, dict[str, Any], int]:
     _, slots = _admission(request)
-    form = await read_form(body_chunks(request, settings, res, settings.retry_after_s),
-                           request.headers.get("content-type", ""), CLOUD_FIELDS, FORM_TEXT_FIELDS, FORM_MAX_PARTS)
+    form = await read_form(
+        body_chunks(request, settings, res, settings.retry_after_s),
+        request.headers.get("content-type", ""),
+        CLOUD_FIELDS,
+        FORM_TEXT_FIELDS,
+        FORM_MAX_PARTS,
+    )
     t_start = time.perf_counter()
     deadline = Deadline(settings.request_timeout_s)
     options, origins = form_options(form)
@@ -182,8 +218,9 @@ async def _register_form(request: Request, settings: Settings, registrar: Regist
         del form
         res.shrink_to(points_cost(points))
         decode_ms = (time.perf_counter() - t_start) * 1e3
-        result, batch_size = await _register_pair(registrar, settings, options, pair, decode_ms, t_start,
-                                                  request.state.request_id, deadline)
+        result, batch_size = await _register_pair(
+            registrar, settings, options, pair, decode_ms, t_start, request.state.request_id, deadline
+        )
     return options, result, batch_size
 
 
@@ -199,8 +236,12 @@ async def register(
     media = _media_type(request)
     registrar.check_ready()  # before reading the body: a warming server answers at once
     if not (_is_json(media) or media == "multipart/form-data"):
-        raise ApiError(415, "unsupported_media_type", f"content type {media or '(none)'!r} is not supported; "
-                       "send application/json (PointArrays) or multipart/form-data (files source and target)")
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"content type {media or '(none)'!r} is not supported; "
+            "send application/json (PointArrays) or multipart/form-data (files source and target)",
+        )
     budget, slots = _admission(request)
     reservation = admit(request, budget, slots, registrar.metrics, settings.retry_after_s)
     try:
@@ -225,8 +266,12 @@ async def register_upload(
     part: `profile`, `refine`, `solver`, `source_origin`, `target_origin` ..."""
     media = _media_type(request)
     if media != "multipart/form-data":
-        raise ApiError(415, "unsupported_media_type", f"content type {media or '(none)'!r} is not supported here; "
-                       "send multipart/form-data (files source and target), or JSON to /register")
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"content type {media or '(none)'!r} is not supported here; "
+            "send multipart/form-data (files source and target), or JSON to /register",
+        )
     return await register(request, settings, registrar)
 
 
@@ -240,8 +285,12 @@ async def register_batch(
     with the field named as `pairs[i]....`."""
     media = _media_type(request)
     if not _is_json(media):
-        raise ApiError(415, "unsupported_media_type", f"content type {media or '(none)'!r} is not supported; "
-                       "a batch is application/json: {\"pairs\": [request, ...]}")
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"content type {media or '(none)'!r} is not supported; "
+            'a batch is application/json: {"pairs": [request, ...]}',
+        )
     registrar.check_ready()
     budget, slots = _admission(request)
     reservation = admit(request, budget, slots, registrar.metrics, settings.retry_after_s)
@@ -253,8 +302,12 @@ async def register_batch(
         body_bytes = len(body)
         del body
         if len(env.pairs) > settings.max_batch_pairs:
-            raise ApiError(422, "too_many_pairs", f"pairs: {len(env.pairs)} pairs is over the limit of "
-                           f"{settings.max_batch_pairs} per batch", "pairs")
+            raise ApiError(
+                422,
+                "too_many_pairs",
+                f"pairs: {len(env.pairs)} pairs is over the limit of {settings.max_batch_pairs} per batch",
+                "pairs",
+            )
         gate = max(settings.batch_max_size, settings.cpu_threads)
         # at most `gate` pairs are decoded and registered at once: the largest of them are the price
         counts = sorted((_declared(item, settings.max_points) for item in env.pairs), reverse=True)
@@ -281,8 +334,9 @@ def _declared(item: Any, max_points: int) -> int:
     return total
 
 
-async def _batch_items(request: Request, settings: Settings, registrar: Registrar, env: _Envelope,
-                       deadline: Deadline, gate_size: int) -> list[BatchItem]:
+async def _batch_items(
+    request: Request, settings: Settings, registrar: Registrar, env: _Envelope, deadline: Deadline, gate_size: int
+) -> list[BatchItem]:
     """Each pair on its own, at most ``gate_size`` at once (the reservation's price), with
     its share of the deadline (an unfinished pair is 504 alone)."""
     request_id = request.state.request_id
@@ -306,8 +360,9 @@ async def _batch_items(request: Request, settings: Settings, registrar: Registra
                         options = options_of(req)
                         del req
                         decode_ms = (time.perf_counter() - t_item) * 1e3
-                        res, _ = await _register_pair(registrar, settings, options, pair, decode_ms, t_item,
-                                                      f"{request_id}:{i}", deadline)
+                        res, _ = await _register_pair(
+                            registrar, settings, options, pair, decode_ms, t_item, f"{request_id}:{i}", deadline
+                        )
                 except ApiError as exc:
                     raise exc.prefixed(f"pairs[{i}]") from None
                 return BatchItem(status=200, result=RegisterResponse.model_validate(res))
@@ -315,18 +370,48 @@ async def _batch_items(request: Request, settings: Settings, registrar: Registra
                 return BatchItem(status=exc.status, error=exc.body()["error"])
             except Exception:
                 log.exception("unhandled error in a batch item", extra={"request_id": request_id, "index": i})
-                return BatchItem(status=500, error={"code": "internal_error", "field": f"pairs[{i}]",
-                                                    "message": f"internal error; quote request id {request_id}"})
+                return BatchItem(
+                    status=500,
+                    error={
+                        "code": "internal_error",
+                        "field": f"pairs[{i}]",
+                        "message": f"internal error; quote request id {request_id}",
+                    },
+                )
 
     return list(await asyncio.gather(*(one(i, item) for i, item in enumerate(env.pairs))))
 
 
 for _path, _op in (("/register", "register"), ("/v1/register", "register_v1")):
-    router.add_api_route(_path, register, methods=["POST"], response_model=RegisterResponse, responses=_ERRORS,
-                         openapi_extra=_REGISTER_BODY, operation_id=_op, summary="Register two point clouds")
+    router.add_api_route(
+        _path,
+        register,
+        methods=["POST"],
+        response_model=RegisterResponse,
+        responses=_ERRORS,
+        openapi_extra=_REGISTER_BODY,
+        operation_id=_op,
+        summary="Register two point clouds",
+    )
 for _path, _op in (("/register/upload", "register_upload"), ("/v1/register/upload", "register_upload_v1")):
-    router.add_api_route(_path, register_upload, methods=["POST"], response_model=RegisterResponse, responses=_ERRORS,
-                         openapi_extra=_UPLOAD_BODY, operation_id=_op, summary="Register two point-cloud files")
+    router.add_api_route(
+        _path,
+        register_upload,
+        methods=["POST"],
+        response_model=RegisterResponse,
+        responses=_ERRORS,
+        openapi_extra=_UPLOAD_BODY,
+        operation_id=_op,
+        summary="Register two point-cloud files",
+    )
 for _path, _op in (("/register/batch", "register_batch"), ("/v1/register/batch", "register_batch_v1")):
-    router.add_api_route(_path, register_batch, methods=["POST"], response_model=BatchResponse, responses=_ERRORS,
-                         openapi_extra=_BATCH_BODY, operation_id=_op, summary="Register several pairs")
+    router.add_api_route(
+        _path,
+        register_batch,
+        methods=["POST"],
+        response_model=BatchResponse,
+        responses=_ERRORS,
+        openapi_extra=_BATCH_BODY,
+        operation_id=_op,
+        summary="Register several pairs",
+    )

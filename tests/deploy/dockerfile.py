@@ -80,7 +80,7 @@ def _split_flags(text: str) -> tuple[dict[str, str], str]:
         if not m:
             return flags, text
         flags[m.group(1)] = m.group(2) or ""
-        text = text[m.end():]
+        text = text[m.end() :]
 
 
 def substitute(text: str, env: dict[str, str]) -> str:
@@ -96,8 +96,9 @@ def substitute(text: str, env: dict[str, str]) -> str:
             return substitute(word, env) if value else ""
         return value or ""
 
-    return re.sub(r"\$(?:([A-Za-z_][A-Za-z0-9_]*)|\{([A-Za-z_][A-Za-z0-9_]*)(?:(:[-+])((?:[^{}]|\{[^{}]*\})*))?\})",
-                  repl, text)
+    return re.sub(
+        r"\$(?:([A-Za-z_][A-Za-z0-9_]*)|\{([A-Za-z_][A-Za-z0-9_]*)(?:(:[-+])((?:[^{}]|\{[^{}]*\})*))?\})", repl, text
+    )
 
 
 def parse_env(rest: str) -> dict[str, str]:
@@ -263,8 +264,7 @@ class DockerIgnore:
         return result
 
 
-def copy_context(dockerfile: Dockerfile, stage: Stage, context: Path, dest_root: Path,
-                 ignore: DockerIgnore) -> None:
+def copy_context(dockerfile: Dockerfile, stage: Stage, context: Path, dest_root: Path, ignore: DockerIgnore) -> None:
     """Do the stage's plain ``COPY`` lines (no ``--from``) into ``dest_root`` standing for its
     WORKDIR, leaving out what the .dockerignore keeps out of the build context."""
     for ins in stage.all("COPY"):

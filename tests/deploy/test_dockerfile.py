@@ -75,6 +75,7 @@ def pyproject_serve_pins() -> list[tuple[str, str]]:
 
 # -- Dockerfile ------------------------------------------------------------------------------
 
+
 def test_multi_stage_with_a_lean_runtime(df: Dockerfile) -> None:
     assert len(df.stages) >= 2
     names = [s.name for s in df.stages]
@@ -168,7 +169,9 @@ def test_no_training_stack_anywhere_in_the_build(df: Dockerfile) -> None:
     assert "[train" not in code and "train]" not in code
     assert not re.search(r"pip3?\s+install", code), "installs go through docker/install-runtime.sh only"
     script = INSTALL_SCRIPT.read_text()
-    installs = [ln for ln in script.splitlines() if re.search(r"\bpip install\b", ln) and not ln.lstrip().startswith("#")]
+    installs = [
+        ln for ln in script.splitlines() if re.search(r"\bpip install\b", ln) and not ln.lstrip().startswith("#")
+    ]
     assert installs and all("--no-deps" in ln for ln in installs), installs
     assert "[" not in "".join(installs), "no extras in the image's installs"
     assert text.count("install-runtime.sh") >= 2
@@ -216,13 +219,15 @@ def test_variants_pick_base_image_and_lock(df: Dockerfile) -> None:
 
 # -- lock files --------------------------------------------------------------------------------
 
+
 def test_lock_direct_pins_equal_pyproject() -> None:
     want = pyproject_serve_pins()
     for variant, path in LOCKS.items():
         direct, transitive = read_lock(path)
-        expected = [("onnxruntime-gpu", v) if (variant == "cuda" and n == "onnxruntime") else (n, v)
-                    for n, v in want]
-        assert direct == expected, f"{path.name}: direct pins differ from pyproject.toml (run docker/lock-requirements.py)"
+        expected = [("onnxruntime-gpu", v) if (variant == "cuda" and n == "onnxruntime") else (n, v) for n, v in want]
+        assert direct == expected, (
+            f"{path.name}: direct pins differ from pyproject.toml (run docker/lock-requirements.py)"
+        )
         names = [canonical(n) for n, _ in direct + transitive]
         assert len(names) == len(set(names)), f"{path.name}: duplicate pins"
         assert not {canonical(n) for n, _ in direct} & {canonical(n) for n, _ in transitive}
@@ -243,16 +248,41 @@ def test_onnxruntime_flavours_never_mix() -> None:
 # -- .dockerignore -----------------------------------------------------------------------------
 
 KEPT_OUT = [
-    "runs/indoor/best.pt", "runs/x/model.onnx", "model/foo.pt", "checkpoint.pt", "tests/conftest.py",
-    "tests/deploy/test_dockerfile.py", ".venv/bin/python", ".git/HEAD", "benchmarks/network_cost.py",
-    "docs/deploy.md", "shared/data/pairs.json", "data/kitti/000000.bin", "scan.ply", "service/__pycache__/app.cpython-311.pyc",
-    "equigspr.egg-info/PKG-INFO", ".pytest_cache/v/cache", "configs/indoor.json", "deploy/k8s/deployment.yaml",
-    "export/tmp.onnx", ".env", "build/lib/service/app.py", "service/.client.py.0123.tmp",
+    "runs/indoor/best.pt",
+    "runs/x/model.onnx",
+    "model/foo.pt",
+    "checkpoint.pt",
+    "tests/conftest.py",
+    "tests/deploy/test_dockerfile.py",
+    ".venv/bin/python",
+    ".git/HEAD",
+    "benchmarks/network_cost.py",
+    "docs/deploy.md",
+    "shared/data/pairs.json",
+    "data/kitti/000000.bin",
+    "scan.ply",
+    "service/__pycache__/app.cpython-311.pyc",
+    "equigspr.egg-info/PKG-INFO",
+    ".pytest_cache/v/cache",
+    "configs/indoor.json",
+    "deploy/k8s/deployment.yaml",
+    "export/tmp.onnx",
+    ".env",
+    "build/lib/service/app.py",
+    "service/.client.py.0123.tmp",
 ]
 LET_THROUGH = [
-    "pyproject.toml", "README.md", "requirements/serve.txt", "requirements/serve-cuda.txt",
-    "docker/install-runtime.sh", "service/app.py", "service/models/indoor.onnx", "service/models/outdoor.onnx",
-    "model/geometry/transforms.py", "model/network/graph.py", "export/onnx_export.py",
+    "pyproject.toml",
+    "README.md",
+    "requirements/serve.txt",
+    "requirements/serve-cuda.txt",
+    "docker/install-runtime.sh",
+    "service/app.py",
+    "service/models/indoor.onnx",
+    "service/models/outdoor.onnx",
+    "model/geometry/transforms.py",
+    "model/network/graph.py",
+    "export/onnx_export.py",
 ]
 
 
@@ -280,6 +310,7 @@ def test_every_copied_source_exists_and_is_in_the_context(df: Dockerfile) -> Non
 
 
 # -- Kubernetes --------------------------------------------------------------------------------
+
 
 def load_k8s() -> dict[tuple[str, str], dict]:
     docs = {}
@@ -365,7 +396,10 @@ def test_gpu_deployment(k8s) -> None:
     env = env_names(c)
     assert env["EQUIGSPR_REQUIRE_CUDA"]["value"] == "true"
     assert env["EQUIGSPR_PROVIDERS"]["value"].split(",")[0] == "cuda"
-    assert Settings(require_cuda=True, providers=env["EQUIGSPR_PROVIDERS"]["value"]).providers[0] == "CUDAExecutionProvider"
+    assert (
+        Settings(require_cuda=True, providers=env["EQUIGSPR_PROVIDERS"]["value"]).providers[0]
+        == "CUDAExecutionProvider"
+    )
     tolerations = dep["spec"]["template"]["spec"].get("tolerations", [])
     assert any(t["key"] == "nvidia.com/gpu" for t in tolerations)
 
@@ -378,7 +412,7 @@ def test_configmap_holds_only_settings(k8s) -> None:
         assert isinstance(value, str), f"{key}: ConfigMap values are strings"
     assert cm["data"]["EQUIGSPR_PROVIDERS"] == "cpu"
     # and they validate as settings
-    Settings(**{k[len("EQUIGSPR_"):].lower(): v for k, v in cm["data"].items()})
+    Settings(**{k[len("EQUIGSPR_") :].lower(): v for k, v in cm["data"].items()})
 
 
 def test_service_routes_to_the_pods(k8s) -> None:
@@ -418,6 +452,7 @@ def test_kustomization_lists_existing_files() -> None:
 
 
 # -- hadolint ----------------------------------------------------------------------------------
+
 
 def _hadolint() -> str | None:
     return shutil.which("hadolint") or shutil.which("hadolint", path=str(Path(sys.executable).parent))

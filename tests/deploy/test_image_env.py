@@ -49,8 +49,11 @@ def _base_python() -> str:
 def _clean_env(extra: dict[str, str]) -> dict[str, str]:
     """This process's environment without anything that would leak the repository or the
     project's venv into the image's (PYTHONPATH, VIRTUAL_ENV, EQUIGSPR_ settings)."""
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "PYTHONSTARTUP") and not k.startswith("EQUIGSPR_")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "PYTHONSTARTUP") and not k.startswith("EQUIGSPR_")
+    }
     env.update(extra)
     return env
 
@@ -79,8 +82,9 @@ def image(tmp_path_factory, dockerfile: Dockerfile) -> Iterator[dict[str, Path]]
         for ins in runs:
             fh.write(f"$ {ins.rest}\n")
             fh.flush()
-            out = subprocess.run(["sh", "-c", ins.rest], cwd=src, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                 timeout=INSTALL_TIMEOUT_S)
+            out = subprocess.run(
+                ["sh", "-c", ins.rest], cwd=src, env=env, stdout=fh, stderr=subprocess.STDOUT, timeout=INSTALL_TIMEOUT_S
+            )
             if out.returncode != 0:
                 pytest.fail(f"Dockerfile line {ins.line} failed (rc {out.returncode}):\n{log.read_text()[-6000:]}")
     print(f"image environment built in {time.perf_counter() - t0:.1f} s")
@@ -89,8 +93,14 @@ def image(tmp_path_factory, dockerfile: Dockerfile) -> Iterator[dict[str, Path]]
 
 
 def _py(image: dict[str, Path], code: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(image["venv"] / "bin" / "python"), "-c", code], cwd=image["root"],
-                          env=_clean_env({}), capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [str(image["venv"] / "bin" / "python"), "-c", code],
+        cwd=image["root"],
+        env=_clean_env({}),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_torch_is_not_importable(image) -> None:
@@ -102,8 +112,11 @@ def test_torch_is_not_importable(image) -> None:
 
 
 def test_service_app_imports_from_the_venv_without_torch(image) -> None:
-    out = _py(image, "import sys, service, service.app, onnxruntime; "
-                     "print(service.__file__); print('torch' in sys.modules); print(onnxruntime.get_available_providers())")
+    out = _py(
+        image,
+        "import sys, service, service.app, onnxruntime; "
+        "print(service.__file__); print('torch' in sys.modules); print(onnxruntime.get_available_providers())",
+    )
     assert out.returncode == 0, out.stderr
     where, torch_loaded, providers = out.stdout.strip().splitlines()
     assert Path(where).is_relative_to(image["venv"]), f"service imported from {where}, not the image's venv"
@@ -112,8 +125,11 @@ def test_service_app_imports_from_the_venv_without_torch(image) -> None:
 
 
 def test_environment_is_exactly_the_lock(image) -> None:
-    out = _py(image, "import json, importlib.metadata as md; "
-                     "print(json.dumps({d.metadata['Name']: d.version for d in md.distributions()}))")
+    out = _py(
+        image,
+        "import json, importlib.metadata as md; "
+        "print(json.dumps({d.metadata['Name']: d.version for d in md.distributions()}))",
+    )
     installed = {k.lower().replace("_", "-"): v for k, v in json.loads(out.stdout).items()}
     locked = {}
     for line in (REPO / "requirements" / "serve.txt").read_text().splitlines():
@@ -129,13 +145,19 @@ def test_environment_is_exactly_the_lock(image) -> None:
 
 
 def test_shipped_models_are_in_the_installed_package(image) -> None:
-    out = _py(image, "import importlib.resources as r; m = r.files('service') / 'models'; "
-                     "print(sorted(p.name for p in m.iterdir() if p.name.endswith('.onnx')))")
+    out = _py(
+        image,
+        "import importlib.resources as r; m = r.files('service') / 'models'; "
+        "print(sorted(p.name for p in m.iterdir() if p.name.endswith('.onnx')))",
+    )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == str(sorted(f"{p}{part}.onnx" for p in ("indoor", "outdoor") for part in ("", ".encoder", ".head")))
+    assert out.stdout.strip() == str(
+        sorted(f"{p}{part}.onnx" for p in ("indoor", "outdoor") for part in ("", ".encoder", ".head"))
+    )
 
 
 # -- the image's CMD serves --------------------------------------------------------------------
+
 
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -179,8 +201,12 @@ def _room(rng: np.random.Generator, n: int) -> np.ndarray:
 
 def _point_array(points: np.ndarray) -> dict:
     data = np.ascontiguousarray(points, dtype="<f4").tobytes()
-    return {"data": base64.b64encode(data).decode("ascii"), "dtype": "float32", "count": int(points.shape[0]),
-            "compression": "none"}
+    return {
+        "data": base64.b64encode(data).decode("ascii"),
+        "dtype": "float32",
+        "count": int(points.shape[0]),
+        "compression": "none",
+    }
 
 
 def test_image_cmd_serves_healthz_readyz_register(image, dockerfile: Dockerfile) -> None:
@@ -188,15 +214,17 @@ def test_image_cmd_serves_healthz_readyz_register(image, dockerfile: Dockerfile)
     (cmd,) = dockerfile.final.all("CMD")
     port = _free_port()
     env = _clean_env({k: v for k, v in runtime_env.items() if k != "PATH"})
-    env.update({
-        "PATH": f"{image['venv'] / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}",
-        "VIRTUAL_ENV": str(image["venv"]),
-        "EQUIGSPR_HOST": "127.0.0.1",  # loopback only here; the image binds 0.0.0.0
-        "PORT": str(port),  # what a platform sets; the image's CMD passes it as --port
-        # modest CPU on a shared machine (in a pod these follow the CPU request)
-        "EQUIGSPR_INTRA_OP_THREADS": "1",
-        "EQUIGSPR_CPU_THREADS": "1",
-    })
+    env.update(
+        {
+            "PATH": f"{image['venv'] / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}",
+            "VIRTUAL_ENV": str(image["venv"]),
+            "EQUIGSPR_HOST": "127.0.0.1",  # loopback only here; the image binds 0.0.0.0
+            "PORT": str(port),  # what a platform sets; the image's CMD passes it as --port
+            # modest CPU on a shared machine (in a pod these follow the CPU request)
+            "EQUIGSPR_INTRA_OP_THREADS": "1",
+            "EQUIGSPR_CPU_THREADS": "1",
+        }
+    )
     assert env["EQUIGSPR_PROVIDERS"] == "cpu"
     log = image["root"] / "serve.log"
     base = f"http://127.0.0.1:{port}"
@@ -218,7 +246,9 @@ def test_image_cmd_serves_healthz_readyz_register(image, dockerfile: Dockerfile)
         R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
         t = np.array([0.20, -0.10, 0.05])
         target = (_room(rng, 6000).astype(np.float64) @ R.T + t).astype(np.float32)
-        body = json.dumps({"source": _point_array(source), "target": _point_array(target), "profile": "indoor"}).encode()
+        body = json.dumps(
+            {"source": _point_array(source), "target": _point_array(target), "profile": "indoor"}
+        ).encode()
         req = urllib.request.Request(f"{base}/register", data=body, headers={"Content-Type": "application/json"})
         t0 = time.perf_counter()
         try:
@@ -234,13 +264,25 @@ def test_image_cmd_serves_healthz_readyz_register(image, dockerfile: Dockerfile)
         np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4)
         re_deg = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ R) - 1) / 2, -1, 1)))
         te_cm = 100 * np.linalg.norm(T[:3, 3] - t)
-        print(f"/register: {latency * 1000:.0f} ms, RE {re_deg:.2f} deg, TE {te_cm:.1f} cm, "
-              f"fitness {payload.get('fitness')}, model {payload.get('model')}")
+        print(
+            f"/register: {latency * 1000:.0f} ms, RE {re_deg:.2f} deg, TE {te_cm:.1f} cm, "
+            f"fitness {payload.get('fitness')}, model {payload.get('model')}"
+        )
 
         status, metrics = _get(f"{base}/metrics")
         assert status == 200 and b"# TYPE" in metrics
-        rss = next((ln.split()[1] for ln in Path(f"/proc/{proc.pid}/status").read_text().splitlines()
-                    if ln.startswith("VmHWM:")), "?") if Path(f"/proc/{proc.pid}/status").exists() else "?"
+        rss = (
+            next(
+                (
+                    ln.split()[1]
+                    for ln in Path(f"/proc/{proc.pid}/status").read_text().splitlines()
+                    if ln.startswith("VmHWM:")
+                ),
+                "?",
+            )
+            if Path(f"/proc/{proc.pid}/status").exists()
+            else "?"
+        )
         print(f"server peak RSS {rss} kB")
     finally:
         if proc.poll() is None:

@@ -11,8 +11,19 @@ from model.network import EquiGSPR, NetworkConfig, OnnxWrapper
 
 from ..conftest import SHARED_DATA
 
-REQUIRED_META = {"model_name", "model_version", "profile", "voxel_size", "n_points", "k", "opset",
-                 "git_commit", "training_data", "config_digest", "network_config"}
+REQUIRED_META = {
+    "model_name",
+    "model_version",
+    "profile",
+    "voxel_size",
+    "n_points",
+    "k",
+    "opset",
+    "git_commit",
+    "training_data",
+    "config_digest",
+    "network_config",
+}
 
 
 @pytest.fixture(scope="module", params=["indoor", "outdoor"])
@@ -21,8 +32,14 @@ def exported(request, tmp_path_factory):
     net = EquiGSPR(NetworkConfig.for_profile(request.param)).eval()
     path = tmp_path_factory.mktemp("onnx") / f"{request.param}.onnx"
     pairs = SHARED_DATA / "pairs.json"
-    rep = ex.export_network(net, request.param, path, n_random=4, pairs_json=pairs if pairs.exists() else None,
-                            metadata={"model_version": "test"})
+    rep = ex.export_network(
+        net,
+        request.param,
+        path,
+        n_random=4,
+        pairs_json=pairs if pairs.exists() else None,
+        metadata={"model_version": "test"},
+    )
     return request.param, net, path, rep
 
 

@@ -26,16 +26,23 @@ def test_descriptor_inputs_and_metadata(exported):
     head, net, path, rep = exported
     assert rep.ok and rep.split is not None and rep.split.ok, str(rep)
     model = onnx.load(path)
-    assert [i.name for i in model.graph.input] == ["source_points", "target_points", "source_descriptors",
-                                                   "target_descriptors"]
+    assert [i.name for i in model.graph.input] == [
+        "source_points",
+        "target_points",
+        "source_descriptors",
+        "target_descriptors",
+    ]
     assert [o.name for o in model.graph.output] == ex.OUTPUT_NAMES
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["descriptor"] == "keypoint-v1" and meta["descriptor_dim"] == str(DIM) and meta["pose_head"] == head
     enc = onnx.load(ex.split_paths(path)["encoder"])
     assert [i.name for i in enc.graph.input] == ["points", "descriptors"]
     hd = onnx.load(ex.split_paths(path)["head"])
-    expected = (["source_points", "target_points", "source_features", "target_features"] if head == "procrustes"
-                else ["source_H", "target_H"])
+    expected = (
+        ["source_points", "target_points", "source_features", "target_features"]
+        if head == "procrustes"
+        else ["source_H", "target_H"]
+    )
     assert [i.name for i in hd.graph.input] == expected
 
 
@@ -48,8 +55,9 @@ def test_the_exported_pose_is_the_chosen_heads(exported):
     ds = np.concatenate([x[3] for x in inputs])
     dt = np.concatenate([x[4] for x in inputs])
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    q, t, fs, ft = sess.run(None, {"source_points": src, "target_points": tgt, "source_descriptors": ds,
-                                   "target_descriptors": dt})
+    q, t, fs, ft = sess.run(
+        None, {"source_points": src, "target_points": tgt, "source_descriptors": ds, "target_descriptors": dt}
+    )
     with torch.no_grad():
         args = [torch.from_numpy(a) for a in (src, tgt, ds, dt)]
         out = net(*args)

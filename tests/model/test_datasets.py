@@ -60,7 +60,9 @@ def test_kitti_layout(real_pairs, tmp_path):
         (seq / "velodyne" / f"{f:06d}.bin").symlink_to(SHARED_DATA / "kitti-00" / f"{f:06d}.bin")
     rng = np.random.default_rng(3)
     Tr = make_transform(random_rotation(rng), [0.1, -0.2, 0.3])  # any rigid calibration
-    (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:.12f}" for v in Tr[:3].ravel()) + "\n")
+    (seq / "calib.txt").write_text(
+        "P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:.12f}" for v in Tr[:3].ravel()) + "\n"
+    )
     np.testing.assert_allclose(read_kitti_calib(seq / "calib.txt"), Tr, atol=1e-11)
     gt = {p["id"]: p["T"] for p in real_pairs}
     # camera poses consistent with the ground truth: P_j = Tr T(j->0) Tr^-1
@@ -78,7 +80,9 @@ def test_kitti_layout(real_pairs, tmp_path):
     assert ids == ["00/000001-000000", "00/000005-000001"]
     np.testing.assert_allclose(ds[0].T_target_source, gt["outdoor-1-0"], atol=1e-8)
     # 5 -> 1 composes through the poses: T(5->1) = T(1->0)^-1 T(5->0)
-    np.testing.assert_allclose(ds[1].T_target_source, compose(invert_transform(gt["outdoor-1-0"]), gt["outdoor-5-0"]), atol=1e-6)
+    np.testing.assert_allclose(
+        ds[1].T_target_source, compose(invert_transform(gt["outdoor-1-0"]), gt["outdoor-5-0"]), atol=1e-6
+    )
 
     far = KittiOdometryPairs(tmp_path, ["00"], min_distance=3.0, refine=None)
     assert [s.id for s in far] == ["00/000005-000000"]

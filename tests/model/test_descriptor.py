@@ -52,7 +52,9 @@ def test_raw_offsets_would_not_be_invariant(cloud):
 def test_point_invariants_on_hand_made_patches():
     # a line: anisotropy 1, sphericity 0; a square in a plane: 1/sqrt(2), 0; a cube: 1/sqrt(3), 1
     line = torch.tensor([[[float(i), 0.0, 0.0] for i in range(-3, 4)]], dtype=torch.float64)
-    sq = torch.tensor([[[x, y, 0.0] for x in (-1.0, 1.0) for y in (-1.0, 1.0)] + [[0.0, 0.0, 0.0]]], dtype=torch.float64)
+    sq = torch.tensor(
+        [[[x, y, 0.0] for x in (-1.0, 1.0) for y in (-1.0, 1.0)] + [[0.0, 0.0, 0.0]]], dtype=torch.float64
+    )
     cube = torch.tensor(
         [[[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)] + [[0.0, 0.0, 0.0]]],
         dtype=torch.float64,
@@ -61,7 +63,7 @@ def test_point_invariants_on_hand_made_patches():
         n = pts.shape[1]
         centre_idx = n // 2 if pts is line else n - 1  # the middle point sees all others
         idx = torch.tensor([[j for j in range(n) if j != centre_idx]]).unsqueeze(0)  # (1, 1, n-1)
-        x = pts[:, centre_idx:centre_idx + 1]
+        x = pts[:, centre_idx : centre_idx + 1]
         p_nb = gather_neighbours(pts, idx)
         centre = neighbourhood_centre(x, p_nb, None)
         f = point_invariants(x, p_nb, centre, None, 1e-12)[0, 0]
@@ -76,7 +78,9 @@ def test_edge_invariants_are_distance_projection_and_axis_distance():
     nb = torch.tensor([[[[2.0, 0.0, 0.0], [0.0, 3.0, 0.0]]]], dtype=torch.float64)
     centre = torch.tensor([[[1.0, 0.0, 0.0]]], dtype=torch.float64)  # axis u = +x
     e = edge_invariants(x, nb, centre, 1e-12)[0, 0]
-    torch.testing.assert_close(e, torch.tensor([[2.0, 2.0, 0.0], [3.0, 0.0, 3.0]], dtype=torch.float64), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        e, torch.tensor([[2.0, 2.0, 0.0], [3.0, 0.0, 3.0]], dtype=torch.float64), atol=1e-5, rtol=0
+    )
 
 
 def test_length_scale_makes_descriptor_scale_free(cloud):

@@ -79,7 +79,9 @@ def test_masked_softmax():
     logits = torch.tensor([[[1.0, 2.0, 3.0], [5.0, -1.0, 0.0]]])
     mask = torch.tensor([[[True, False, True], [False, False, False]]])
     p = masked_softmax(logits, mask)
-    torch.testing.assert_close(p[0, 0], torch.softmax(torch.tensor([1.0, 3.0]), 0)[[0, 0, 1]] * torch.tensor([1.0, 0, 1]))
+    torch.testing.assert_close(
+        p[0, 0], torch.softmax(torch.tensor([1.0, 3.0]), 0)[[0, 0, 1]] * torch.tensor([1.0, 0, 1])
+    )
     assert torch.equal(p[0, 1], torch.zeros(3))
     torch.testing.assert_close(masked_softmax(logits, None), torch.softmax(logits, -1))
 

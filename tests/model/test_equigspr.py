@@ -139,7 +139,9 @@ def test_degenerate_clouds_finite_forward_and_backward(name, graph):
     out = model(x, x.flip(1))
     for t in out:
         assert torch.isfinite(t.float()).all()
-    loss = registration_loss(out.quaternion, out.translation, torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1, 3), out.l_reg)
+    loss = registration_loss(
+        out.quaternion, out.translation, torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1, 3), out.l_reg
+    )
     loss["total"].backward()
     assert torch.isfinite(x.grad).all()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
@@ -193,8 +195,13 @@ def test_onnx_wrapper_exports_and_matches(rng):
     src, tgt = (t.float() for t in pair(rng, batch=2))
     f = io.BytesIO()
     torch.onnx.export(
-        wrapper, (src, tgt), f, opset_version=17, dynamo=False,
-        input_names=["source_points", "target_points"], output_names=list(OnnxWrapper.output_names),
+        wrapper,
+        (src, tgt),
+        f,
+        opset_version=17,
+        dynamo=False,
+        input_names=["source_points", "target_points"],
+        output_names=list(OnnxWrapper.output_names),
         dynamic_axes={k: {0: "batch"} for k in ["source_points", "target_points", *OnnxWrapper.output_names]},
     )
     sess = ort.InferenceSession(f.getvalue(), providers=["CPUExecutionProvider"])
@@ -228,8 +235,11 @@ def test_split_views_compose_with_supplied_descriptors_and_either_head(rng, head
     """A supplied-descriptor model splits too: the encoder takes each cloud's
     descriptors, the head takes H (regression) or points and features (procrustes)."""
     torch.manual_seed(0)
-    model = EquiGSPR(small_config(descriptor="supplied", supplied_dim=5, pose_head=head, head_candidates=32,
-                                  head_seeds=8)).double().eval()
+    model = (
+        EquiGSPR(small_config(descriptor="supplied", supplied_dim=5, pose_head=head, head_candidates=32, head_seeds=8))
+        .double()
+        .eval()
+    )
     src, tgt = pair(rng, batch=2)
     ds, dt = (torch.from_numpy(rng.random((2, src.shape[1], 5))) for _ in range(2))
     with torch.no_grad():

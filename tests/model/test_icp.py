@@ -68,8 +68,17 @@ def test_closed_form_eigenvectors_near_a_line_stay_accurate():
 
 
 def test_closed_form_eigenvectors_degenerate_inputs_give_unit_vectors():
-    C = np.stack([np.zeros((3, 3)), np.eye(3), np.diag([1.0, 0, 0]), np.diag([2.0, 1e-9, 0]),
-                  np.diag([1.0, 1.0, 0.0]), np.full((3, 3), np.nan), np.diag([1e300, 1e300, 1.0])])
+    C = np.stack(
+        [
+            np.zeros((3, 3)),
+            np.eye(3),
+            np.diag([1.0, 0, 0]),
+            np.diag([2.0, 1e-9, 0]),
+            np.diag([1.0, 1.0, 0.0]),
+            np.full((3, 3), np.nan),
+            np.diag([1e300, 1e300, 1.0]),
+        ]
+    )
     got = smallest_eigenvectors(C)
     np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
     # where the smallest eigenvalue is simple, it is the right axis
@@ -115,8 +124,7 @@ def test_icp_recovers_the_ground_truth_of_the_real_pairs(real_pairs, idx):
     rng = np.random.default_rng(idx)
     for _ in range(2):
         T0 = compose(_small_motion(rng, prof.max_re_deg / 5, 2 * prof.voxel_size), T_gt)
-        res = point_to_plane_icp(src, index, T0, max_distance=6 * prof.voxel_size,
-                                 min_distance=1.5 * prof.voxel_size)
+        res = point_to_plane_icp(src, index, T0, max_distance=6 * prof.voxel_size, min_distance=1.5 * prof.voxel_size)
         assert rotation_error_deg(res.T, T_gt) < prof.max_re_deg / 5
         assert translation_error_m(res.T, T_gt) < prof.max_te_m / 5
         assert 0.2 < res.fitness <= 1.0
@@ -154,8 +162,16 @@ def test_icp_shrinks_for_exactly_its_shrink_iterations():
     pts = rng.normal(size=(3000, 3)) * [4.0, 3.0, 0.5]
     index = TargetIndex(pts)
     for max_d, min_d in [(0.3 * 3, 0.45), (0.2617 * 3, 0.45), (0.777, 0.1234)]:
-        res = point_to_plane_icp(pts, index, np.eye(4), max_distance=max_d, min_distance=min_d,
-                                 shrink_iterations=6, iterations=7, tolerance=1.0)
+        res = point_to_plane_icp(
+            pts,
+            index,
+            np.eye(4),
+            max_distance=max_d,
+            min_distance=min_d,
+            shrink_iterations=6,
+            iterations=7,
+            tolerance=1.0,
+        )
         # a perfect start: iteration 7 is the first at the final radius and converges at once
         assert res.converged and res.iterations == 7, (max_d, min_d, res.iterations)
 
@@ -168,8 +184,10 @@ def test_coarse_radius_matches_the_coarse_subset_only_while_the_radius_is_large(
 
     rng = np.random.default_rng(8)
     pts = rng.normal(size=(4000, 3)) * [4.0, 3.0, 1.0]
-    T0 = make_transform(quaternion_to_matrix(np.array([0.999, 0.02, -0.03, 0.01]) / np.linalg.norm([0.999, 0.02, -0.03, 0.01])),
-                        np.array([0.05, -0.04, 0.02]))
+    T0 = make_transform(
+        quaternion_to_matrix(np.array([0.999, 0.02, -0.03, 0.01]) / np.linalg.norm([0.999, 0.02, -0.03, 0.01])),
+        np.array([0.05, -0.04, 0.02]),
+    )
     seen: list[tuple[int, float]] = []
     real = icp._normal_equations
 
@@ -205,6 +223,7 @@ def test_a_coarse_subset_with_too_few_matches_falls_back_to_all_points():
     src[1:24:2] = corner[rng.choice(len(corner), 12, replace=False)] - shift
     T_true = make_transform(np.eye(3), shift)
     for coarse_radius in (float("inf"), 0.3):
-        res = point_to_plane_icp(src, TargetIndex(corner), np.eye(4), max_distance=0.6, min_distance=0.1,
-                                 coarse_radius=coarse_radius)
+        res = point_to_plane_icp(
+            src, TargetIndex(corner), np.eye(4), max_distance=0.6, min_distance=0.1, coarse_radius=coarse_radius
+        )
         assert translation_error_m(res.T, T_true) < 1e-3, (coarse_radius, res)

@@ -42,7 +42,9 @@ def test_matrix_to_quaternion_round_trip(axis, angle):
 
 def test_product_composes_rotations(rng):
     p, q = (torch.from_numpy(random_quaternion(rng, 16)) for _ in range(2))
-    torch.testing.assert_close(quaternion_to_matrix(quaternion_multiply(p, q)), quaternion_to_matrix(p) @ quaternion_to_matrix(q))
+    torch.testing.assert_close(
+        quaternion_to_matrix(quaternion_multiply(p, q)), quaternion_to_matrix(p) @ quaternion_to_matrix(q)
+    )
     ident = quaternion_multiply(q, quaternion_conjugate(q))
     torch.testing.assert_close(ident, torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand_as(ident))
 
@@ -83,7 +85,9 @@ def test_rotation_loss_is_the_geodesic_angle(rng):
     np.testing.assert_allclose(got, ref, atol=1e-6)
     # sign of a quaternion does not matter; a rotation matrix works as ground truth
     np.testing.assert_allclose(rotation_loss(torch.from_numpy(-q1), torch.from_numpy(q2)).numpy(), ref, atol=1e-6)
-    np.testing.assert_allclose(rotation_loss(torch.from_numpy(q1), torch.from_numpy(np_q2m(q2))).numpy(), ref, atol=1e-6)
+    np.testing.assert_allclose(
+        rotation_loss(torch.from_numpy(q1), torch.from_numpy(np_q2m(q2))).numpy(), ref, atol=1e-6
+    )
 
 
 def test_registration_loss_combines_terms():

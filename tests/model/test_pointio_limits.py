@@ -41,6 +41,7 @@ def _peak_bytes(fn) -> int:
 
 def _no_body_parsers(monkeypatch: pytest.MonkeyPatch) -> None:
     """Make every row parser fail loudly: a limit must trip before any of them runs."""
+
     def boom(*a, **k):
         raise AssertionError("the body was parsed before the limit was checked")
 
@@ -74,18 +75,25 @@ def test_ply_with_list_rows_before_the_vertices_is_read_vectorised(text: bool, m
     data = hp.ply_list_before_vertex(rows, text=text, vertices=4)
     monkeypatch.setattr(plyfile.PlyData, "read", lambda *a, **k: pytest.fail("plyfile's per-row reader ran"))
     pts = read_points(data)
-    expected = (np.arange(4)[:, None] + np.arange(3)).astype(np.float32) if text else \
-        np.arange(12, dtype=np.float32).reshape(4, 3)
+    expected = (
+        (np.arange(4)[:, None] + np.arange(3)).astype(np.float32)
+        if text
+        else np.arange(12, dtype=np.float32).reshape(4, 3)
+    )
     np.testing.assert_array_equal(pts, expected)
     assert probe_points(data).points == 4
 
 
 def test_ply_lists_of_varying_length_before_the_vertices_are_refused() -> None:
-    head = (b"ply\nformat binary_little_endian 1.0\nelement face 3\nproperty list uchar int vertex_indices\n"
-            b"element vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    head = (
+        b"ply\nformat binary_little_endian 1.0\nelement face 3\nproperty list uchar int vertex_indices\n"
+        b"element vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     faces = b"\x01" + struct.pack("<i", 0) + b"\x02" + struct.pack("<ii", 0, 1) + b"\x00"
     data = head + faces + np.zeros(3, "<f4").tobytes()
-    with pytest.raises(PointCloudFormatError, match="element 'face' .* varying length .*Write the vertex element first"):
+    with pytest.raises(
+        PointCloudFormatError, match="element 'face' .* varying length .*Write the vertex element first"
+    ):
         read_points(data)
     # triangles (the common case) are a fixed-size record
     tri = (b"\x03" + struct.pack("<iii", 0, 1, 2)) * 3

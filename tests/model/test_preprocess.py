@@ -51,12 +51,15 @@ def _voxels_by_reference(p: np.ndarray, v: float) -> tuple[np.ndarray, np.ndarra
     return sums / np.bincount(inv)[:, None], ug
 
 
-@pytest.mark.parametrize("extent,voxel", [
-    (3.0, 0.05),     # 6 bits per axis: two 16-bit radix passes
-    (0.5, 0.05),     # 4 bits per axis: one pass
-    (2e4, 0.05),     # 19 bits per axis: the int64 sort
-    (2e6, 0.05),     # 26 bits per axis: np.unique rows, hashed keys
-])
+@pytest.mark.parametrize(
+    "extent,voxel",
+    [
+        (3.0, 0.05),  # 6 bits per axis: two 16-bit radix passes
+        (0.5, 0.05),  # 4 bits per axis: one pass
+        (2e4, 0.05),  # 19 bits per axis: the int64 sort
+        (2e6, 0.05),  # 26 bits per axis: np.unique rows, hashed keys
+    ],
+)
 def test_voxel_downsample_equals_a_reference(rng, extent, voxel):
     p = rng.uniform(-extent / 2, extent / 2, size=(20000, 3)).astype(np.float32)
     p = np.concatenate([p, p[:5000] + 1e-4])  # shared voxels
@@ -70,11 +73,14 @@ def test_voxel_downsample_equals_a_reference(rng, extent, voxel):
         np.testing.assert_array_equal(keys, (ug[:, 0] * 73856093) ^ (ug[:, 1] * 19349663) ^ (ug[:, 2] * 83492791))
 
 
-@pytest.mark.parametrize("points", [
-    [[0.31, -0.2, 5.0]],                                   # one point
-    [[0.01, 0.01, 0.01], [0.02, 0.03, 0.04]],              # one voxel: every span 0
-    [[0.0, 0.0, 0.0 + 1e-3], [0.0, 0.0, 3.2], [0.0, 0.0, -1.7]],  # one axis wide, two spans 0
-])
+@pytest.mark.parametrize(
+    "points",
+    [
+        [[0.31, -0.2, 5.0]],  # one point
+        [[0.01, 0.01, 0.01], [0.02, 0.03, 0.04]],  # one voxel: every span 0
+        [[0.0, 0.0, 0.0 + 1e-3], [0.0, 0.0, 3.2], [0.0, 0.0, -1.7]],  # one axis wide, two spans 0
+    ],
+)
 def test_voxel_downsample_degenerate_extents(points):
     p = np.asarray(points, np.float32)
     c, keys = voxel_downsample(p, 0.05)
@@ -161,7 +167,9 @@ def test_canonical_round_trip(rng):
     Tc = pair.to_canonical(T)
     np.testing.assert_allclose(
         transform_points(Tc, pair.source.points.astype(np.float64)) + pair.target.centroid,
-        transform_points(T, pair.source.caller_points.astype(np.float64)), atol=1e-4)
+        transform_points(T, pair.source.caller_points.astype(np.float64)),
+        atol=1e-4,
+    )
 
 
 @pytest.mark.parametrize("idx", range(7))

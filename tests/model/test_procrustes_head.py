@@ -109,8 +109,16 @@ def test_head_exports_to_onnx_with_the_same_pose():
             return self.head(a, b, c, d)
 
     buf = io.BytesIO()
-    torch.onnx.export(Wrap(), (x, y, f, ft), buf, input_names=["x", "y", "fs", "ft"], output_names=["q", "t"],
-                      dynamic_axes={k: {0: "B"} for k in ("x", "y", "fs", "ft")}, opset_version=17, dynamo=False)
+    torch.onnx.export(
+        Wrap(),
+        (x, y, f, ft),
+        buf,
+        input_names=["x", "y", "fs", "ft"],
+        output_names=["q", "t"],
+        dynamic_axes={k: {0: "B"} for k in ("x", "y", "fs", "ft")},
+        opset_version=17,
+        dynamo=False,
+    )
     sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
     qo, to = sess.run(None, {"x": x.numpy(), "y": y.numpy(), "fs": f.numpy(), "ft": ft.numpy()})
     qt, tt = head(x, y, f, ft)

@@ -47,8 +47,7 @@ def _surface_error(pair: SyntheticPair, T: np.ndarray, n: int = 3000) -> tuple[f
     o = P_t[:3, 3]
     v = x - o
     dist = np.linalg.norm(v, axis=1)
-    hits = scene.caster.cast(o[None], v / dist[:, None], np.array([0]), np.array([len(v)]),
-                             np.random.default_rng(0))
+    hits = scene.caster.cast(o[None], v / dist[:, None], np.array([0]), np.array([len(v)]), np.random.default_rng(0))
     err = np.abs(hits.t - dist)
     on = np.isfinite(err) & (err < 0.05)
     if not on.any():
@@ -144,8 +143,16 @@ def test_handheld_tilt_really_tilts_and_a_car_stays_level():
 
 
 def test_handheld_yaw_and_distance_options():
-    p = make_pair("outdoor", 1, sensor="hdl64", mount="handheld", min_distance=8.0, max_distance=12.0,
-                  min_yaw_deg=90.0, max_yaw_deg=120.0)
+    p = make_pair(
+        "outdoor",
+        1,
+        sensor="hdl64",
+        mount="handheld",
+        min_distance=8.0,
+        max_distance=12.0,
+        min_yaw_deg=90.0,
+        max_yaw_deg=120.0,
+    )
     assert 8.0 <= p.info["distance"] <= 12.0 and 90.0 <= abs(p.info["yaw_deg"]) <= 120.0
     assert 8.0 <= np.linalg.norm(p.T_target_source[:3, 3]) <= 12.0
 
@@ -192,8 +199,14 @@ def test_named_sensors_must_fit_profile_split_scene_and_mount():
         draw_recipe("outdoor", 0, scene="room")
 
 
-SCENE_SENSOR = {"room": "kinect", "office": "structure-sensor", "hall": "tls",
-                "street": "hdl32", "suburb": "pandar40", "park": "os1-64"}
+SCENE_SENSOR = {
+    "room": "kinect",
+    "office": "structure-sensor",
+    "hall": "tls",
+    "street": "hdl32",
+    "suburb": "pandar40",
+    "park": "os1-64",
+}
 
 
 @pytest.mark.parametrize("scene", list(SCENES))
@@ -224,10 +237,11 @@ def test_exclude_scenes_leaves_a_scene_type_out():
         assert all(r.scene != left_out for r in drawn)
         assert {r.scene for r in drawn} == {n for n, t in SCENES.items() if t.profile == profile} - {left_out}
     # the TLS still scans offices when halls are left out; with both gone it is never drawn
-    assert any(r.preset.name == "tls" for r in (draw_recipe("indoor", s, exclude_scenes=["hall"])
-                                                for s in range(100)))
-    assert all(r.preset.name != "tls" for r in (draw_recipe("indoor", s, exclude_scenes=["hall", "office"])
-                                                for s in range(100)))
+    assert any(r.preset.name == "tls" for r in (draw_recipe("indoor", s, exclude_scenes=["hall"]) for s in range(100)))
+    assert all(
+        r.preset.name != "tls"
+        for r in (draw_recipe("indoor", s, exclude_scenes=["hall", "office"]) for s in range(100))
+    )
 
 
 def test_tls_stations_elevation_field_and_level():
@@ -278,8 +292,7 @@ def test_tof_camera_flying_pixels_lie_between_surfaces_at_depth_edges():
     """A box 1 m in front of a wall 3 m away: the time-of-flight preset (noise off) returns
     points between the two depths, only near the box's silhouette; without flying pixels
     there are none; and with no projector no shadow band appears beside the box."""
-    tof = dataclasses.replace(SENSORS["azure-kinect-nfov"].sensor, noise_a=0.0, noise_c=0.0, dropout=0.0,
-                              pixel_step=4)
+    tof = dataclasses.replace(SENSORS["azure-kinect-nfov"].sensor, noise_a=0.0, noise_c=0.0, dropout=0.0, pixel_step=4)
     scene = Scene([plane((0, 0, 3.0), (0, 0, -1)), box((0, 0, 1.0), (0.6, 0.6, 0.05))])
     rngs = [np.random.default_rng(i) for i in range(2)]
     pts = np.concatenate([tof.scan(scene, np.eye(4), r) for r in rngs])

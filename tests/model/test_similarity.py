@@ -170,8 +170,14 @@ def test_check_exports_to_onnx_with_det():
     s_hat[1] = soft(torch.rand(16, 16))
     f = io.BytesIO()
     torch.onnx.export(
-        Check(), (s_hat,), f, opset_version=17, dynamo=False,
-        input_names=["s_hat"], output_names=["absdet", "mask"], dynamic_axes={"s_hat": {0: "batch"}},
+        Check(),
+        (s_hat,),
+        f,
+        opset_version=17,
+        dynamo=False,
+        input_names=["s_hat"],
+        output_names=["absdet", "mask"],
+        dynamic_axes={"s_hat": {0: "batch"}},
     )
     assert b"Det" in f.getvalue()
     sess = ort.InferenceSession(f.getvalue(), providers=["CPUExecutionProvider"])

@@ -66,8 +66,10 @@ def test_slot_gathers_and_means_match_the_node_layout(cloud, radius):
 
 
 def _sets(idx, mask):
-    return [sorted(i for i, ok in zip(row.tolist(), mrow.tolist()) if ok) for row, mrow in
-            zip(idx.reshape(-1, idx.shape[-1]), mask.reshape(-1, mask.shape[-1]))]
+    return [
+        sorted(i for i, ok in zip(row.tolist(), mrow.tolist()) if ok)
+        for row, mrow in zip(idx.reshape(-1, idx.shape[-1]), mask.reshape(-1, mask.shape[-1]))
+    ]
 
 
 @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")

@@ -25,8 +25,10 @@ from model.geometry.transforms import invert_transform, is_rigid, rotation_angle
 
 PROFILES = ("indoor", "outdoor")
 #: the presets of the original generator: Kinect fragments of a room, HDL-64E on a car in a street
-LEGACY = {"indoor": {"sensor": "kinect", "scene": "room"},
-          "outdoor": {"sensor": "hdl64", "mount": "car", "scene": "street"}}
+LEGACY = {
+    "indoor": {"sensor": "kinect", "scene": "room"},
+    "outdoor": {"sensor": "hdl64", "mount": "car", "scene": "street"},
+}
 NOISE_FREE = {
     "indoor": {"camera": DepthCamera(noise_a=0.0, noise_b=0.0)},
     "outdoor": {"lidar": SpinningLidar(range_noise=0.0)},
@@ -108,8 +110,11 @@ def test_ground_truth_aligns_the_overlap(profile):
     c = p.source.mean(axis=0).astype(np.float64)
     a = np.radians(3.0)
     ca, sa = np.cos(a), np.sin(a)
-    R = (np.array([[ca, 0, sa], [0, 1, 0], [-sa, 0, ca]]) if profile == "indoor"
-         else np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1.0]]))
+    R = (
+        np.array([[ca, 0, sa], [0, 1, 0], [-sa, 0, ca]])
+        if profile == "indoor"
+        else np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1.0]])
+    )
     W = np.eye(4)
     W[:3, :3], W[:3, 3] = R, c - R @ c
     d_wrong = _nn(p, p.T_target_source @ W)
@@ -130,8 +135,7 @@ def test_ground_truth_is_exact(profile):
     o = P_t[:3, 3]
     v = x - o
     dist = np.linalg.norm(v, axis=1)
-    hits = scene.caster.cast(o[None], v / dist[:, None], np.array([0]), np.array([len(v)]),
-                             np.random.default_rng(0))
+    hits = scene.caster.cast(o[None], v / dist[:, None], np.array([0]), np.array([len(v)]), np.random.default_rng(0))
     err = np.abs(hits.t - dist)
     visible = np.isfinite(err) & (err < 0.05)
     assert visible.mean() > 0.3
@@ -239,8 +243,9 @@ def test_projector_shadow_matches_3d_visibility():
     projector = np.array([DepthCamera.baseline, 0.0, 0.0])
     v = without - projector
     dist = np.linalg.norm(v, axis=1)
-    hits = scene.caster.cast(projector[None], v / dist[:, None], np.array([0]), np.array([len(v)]),
-                             np.random.default_rng(0))
+    hits = scene.caster.cast(
+        projector[None], v / dist[:, None], np.array([0]), np.array([len(v)]), np.random.default_rng(0)
+    )
     blocked = hits.t < dist - 1e-3
     assert np.mean(blocked == missing) > 0.99
 

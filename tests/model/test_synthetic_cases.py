@@ -28,5 +28,7 @@ def test_case_ground_truth_aligns_the_moved_source():
     assert np.median(d) < 0.3  # the aligned source lies on the target's surfaces
     d_wrong, _ = cKDTree(tgt).query(src[::20])
     assert np.median(d_wrong) > np.median(d)
-    src2, tgt2, _ = synthetic_cases("outdoor", per_set=1)[[c.id for c in synthetic_cases("outdoor", 1)].index(case.id)].load()
+    src2, tgt2, _ = synthetic_cases("outdoor", per_set=1)[
+        [c.id for c in synthetic_cases("outdoor", 1)].index(case.id)
+    ].load()
     np.testing.assert_array_equal(src, src2)

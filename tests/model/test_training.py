@@ -123,9 +123,23 @@ def tiny_run(tmp_path_factory):
     if not (SHARED_DATA / "pairs.json").exists():
         pytest.skip("needs ../shared/data")
     tmp = tmp_path_factory.mktemp("run")
-    cfg = load_config(None, profile="indoor", out_dir=tmp / "run", data="json", data_root=SHARED_DATA / "pairs.json",
-                      cache_dir=tmp / "cache", steps=4, batch_size=2, val_every=2, checkpoint_every=2, log_every=1,
-                      samples_per_pair=1, val_pairs=1, warmup_steps=1, threads=1)
+    cfg = load_config(
+        None,
+        profile="indoor",
+        out_dir=tmp / "run",
+        data="json",
+        data_root=SHARED_DATA / "pairs.json",
+        cache_dir=tmp / "cache",
+        steps=4,
+        batch_size=2,
+        val_every=2,
+        checkpoint_every=2,
+        log_every=1,
+        samples_per_pair=1,
+        val_pairs=1,
+        warmup_steps=1,
+        threads=1,
+    )
     best = train(cfg, progress=False)
     return cfg, best
 
@@ -162,8 +176,18 @@ def test_evaluate_plumbing(tiny_run):
     assert np.allclose(cases[0].motion, np.eye(4)) and not np.allclose(cases[1].motion, np.eye(4))
     rows = evaluate_cases(cases, {"indoor": TorchEngine(net)}, progress=False)
     assert len(rows) == 2 * len(METHODS)
-    assert {r["method"] for r in rows} == {"regression", "regression+icp", "correspondence", "correspondence+icp",
-                                           "auto", "auto+icp", "fpfh", "fpfh+icp", "hybrid", "hybrid+icp"}
+    assert {r["method"] for r in rows} == {
+        "regression",
+        "regression+icp",
+        "correspondence",
+        "correspondence+icp",
+        "auto",
+        "auto+icp",
+        "fpfh",
+        "fpfh+icp",
+        "hybrid",
+        "hybrid+icp",
+    }
     assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 and 0 <= r["fitness"] <= 1 for r in rows)
     # the classical candidate registers these two cases whatever a 4-step network says;
     # hybrid keeps the network's pose only when it fits well enough after ICP, else the fitter of the two
@@ -187,8 +211,9 @@ def test_evaluate_counts_an_ambiguous_case_as_refused(tiny_run, monkeypatch):
 
     amb = Ambiguity((0.6, 0.55), ("fpfh", "correspondence"), 90.0, 2.0)
     real = SOLVERS["hybrid"]
-    monkeypatch.setitem(SOLVERS, "hybrid", SolverSpec("hybrid", lambda *a: no_pose("hybrid", ambiguity=amb), real.uses,
-                                                      real.fallback))
+    monkeypatch.setitem(
+        SOLVERS, "hybrid", SolverSpec("hybrid", lambda *a: no_pose("hybrid", ambiguity=amb), real.uses, real.fallback)
+    )
     net, _ = load_checkpoint(tiny_run[1])
     cases = real_cases(SHARED_DATA / "pairs.json", motions=1, profiles=["indoor"])[:1]
     rows = evaluate_cases(cases, {"indoor": TorchEngine(net)}, progress=False, methods=("fpfh+icp", "hybrid+icp"))
@@ -202,12 +227,39 @@ def test_evaluate_counts_an_ambiguous_case_as_refused(tiny_run, monkeypatch):
 
 def test_summarise_by_hand():
     rows = [
-        {"profile": "indoor", "method": "m", "re_deg": 1.0, "te_m": 0.1, "success": True, "f1": 0.5, "time_ms": 10,
-         "network_ms": 4, "solve_ms": 1},
-        {"profile": "indoor", "method": "m", "re_deg": 3.0, "te_m": 0.2, "success": True, "f1": 1.0, "time_ms": 30,
-         "network_ms": 5, "solve_ms": 2},
-        {"profile": "indoor", "method": "m", "re_deg": 90.0, "te_m": 5.0, "success": False, "f1": 0.0, "time_ms": 20,
-         "network_ms": 6, "solve_ms": 3},
+        {
+            "profile": "indoor",
+            "method": "m",
+            "re_deg": 1.0,
+            "te_m": 0.1,
+            "success": True,
+            "f1": 0.5,
+            "time_ms": 10,
+            "network_ms": 4,
+            "solve_ms": 1,
+        },
+        {
+            "profile": "indoor",
+            "method": "m",
+            "re_deg": 3.0,
+            "te_m": 0.2,
+            "success": True,
+            "f1": 1.0,
+            "time_ms": 30,
+            "network_ms": 5,
+            "solve_ms": 2,
+        },
+        {
+            "profile": "indoor",
+            "method": "m",
+            "re_deg": 90.0,
+            "te_m": 5.0,
+            "success": False,
+            "f1": 0.0,
+            "time_ms": 20,
+            "network_ms": 6,
+            "solve_ms": 3,
+        },
     ]
     s = summarise(rows, "x")[0]
     assert s["RE_deg"] == 2.0 and s["TE_cm"] == pytest.approx(15.0) and s["RR"] == pytest.approx(2 / 3)

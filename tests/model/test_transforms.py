@@ -75,7 +75,9 @@ def test_inverse_and_composition(rng):
     assert is_rigid(A) and is_rigid(B)
     np.testing.assert_allclose(compose(A, invert_transform(A)), np.eye(4), atol=1e-12)
     x = rng.normal(size=(10, 3))
-    np.testing.assert_allclose(transform_points(compose(A, B), x), transform_points(A, transform_points(B, x)), atol=1e-12)
+    np.testing.assert_allclose(
+        transform_points(compose(A, B), x), transform_points(A, transform_points(B, x)), atol=1e-12
+    )
     R, t = split_transform(A)
     np.testing.assert_allclose(make_transform(R, t), A)
 

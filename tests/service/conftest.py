@@ -40,12 +40,14 @@ class LiveServer:
 @pytest.fixture(scope="session")
 def live_server():
     engines = oracle_engines(delay_s=0.005)
-    settings = make_settings(batch_max_size=8, batch_max_wait_ms=10.0, max_in_flight=64,
-                             max_body_bytes=48 * 1024 * 1024)
+    settings = make_settings(
+        batch_max_size=8, batch_max_wait_ms=10.0, max_in_flight=64, max_body_bytes=48 * 1024 * 1024
+    )
     app = create_app(settings, engines)
     port = free_port()
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, access_log=False,
-                            lifespan="on", log_level="warning")
+    config = uvicorn.Config(
+        app, host="127.0.0.1", port=port, log_config=None, access_log=False, lifespan="on", log_level="warning"
+    )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="uvicorn-test", daemon=True)
     thread.start()

@@ -34,8 +34,10 @@ from service.settings import Settings
 
 
 def pair_key(src: np.ndarray, tgt: np.ndarray) -> bytes:
-    return hashlib.blake2b(np.ascontiguousarray(src, np.float32).tobytes()
-                           + np.ascontiguousarray(tgt, np.float32).tobytes(), digest_size=16).digest()
+    return hashlib.blake2b(
+        np.ascontiguousarray(src, np.float32).tobytes() + np.ascontiguousarray(tgt, np.float32).tobytes(),
+        digest_size=16,
+    ).digest()
 
 
 class OracleEngine:
@@ -49,8 +51,14 @@ class OracleEngine:
         self.delay_s = delay_s
         self._lock = threading.Lock()
 
-    def expect(self, source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray,
-               source_origin=None, target_origin=None) -> None:
+    def expect(
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        T_target_source: np.ndarray,
+        source_origin=None,
+        target_origin=None,
+    ) -> None:
         """Announce a pair (float32 clouds as the server will decode them) and its truth."""
         s, t = prepared_as_served(source, target, self.prof, source_origin, target_origin)
         T_can = PreparedPair(s, t, self.prof).to_canonical(T_target_source)
@@ -108,8 +116,10 @@ def prepared_as_served(source, target, prof, source_origin=None, target_origin=N
     """Both clouds as the server prepares them: float32, in the pair's local frame."""
     source, target = np.asarray(source, np.float32), np.asarray(target, np.float32)
     f = local_frame(source, target)
-    return (prepare_cloud(source, prof, N_POINTS, source_origin, frame_origin=f.source_origin),
-            prepare_cloud(target, prof, N_POINTS, target_origin, frame_origin=f.target_origin))
+    return (
+        prepare_cloud(source, prof, N_POINTS, source_origin, frame_origin=f.source_origin),
+        prepare_cloud(target, prof, N_POINTS, target_origin, frame_origin=f.target_origin),
+    )
 
 
 class PoisonEngine(OracleEngine):
@@ -138,8 +148,9 @@ def oracle_engines(delay_s: float = 0.0) -> dict[str, OracleEngine]:
 
 #: the pipeline without its fitness floor and with a verification that only reports (for
 #: scenes that do not overlap on purpose: every pose is returned)
-NO_FITNESS_FLOOR = RegistrationConfig(acceptance=AcceptanceConfig(min_fitness=0.0),
-                                      verification=VerificationConfig(refuse=False))
+NO_FITNESS_FLOOR = RegistrationConfig(
+    acceptance=AcceptanceConfig(min_fitness=0.0), verification=VerificationConfig(refuse=False)
+)
 
 
 def make_settings(**kw) -> Settings:
@@ -149,8 +160,12 @@ def make_settings(**kw) -> Settings:
 
 
 @contextlib.asynccontextmanager
-async def running_app(settings: Settings | None = None, engines: Mapping | None | str = "oracle",
-                      wait_ready: bool = True, headers: dict | None = None) -> AsyncIterator[tuple[httpx.AsyncClient, object]]:
+async def running_app(
+    settings: Settings | None = None,
+    engines: Mapping | None | str = "oracle",
+    wait_ready: bool = True,
+    headers: dict | None = None,
+) -> AsyncIterator[tuple[httpx.AsyncClient, object]]:
     """The app with its lifespan running, and an httpx client on its ASGI transport.
     ``engines``: "oracle" (default: fresh oracle engines), None (the ONNX models of the
     settings), or a {profile: engine} mapping."""
@@ -159,8 +174,9 @@ async def running_app(settings: Settings | None = None, engines: Mapping | None 
         if wait_ready:
             await app.state.registrar.wait_ready(30)
         transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
-        async with httpx.AsyncClient(transport=transport, base_url="http://testserver", headers=headers,
-                                     timeout=60) as client:
+        async with httpx.AsyncClient(
+            transport=transport, base_url="http://testserver", headers=headers, timeout=60
+        ) as client:
             yield client, app
 
 

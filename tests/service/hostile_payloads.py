@@ -55,16 +55,20 @@ def pcd_lzf_bomb(points: int) -> bytes:
     block really decompresses to all of them (12 bytes a point)."""
     usize = points * 12
     block = lzf_zero_stream(usize)
-    header = (f"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {points}\n"
-              f"HEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA binary_compressed\n").encode()
+    header = (
+        f"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {points}\n"
+        f"HEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA binary_compressed\n"
+    ).encode()
     return header + struct.pack("<II", len(block), usize) + block
 
 
 def ply_list_before_vertex(rows: int, text: bool = False, vertices: int = 3) -> bytes:
     """A PLY whose ``face`` element (``rows`` rows of an empty list) comes before
     ``vertex``: the layout that sends plyfile down its per-row Python reader."""
-    header = ("ply\nformat {} 1.0\nelement face {}\nproperty list uchar int vertex_indices\n"
-              "element vertex {}\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    header = (
+        "ply\nformat {} 1.0\nelement face {}\nproperty list uchar int vertex_indices\n"
+        "element vertex {}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     if text:
         head = header.format("ascii", rows, vertices).encode()
         verts = b"".join(f"{i} {i + 1} {i + 2}\n".encode() for i in range(vertices))
@@ -76,15 +80,19 @@ def ply_list_before_vertex(rows: int, text: bool = False, vertices: int = 3) -> 
 
 def ply_ascii_rows(rows: int) -> bytes:
     """An ascii PLY of ``rows`` vertices (6 bytes a row)."""
-    head = (f"ply\nformat ascii 1.0\nelement vertex {rows}\nproperty float x\nproperty float y\n"
-            "property float z\nend_header\n").encode()
+    head = (
+        f"ply\nformat ascii 1.0\nelement vertex {rows}\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n"
+    ).encode()
     return head + b"0 0 0\n" * rows
 
 
 def pcd_ascii_rows(rows: int) -> bytes:
     """An ascii PCD of ``rows`` points (6 bytes a row)."""
-    head = (f"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {rows}\nHEIGHT 1\n"
-            f"POINTS {rows}\nDATA ascii\n").encode()
+    head = (
+        f"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {rows}\nHEIGHT 1\n"
+        f"POINTS {rows}\nDATA ascii\n"
+    ).encode()
     return head + b"0 0 0\n" * rows
 
 
@@ -92,8 +100,10 @@ def ply_more_vertices_than_declared(declared: int, present: int, text: bool = Fa
     """A PLY whose body holds ``present`` vertices but whose header declares ``declared``."""
     pts = np.arange(present * 3, dtype="<f4").reshape(present, 3)
     fmt = "ascii" if text else "binary_little_endian"
-    head = (f"ply\nformat {fmt} 1.0\nelement vertex {declared}\nproperty float x\nproperty float y\n"
-            "property float z\nend_header\n").encode()
+    head = (
+        f"ply\nformat {fmt} 1.0\nelement vertex {declared}\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n"
+    ).encode()
     if text:
         return head + b"".join(f"{a:g} {b:g} {c:g}\n".encode() for a, b, c in pts)
     return head + pts.tobytes()

@@ -85,8 +85,12 @@ def _request(headers: dict[str, str], messages: list[dict] | None = None, delays
         await asyncio.sleep(waits.pop(0))
         return queue.pop(0)
 
-    scope = {"type": "http", "method": "POST", "path": "/register",
-             "headers": [(k.lower().encode(), v.encode()) for k, v in headers.items()]}
+    scope = {
+        "type": "http",
+        "method": "POST",
+        "path": "/register",
+        "headers": [(k.lower().encode(), v.encode()) for k, v in headers.items()],
+    }
     return Request(scope, receive)
 
 

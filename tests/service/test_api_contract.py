@@ -19,8 +19,24 @@ from .fakes import GateEngine, apply, box_scene, make_settings, oracle_engines, 
 
 pytestmark = pytest.mark.anyio
 
-FIELDS = {"T_target_source", "rotation_wxyz", "translation", "fitness", "inlier_rmse", "solver", "refined",
-          "model", "timings_ms", "request_id", "confidence", "winner", "information", "covariance", "guess", "profile"}
+FIELDS = {
+    "T_target_source",
+    "rotation_wxyz",
+    "translation",
+    "fitness",
+    "inlier_rmse",
+    "solver",
+    "refined",
+    "model",
+    "timings_ms",
+    "request_id",
+    "confidence",
+    "winner",
+    "information",
+    "covariance",
+    "guess",
+    "profile",
+}
 STAGES = {"decode", "preprocess", "inference", "solve", "refine", "total"}
 
 
@@ -68,8 +84,13 @@ async def test_json_register_every_field_and_exact_oracle_pose() -> None:
     src, tgt, T_gt = make_pair(0)
     engines["indoor"].expect(src, tgt, T_gt)
     async with running_app(make_settings(), engines) as (client, app):
-        body = {"source": encode_point_array(src, compression="zstd"), "target": encode_point_array(tgt, compression="lz4"),
-                "profile": "indoor", "refine": False, "solver": "regression"}
+        body = {
+            "source": encode_point_array(src, compression="zstd"),
+            "target": encode_point_array(tgt, compression="lz4"),
+            "profile": "indoor",
+            "refine": False,
+            "solver": "regression",
+        }
         r = await client.post("/register", json=body, headers={"X-Request-ID": "abc-123"})
         assert r.status_code == 200, r.text
         assert r.headers["x-request-id"] == "abc-123" and r.headers["content-type"] == "application/json"
@@ -95,9 +116,12 @@ async def test_float16_and_origin() -> None:
     s16, t16 = src.astype(np.float16).astype(np.float32), tgt.astype(np.float16).astype(np.float32)
     engines["indoor"].expect(s16, t16, T_gt, source_origin=[1, 1, 1], target_origin=[0, 2, 0])
     async with running_app(make_settings(), engines) as (client, _):
-        body = {"source": encode_point_array(src, dtype="float16", origin=[1, 1, 1]),
-                "target": encode_point_array(tgt, dtype="float16", compression="zstd", origin=[0, 2, 0]),
-                "solver": "regression", "refine": False}
+        body = {
+            "source": encode_point_array(src, dtype="float16", origin=[1, 1, 1]),
+            "target": encode_point_array(tgt, dtype="float16", compression="zstd", origin=[0, 2, 0]),
+            "solver": "regression",
+            "refine": False,
+        }
         r = await client.post("/register", json=body)
         assert r.status_code == 200, r.text
         np.testing.assert_allclose(check_result(r.json()), T_gt, atol=1e-4)
@@ -140,8 +164,9 @@ async def test_multipart_defaults_like_curl(tmp_path: Path) -> None:
     pointio.write_ply(tmp_path / "a.ply", src)
     pointio.write_ply(tmp_path / "b.ply", tgt)
     async with running_app() as (client, _):
-        r = await client.post("/register", files={"source": open(tmp_path / "a.ply", "rb"),
-                                                   "target": open(tmp_path / "b.ply", "rb")})
+        r = await client.post(
+            "/register", files={"source": open(tmp_path / "a.ply", "rb"), "target": open(tmp_path / "b.ply", "rb")}
+        )
         assert r.status_code == 200, r.text
         check_result(r.json(), "hybrid", True)  # the indoor default
 
@@ -152,8 +177,10 @@ async def test_batch_results_in_order_with_per_item_errors() -> None:
     for s, t, T in pairs:
         engines["indoor"].expect(s, t, T)
     async with running_app(make_settings(), engines) as (client, _):
-        items = [{"source": encode_point_array(s), "target": encode_point_array(t), "solver": "regression",
-                  "refine": False} for s, t, _ in pairs]
+        items = [
+            {"source": encode_point_array(s), "target": encode_point_array(t), "solver": "regression", "refine": False}
+            for s, t, _ in pairs
+        ]
         bad = dict(items[1], source=dict(items[1]["source"], data="@@@"))
         body = {"pairs": [items[0], bad, items[2], {"source": items[0]["source"]}]}
         for path in ("/register/batch", "/v1/register/batch"):
@@ -166,8 +193,15 @@ async def test_batch_results_in_order_with_per_item_errors() -> None:
                 res = results[i]["result"]
                 np.testing.assert_allclose(check_result(res), pairs[i][2], atol=1e-4)
                 assert res["request_id"] == f"batch-1:{i}"
-            assert results[1] == {"status": 400, "result": None, "error": {
-                "code": "invalid_base64", "field": "pairs[1].source.data", "message": results[1]["error"]["message"]}}
+            assert results[1] == {
+                "status": 400,
+                "result": None,
+                "error": {
+                    "code": "invalid_base64",
+                    "field": "pairs[1].source.data",
+                    "message": results[1]["error"]["message"],
+                },
+            }
             assert results[3]["status"] == 422 and results[3]["error"]["field"] == "pairs[3].target"
         r = await client.post("/register/batch", json={"pairs": []})
         assert r.status_code == 200 and r.json() == {"results": []}
@@ -197,13 +231,18 @@ async def test_probes_metrics_models() -> None:
         assert r.status_code == 422 and r.json()["error"]["field"] == "profile"
 
         m = (await client.get("/metrics")).text
-        for needle in ('equigspr_http_requests_total{method="POST",route="/register",status="200"} 1.0',
-                       'equigspr_http_errors_total{code="not_ready",route="/register",status="503"} 1.0',
-                       'equigspr_http_errors_total{code="profile_unavailable",route="/register",status="422"} 1.0',
-                       'equigspr_stage_duration_seconds_count{profile="indoor",stage="inference"} 1.0',
-                       'equigspr_microbatch_size_count{profile="indoor"} 1.0', "equigspr_http_requests_in_flight",
-                       "equigspr_http_request_duration_seconds_bucket", "equigspr_ready 1.0",
-                       'equigspr_model_info{execution_provider="OracleProvider"', "process_resident_memory_bytes"):
+        for needle in (
+            'equigspr_http_requests_total{method="POST",route="/register",status="200"} 1.0',
+            'equigspr_http_errors_total{code="not_ready",route="/register",status="503"} 1.0',
+            'equigspr_http_errors_total{code="profile_unavailable",route="/register",status="422"} 1.0',
+            'equigspr_stage_duration_seconds_count{profile="indoor",stage="inference"} 1.0',
+            'equigspr_microbatch_size_count{profile="indoor"} 1.0',
+            "equigspr_http_requests_in_flight",
+            "equigspr_http_request_duration_seconds_bucket",
+            "equigspr_ready 1.0",
+            'equigspr_model_info{execution_provider="OracleProvider"',
+            "process_resident_memory_bytes",
+        ):
             assert needle in m, needle
         r = await client.get("/v1/models")
         assert r.status_code == 200
@@ -216,8 +255,11 @@ async def test_access_log_is_one_json_line_per_request(capsys: pytest.CaptureFix
     async with running_app(make_settings(log_level="INFO")) as (client, _):
         capsys.readouterr()
         src, tgt, _ = make_pair(5, 2000)
-        r = await client.post("/register", json={"source": encode_point_array(src), "target": encode_point_array(tgt)},
-                              headers={"X-Request-ID": "log-me"})
+        r = await client.post(
+            "/register",
+            json={"source": encode_point_array(src), "target": encode_point_array(tgt)},
+            headers={"X-Request-ID": "log-me"},
+        )
         assert r.status_code == 200
         await client.post("/register", json={"nope": 1}, headers={"X-Request-ID": "bad one!"})  # unsafe id: replaced
     lines = [json.loads(x) for x in capsys.readouterr().err.splitlines() if x.startswith("{")]

@@ -67,18 +67,30 @@ RAW = SRC.tobytes()
 
 JSON_CASES = {
     "bad base64": (with_source(data="not base64 !"), 400, "invalid_base64", "source.data"),
-    "corrupt zstd": (with_source(compression="zstd", data=b64(b"\x28\xb5\x2f\xfd" + b"junk" * 10)), 400,
-                     "decompression_failed", "source.data"),
+    "corrupt zstd": (
+        with_source(compression="zstd", data=b64(b"\x28\xb5\x2f\xfd" + b"junk" * 10)),
+        400,
+        "decompression_failed",
+        "source.data",
+    ),
     "claims lz4, is raw": (with_source(compression="lz4"), 400, "decompression_failed", "source.data"),
     "count too large": (with_source(count=3001), 400, "count_mismatch", "source.data"),
     "count too small": (with_source(count=2999), 400, "count_mismatch", "source.data"),
     "odd byte length": (with_source(data=b64(RAW[:-2]), count=3000), 400, "byte_length", "source.data"),
-    "odd decompressed length": (with_source(data=b64(zstandard.ZstdCompressor().compress(RAW[:-2])),
-                                            compression="zstd"), 400, "byte_length", "source.data"),
+    "odd decompressed length": (
+        with_source(data=b64(zstandard.ZstdCompressor().compress(RAW[:-2])), compression="zstd"),
+        400,
+        "byte_length",
+        "source.data",
+    ),
     "NaN": ({**GOOD, "target": nan_cloud(np.nan)}, 422, "non_finite", "target.data"),
     "Inf": ({**GOOD, "target": nan_cloud(np.inf)}, 422, "non_finite", "target.data"),
-    "too few points": ({**GOOD, "target": encode_point_array(np.zeros((10, 3), np.float32) + 1)}, 422,
-                       "too_few_points", "target.data"),
+    "too few points": (
+        {**GOOD, "target": encode_point_array(np.zeros((10, 3), np.float32) + 1)},
+        422,
+        "too_few_points",
+        "target.data",
+    ),
     "zero points": (with_source(data="", count=0), 422, "too_few_points", "source.data"),
     "too many points": (with_source(count=10**7), 422, "too_many_points", "source.count"),
     "negative count": (with_source(count=-1), 422, None, "source.count"),
@@ -94,30 +106,41 @@ JSON_CASES = {
     "origin length": (with_source(origin=[0, 0]), 422, None, "source.origin"),
     "source not object": ({**GOOD, "source": [1, 2, 3]}, 422, None, "source"),
     "body not object": ([1, 2], 422, None, None),
-    "coordinate out of range": ({**GOOD, "target": encode_point_array(TGT + 5e6)}, 422, "coordinate_out_of_range",
-                                "target.data"),
+    "coordinate out of range": (
+        {**GOOD, "target": encode_point_array(TGT + 5e6)},
+        422,
+        "coordinate_out_of_range",
+        "target.data",
+    ),
 }
 
 
 async def test_json_bad_inputs() -> None:
     async with running_app() as (client, _):
         for name, (body, status, code, field) in JSON_CASES.items():
-            r = await client.post("/register", content=json.dumps(body, allow_nan=True),
-                                  headers={"content-type": "application/json"})
+            r = await client.post(
+                "/register", content=json.dumps(body, allow_nan=True), headers={"content-type": "application/json"}
+            )
             try:
                 check_error(r, status, code, field)
             except AssertionError as exc:
                 raise AssertionError(f"case {name!r}: {exc}") from None
         # the same inputs inside a batch: per-item errors, the field under pairs[i]
         bodies = [v[0] for v in JSON_CASES.values() if isinstance(v[0], dict)] + [GOOD]
-        r = await client.post("/register/batch", content=json.dumps({"pairs": bodies}, allow_nan=True),
-                              headers={"content-type": "application/json"})
+        r = await client.post(
+            "/register/batch",
+            content=json.dumps({"pairs": bodies}, allow_nan=True),
+            headers={"content-type": "application/json"},
+        )
         # too many for the default limit of 16: refused as a whole
         check_error(r, 422, "too_many_pairs", "pairs")
         for start in range(0, len(bodies), 16):
-            chunk = bodies[start:start + 16]
-            r = await client.post("/register/batch", content=json.dumps({"pairs": chunk}, allow_nan=True),
-                                  headers={"content-type": "application/json"})
+            chunk = bodies[start : start + 16]
+            r = await client.post(
+                "/register/batch",
+                content=json.dumps({"pairs": chunk}, allow_nan=True),
+                headers={"content-type": "application/json"},
+            )
             assert r.status_code == 200, r.text
             for j, item in enumerate(r.json()["results"]):
                 i = start + j
@@ -133,34 +156,63 @@ async def test_json_bad_inputs() -> None:
 
 async def test_malformed_requests() -> None:
     async with running_app() as (client, _):
-        check_error(await client.post("/register", content=b"{\"source\": ", headers={"content-type": "application/json"}),
-                    400, "invalid_json", None)
-        check_error(await client.post("/register", content=b"\xff\xfe", headers={"content-type": "application/json"}),
-                    400, "invalid_json", None)
-        check_error(await client.post("/register", content=b"source=1", headers={"content-type": "text/plain"}),
-                    415, "unsupported_media_type", None)
-        check_error(await client.post("/register", content=b"x=1",
-                                      headers={"content-type": "application/x-www-form-urlencoded"}), 415)
-        check_error(await client.post("/register/batch", files={"source": ("a.ply", b"x")}), 415, "unsupported_media_type")
+        check_error(
+            await client.post("/register", content=b'{"source": ', headers={"content-type": "application/json"}),
+            400,
+            "invalid_json",
+            None,
+        )
+        check_error(
+            await client.post("/register", content=b"\xff\xfe", headers={"content-type": "application/json"}),
+            400,
+            "invalid_json",
+            None,
+        )
+        check_error(
+            await client.post("/register", content=b"source=1", headers={"content-type": "text/plain"}),
+            415,
+            "unsupported_media_type",
+            None,
+        )
+        check_error(
+            await client.post(
+                "/register", content=b"x=1", headers={"content-type": "application/x-www-form-urlencoded"}
+            ),
+            415,
+        )
+        check_error(
+            await client.post("/register/batch", files={"source": ("a.ply", b"x")}), 415, "unsupported_media_type"
+        )
         check_error(await client.post("/register/batch", json={"pairs": "all"}), 422, None, "pairs")
         check_error(await client.post("/register/batch", json={"pears": []}), 422, None, "pairs")
         check_error(await client.get("/nowhere"), 404, "not_found", None)
         check_error(await client.get("/register"), 405, "method_not_allowed", None)
         check_error(await client.delete("/v1/models"), 405, "method_not_allowed", None)
         # a multipart body that ends before its closing boundary was cut short: 400, not a missing file
-        err = check_error(await client.post("/register", content=b"--x\r\nbroken",
-                                            headers={"content-type": "multipart/form-data; boundary=x"}),
-                          400, "invalid_multipart", None)
+        err = check_error(
+            await client.post(
+                "/register", content=b"--x\r\nbroken", headers={"content-type": "multipart/form-data; boundary=x"}
+            ),
+            400,
+            "invalid_multipart",
+            None,
+        )
         assert "closing boundary" in err["message"]
-        check_error(await client.post("/register", content=b"--x\r\nbroken",
-                                      headers={"content-type": "multipart/form-data"}), 400, "invalid_multipart", None)
+        check_error(
+            await client.post("/register", content=b"--x\r\nbroken", headers={"content-type": "multipart/form-data"}),
+            400,
+            "invalid_multipart",
+            None,
+        )
 
 
 def files_of(tmp_path: Path, src: np.ndarray = SRC, tgt: np.ndarray = TGT, ext: str = "ply") -> dict:
     out = {}
     for name, pts in (("source", src), ("target", tgt)):
         p = tmp_path / f"{name}.{ext}"
-        {"ply": pointio.write_ply, "pcd": pointio.write_pcd, "npy": pointio.write_npy, "bin": pointio.write_bin}[ext](p, pts)
+        {"ply": pointio.write_ply, "pcd": pointio.write_pcd, "npy": pointio.write_npy, "bin": pointio.write_bin}[ext](
+            p, pts
+        )
         out[name] = (p.name, p.read_bytes(), "application/octet-stream")
     return out
 
@@ -169,16 +221,23 @@ async def test_multipart_bad_inputs(tmp_path: Path) -> None:
     good = files_of(tmp_path)
     ply = good["source"][1]
     async with running_app() as (client, _):
+
         async def post(files, data=None):
             return await client.post("/register", files=files, data=data or {})
 
         check_error(await post({**good, "source": ("a.ply", b"", "x")}), 400, "empty_file", "source")
         check_error(await post({**good, "target": ("t.xyz", b"1 2 3\n4 5 6\n", "x")}), 415, "unknown_format", "target")
-        check_error(await post({**good, "target": ("blob", b"\x00\x01\x02garbage", "x")}), 415, "unknown_format", "target")
+        check_error(
+            await post({**good, "target": ("blob", b"\x00\x01\x02garbage", "x")}), 415, "unknown_format", "target"
+        )
         check_error(await post({**good, "source": ("a.ply", ply[: len(ply) // 2], "x")}), 400, "invalid_file", "source")
-        check_error(await post({**good, "source": ("a.pcd", b"VERSION 0.7\nFIELDS x y\n", "x")}), 400, "invalid_file", "source")
+        check_error(
+            await post({**good, "source": ("a.pcd", b"VERSION 0.7\nFIELDS x y\n", "x")}), 400, "invalid_file", "source"
+        )
         check_error(await post({**good, "source": ("a.bin", b"\0" * 15, "x")}), 400, "invalid_file", "source")
-        check_error(await post({**good, "source": ("a.npy", b"\x93NUMPY\x01\x00garbage", "x")}), 400, "invalid_file", "source")
+        check_error(
+            await post({**good, "source": ("a.npy", b"\x93NUMPY\x01\x00garbage", "x")}), 400, "invalid_file", "source"
+        )
         check_error(await post({"source": good["source"]}), 422, "missing_field", "target")
         # a part named source is the file, with or without a filename: here not a point cloud
         check_error(await post({"target": good["target"]}, {"source": "inline text"}), 415, "unknown_format", "source")
@@ -204,11 +263,17 @@ async def test_too_many_points_and_body_limit(tmp_path: Path) -> None:
         files = files_of(tmp_path, SRC[:2500], TGT[:1500], "bin")
         check_error(await client.post("/register", files=files), 422, "too_many_points", "source")
 
-        big = json.dumps({"source": encode_point_array(SRC), "target": encode_point_array(np.tile(TGT, (5, 1)))}).encode()
+        big = json.dumps(
+            {"source": encode_point_array(SRC), "target": encode_point_array(np.tile(TGT, (5, 1)))}
+        ).encode()
         assert len(big) > 200_000
         # declared length over the limit: refused before reading
-        check_error(await client.post("/register", content=big, headers={"content-type": "application/json"}),
-                    413, "body_too_large", None)
+        check_error(
+            await client.post("/register", content=big, headers={"content-type": "application/json"}),
+            413,
+            "body_too_large",
+            None,
+        )
 
         # no Content-Length (chunked): refused once the streamed bytes pass the limit
         sent = 0
@@ -217,30 +282,40 @@ async def test_too_many_points_and_body_limit(tmp_path: Path) -> None:
             nonlocal sent
             for i in range(0, len(big), 16384):
                 sent += 16384
-                yield big[i:i + 16384]
+                yield big[i : i + 16384]
 
         r = await client.post("/register", content=stream(), headers={"content-type": "application/json"})
         check_error(r, 413, "body_too_large", None)
         r = await client.post("/register/batch", content=stream(), headers={"content-type": "application/json"})
         check_error(r, 413, "body_too_large", None)
         boundary = b"BOUNDARY"
-        mp = (b"--BOUNDARY\r\nContent-Disposition: form-data; name=\"source\"; filename=\"a.bin\"\r\n\r\n"
-              + b"\0" * 400_000 + b"\r\n--BOUNDARY--\r\n")
+        mp = (
+            b'--BOUNDARY\r\nContent-Disposition: form-data; name="source"; filename="a.bin"\r\n\r\n'
+            + b"\0" * 400_000
+            + b"\r\n--BOUNDARY--\r\n"
+        )
 
         async def mp_stream():
             for i in range(0, len(mp), 65536):
-                yield mp[i:i + 65536]
+                yield mp[i : i + 65536]
 
-        r = await client.post("/register", content=mp_stream(),
-                              headers={"content-type": "multipart/form-data; boundary=" + boundary.decode()})
+        r = await client.post(
+            "/register",
+            content=mp_stream(),
+            headers={"content-type": "multipart/form-data; boundary=" + boundary.decode()},
+        )
         check_error(r, 413, "body_too_large", None)
         assert (await client.get("/healthz")).status_code == 200
 
 
 async def test_api_key() -> None:
     async with running_app(make_settings(api_key="s3cret")) as (client, _):
-        for path, method in (("/register", "post"), ("/v1/register", "post"), ("/register/batch", "post"),
-                             ("/v1/models", "get")):
+        for path, method in (
+            ("/register", "post"),
+            ("/v1/register", "post"),
+            ("/register/batch", "post"),
+            ("/v1/models", "get"),
+        ):
             kwargs = {"json": GOOD} if method == "post" else {}
             r = await getattr(client, method)(path, **kwargs)
             check_error(r, 401, "unauthorized", None)
@@ -296,14 +371,21 @@ async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.Capt
     clouds = [(box_scene(rng, 2500), box_scene(rng, 2500)) for _ in range(6)]
     engine.poison_pair(*clouds[2])
     # a long window: the six requests form one batch as soon as all six have arrived
-    settings = make_settings(batch_max_wait_ms=1000, batch_max_size=6, log_level="INFO",
-                             registration=NO_FITNESS_FLOOR)  # unrelated scenes
+    settings = make_settings(
+        batch_max_wait_ms=1000, batch_max_size=6, log_level="INFO", registration=NO_FITNESS_FLOOR
+    )  # unrelated scenes
     async with running_app(settings, {"indoor": engine}) as (client, _):
         capsys.readouterr()
-        rs = await asyncio.gather(*(client.post("/register", json={"source": encode_point_array(s),
-                                                                    "target": encode_point_array(t)},
-                                                headers={"X-Request-ID": f"req-{i}"})
-                                    for i, (s, t) in enumerate(clouds)))
+        rs = await asyncio.gather(
+            *(
+                client.post(
+                    "/register",
+                    json={"source": encode_point_array(s), "target": encode_point_array(t)},
+                    headers={"X-Request-ID": f"req-{i}"},
+                )
+                for i, (s, t) in enumerate(clouds)
+            )
+        )
         assert [r.status_code for r in rs] == [200, 200, 500, 200, 200, 200]
         err = check_error(rs[2], 500, "internal_error", None)
         assert "req-2" in err["message"] and "poisoned" not in err["message"]  # no internals leak
@@ -322,8 +404,11 @@ async def test_scans_that_do_not_overlap_get_no_pose() -> None:
     (meaningless) pose and fitness, with a low confidence."""
     rng = np.random.default_rng(11)
     far = box_scene(rng, 3000) + np.array([50.0, 0.0, 0.0], np.float32)
-    body = {"source": encode_point_array(box_scene(rng, 3000)), "target": encode_point_array(far),
-            "solver": "correspondence"}
+    body = {
+        "source": encode_point_array(box_scene(rng, 3000)),
+        "target": encode_point_array(far),
+        "solver": "correspondence",
+    }
     async with running_app(make_settings()) as (client, _app):
         r = await client.post("/register", json=body)
         err = check_error(r, 422, "no_overlap", None)
@@ -349,7 +434,9 @@ class NanFeatureEngine:
         self.calls += 1
         B, N = src.shape[:2]
         f = np.full((B, N, 8), np.nan if self.calls > 1 else 0.5, np.float32)
-        return EngineOutput(np.tile([1.0, 0, 0, 0], (B, 1)).astype(np.float32), np.zeros((B, 3), np.float32), f, f.copy())
+        return EngineOutput(
+            np.tile([1.0, 0, 0, 0], (B, 1)).astype(np.float32), np.zeros((B, 3), np.float32), f, f.copy()
+        )
 
 
 async def test_non_finite_network_features_fail_alone_or_fall_back() -> None:
@@ -395,7 +482,9 @@ async def test_an_ambiguous_pair_gets_no_pose(monkeypatch) -> None:
     rng = np.random.default_rng(5)
     scene = box_scene(rng, 3000)
     async with running_app(make_settings()) as (client, _app):
-        r = await client.post("/register", json={"source": encode_point_array(scene), "target": encode_point_array(scene)})
+        r = await client.post(
+            "/register", json={"source": encode_point_array(scene), "target": encode_point_array(scene)}
+        )
         err = check_error(r, 422, "ambiguous", None)
         assert err["message"].startswith("ambiguous: two poses 147 deg and 1.70 m apart")
         assert "0.58 for fpfh" in err["message"] and "0.53 for correspondence" in err["message"]
@@ -417,7 +506,9 @@ async def test_an_ambiguous_pair_in_a_batch_fails_alone(monkeypatch) -> None:
     _fake_hybrid(monkeypatch, lambda pair: amb if len(pair.source.voxels) == n_odd else None)
     pair = lambda src, **kw: {"source": encode_point_array(src), "target": encode_point_array(src), **kw}  # noqa: E731
     async with running_app(make_settings()) as (client, _app):
-        r = await client.post("/register/batch", json={"pairs": [pair(good), pair(odd), pair(odd, refine=False), pair(good)]})
+        r = await client.post(
+            "/register/batch", json={"pairs": [pair(good), pair(odd), pair(odd, refine=False), pair(good)]}
+        )
         assert r.status_code == 200, r.text
         items = r.json()["results"]
         assert [it["status"] for it in items] == [200, 422, 422, 200]

@@ -25,8 +25,11 @@ def test_every_command_is_there() -> None:
 @pytest.mark.parametrize("command", COMMANDS)
 def test_every_flag_has_a_help_text(command: str) -> None:
     parser = subparsers(build_parser())[command]
-    bare = [a.option_strings or [a.dest] for a in parser._actions
-            if not isinstance(a, argparse._HelpAction) and not (a.help or "").strip()]
+    bare = [
+        a.option_strings or [a.dest]
+        for a in parser._actions
+        if not isinstance(a, argparse._HelpAction) and not (a.help or "").strip()
+    ]
     assert bare == [], f"equigspr {command}: flags without help: {bare}"
 
 

@@ -110,7 +110,9 @@ class StubState:
 
 
 def _error(status: int, code: str, message: str, fld: str | None = None, headers: dict | None = None) -> JSONResponse:
-    return JSONResponse({"error": {"code": code, "message": message, "field": fld}}, status_code=status, headers=headers)
+    return JSONResponse(
+        {"error": {"code": code, "message": message, "field": fld}}, status_code=status, headers=headers
+    )
 
 
 def make_stub_app(state: StubState) -> FastAPI:
@@ -138,9 +140,16 @@ def make_stub_app(state: StubState) -> FastAPI:
             tgt = wire_decode(body["target"])
         except Exception as exc:  # noqa: BLE001 - the stub answers every bad input with 400
             return None, _error(400, "bad_point_array", str(exc), "source"), info
-        info.update(source_count=len(src), target_count=len(tgt), source_sum=float(src.astype(np.float64).sum()),
-                    profile=body.get("profile"), refine=body.get("refine"), solver=body.get("solver"),
-                    source_origin=body["source"].get("origin"), target_origin=body["target"].get("origin"))
+        info.update(
+            source_count=len(src),
+            target_count=len(tgt),
+            source_sum=float(src.astype(np.float64).sum()),
+            profile=body.get("profile"),
+            refine=body.get("refine"),
+            solver=body.get("solver"),
+            source_origin=body["source"].get("origin"),
+            target_origin=body["target"].get("origin"),
+        )
         if len(src) < 3 or len(tgt) < 3:
             which = "source" if len(src) < 3 else "target"
             return None, _error(422, "too_few_points", f"{which} has fewer than 3 points", which), info
@@ -148,12 +157,22 @@ def make_stub_app(state: StubState) -> FastAPI:
             return None, _error(422, "invalid_profile", "unknown profile", "profile"), info
         T = centroid_transform(src, tgt)
         res = {
-            "T_target_source": T.tolist(), "rotation_wxyz": [1.0, 0.0, 0.0, 0.0],
-            "translation": T[:3, 3].tolist(), "fitness": 1.0, "inlier_rmse": 0.0,
-            "solver": body.get("solver") or "centroid", "refined": bool(body.get("refine")),
+            "T_target_source": T.tolist(),
+            "rotation_wxyz": [1.0, 0.0, 0.0, 0.0],
+            "translation": T[:3, 3].tolist(),
+            "fitness": 1.0,
+            "inlier_rmse": 0.0,
+            "solver": body.get("solver") or "centroid",
+            "refined": bool(body.get("refine")),
             "model": {"name": "stub", "version": "0", "execution_provider": "none"},
-            "timings_ms": {"decode": 0.1, "preprocess": 0.0, "inference": 0.0, "solve": 0.0, "refine": 0.0,
-                           "total": 0.1},
+            "timings_ms": {
+                "decode": 0.1,
+                "preprocess": 0.0,
+                "inference": 0.0,
+                "solve": 0.0,
+                "refine": 0.0,
+                "total": 0.1,
+            },
             "profile": body.get("profile"),
         }
         return res, None, info
@@ -181,8 +200,9 @@ def make_stub_app(state: StubState) -> FastAPI:
         results = []
         for item in body["pairs"]:
             res, err, _ = one(item)  # the service's item shape: {"status", "result"} or {"status", "error"}
-            results.append({"status": 200, "result": res} if err is None
-                           else {"status": err.status_code, **json.loads(err.body)})
+            results.append(
+                {"status": 200, "result": res} if err is None else {"status": err.status_code, **json.loads(err.body)}
+            )
         rec["answered"] = 200
         return {"results": results}
 
@@ -198,8 +218,11 @@ def make_stub_app(state: StubState) -> FastAPI:
         return {"status": "ready"}
 
     app.add_api_route("/readyz", readyz, methods=["GET"])
-    app.add_api_route("/v1/models", lambda: {"models": [{"name": "stub", "version": "0", "profile": "indoor"}],
-                                             "execution_provider": "none"}, methods=["GET"])
+    app.add_api_route(
+        "/v1/models",
+        lambda: {"models": [{"name": "stub", "version": "0", "profile": "indoor"}], "execution_provider": "none"},
+        methods=["GET"],
+    )
     return app
 
 
@@ -215,8 +238,9 @@ class LoopbackServer:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
-        config = uvicorn.Config(app, log_level="warning", lifespan=lifespan, access_log=False,
-                                timeout_graceful_shutdown=2)
+        config = uvicorn.Config(
+            app, log_level="warning", lifespan=lifespan, access_log=False, timeout_graceful_shutdown=2
+        )
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
 
@@ -264,10 +288,17 @@ def fast_retry(max_attempts: int = 4, **kw: Any) -> RetryPolicy:
 
 def ok_body(T: np.ndarray | None = None) -> dict:
     T = np.eye(4) if T is None else T
-    return {"T_target_source": T.tolist(), "rotation_wxyz": [1, 0, 0, 0], "translation": T[:3, 3].tolist(),
-            "fitness": 0.9, "inlier_rmse": 0.01, "solver": "correspondence", "refined": True,
-            "model": {"name": "m", "version": "1", "execution_provider": "CPUExecutionProvider"},
-            "timings_ms": {"decode": 1, "preprocess": 2, "inference": 3, "solve": 4, "refine": 5, "total": 15}}
+    return {
+        "T_target_source": T.tolist(),
+        "rotation_wxyz": [1, 0, 0, 0],
+        "translation": T[:3, 3].tolist(),
+        "fitness": 0.9,
+        "inlier_rmse": 0.01,
+        "solver": "correspondence",
+        "refined": True,
+        "model": {"name": "m", "version": "1", "execution_provider": "CPUExecutionProvider"},
+        "timings_ms": {"decode": 1, "preprocess": 2, "inference": 3, "solve": 4, "refine": 5, "total": 15},
+    }
 
 
 def cloud(n: int = 500, seed: int = 0, scale: float = 3.0) -> np.ndarray:
@@ -289,8 +320,15 @@ def test_payload_decodes_to_the_exact_float32_array(compression: str) -> None:
         return httpx.Response(200, json=ok_body())
 
     with Client("http://svc", transport=httpx.MockTransport(handler), compression=compression) as c:
-        c.register(src, tgt, profile="outdoor", refine=False, solver="regression",
-                   source_origin=[0, 0, 1.7], target_origin=(1, 2, 3))
+        c.register(
+            src,
+            tgt,
+            profile="outdoor",
+            refine=False,
+            solver="regression",
+            source_origin=[0, 0, 1.7],
+            target_origin=(1, 2, 3),
+        )
     body = seen[0]
     assert body["source"]["compression"] == compression and body["source"]["dtype"] == "float32"
     got = wire_decode(body["source"])
@@ -399,8 +437,11 @@ def test_503_with_retry_after_twice_then_success_bounded_backoff() -> None:
         calls.append(time.monotonic())
         ids.add(request.headers["x-request-id"])
         if len(calls) <= 2:
-            return httpx.Response(503, headers={"Retry-After": "0.2"},
-                                  json={"error": {"code": "overloaded", "message": "busy", "field": None}})
+            return httpx.Response(
+                503,
+                headers={"Retry-After": "0.2"},
+                json={"error": {"code": "overloaded", "message": "busy", "field": None}},
+            )
         return httpx.Response(200, json=ok_body())
 
     policy = RetryPolicy(max_attempts=4, backoff_base=0.05, backoff_max=1.0, jitter=0.5)
@@ -443,8 +484,11 @@ def test_persistent_503_raises_overloaded_after_max_attempts() -> None:
 
     def handler(request: httpx.Request) -> httpx.Response:
         n["calls"] += 1
-        return httpx.Response(503, headers={"Retry-After": "0"},
-                              json={"error": {"code": "overloaded", "message": "queue full", "field": None}})
+        return httpx.Response(
+            503,
+            headers={"Retry-After": "0"},
+            json={"error": {"code": "overloaded", "message": "queue full", "field": None}},
+        )
 
     with Client("http://svc", transport=httpx.MockTransport(handler), retry=fast_retry(3)) as c:
         with pytest.raises(OverloadedError) as ei:
@@ -455,16 +499,34 @@ def test_persistent_503_raises_overloaded_after_max_attempts() -> None:
     assert (e.status, e.code, e.message, e.retry_after) == (503, "overloaded", "queue full", 0.0)
 
 
-@pytest.mark.parametrize("status,cls", [(400, RequestError), (413, RequestError), (415, RequestError),
-                                        (422, RequestError), (401, AuthenticationError), (403, AuthenticationError),
-                                        (429, RequestError), (500, ServerError)])
+@pytest.mark.parametrize(
+    "status,cls",
+    [
+        (400, RequestError),
+        (413, RequestError),
+        (415, RequestError),
+        (422, RequestError),
+        (401, AuthenticationError),
+        (403, AuthenticationError),
+        (429, RequestError),
+        (500, ServerError),
+    ],
+)
 def test_4xx_and_500_are_not_retried_and_map_to_the_tree(status: int, cls: type) -> None:
     n = {"calls": 0}
 
     def handler(request: httpx.Request) -> httpx.Response:
         n["calls"] += 1
-        return httpx.Response(status, json={"error": {"code": "bad_count", "message": "count is 10 but the data "
-                                                      "holds 9 points", "field": "source.count"}})
+        return httpx.Response(
+            status,
+            json={
+                "error": {
+                    "code": "bad_count",
+                    "message": "count is 10 but the data holds 9 points",
+                    "field": "source.count",
+                }
+            },
+        )
 
     with Client("http://svc", transport=httpx.MockTransport(handler), retry=fast_retry(4)) as c:
         with pytest.raises(cls) as ei:
@@ -479,10 +541,14 @@ def test_4xx_and_500_are_not_retried_and_map_to_the_tree(status: int, cls: type)
 
 
 def test_non_contract_error_bodies_still_map() -> None:
-    answers = iter([httpx.Response(404, json={"detail": "Not Found"}),
-                    httpx.Response(413, text="<html>Request Entity Too Large</html>"),
-                    httpx.Response(200, text="not json"),
-                    httpx.Response(200, json={"hello": 1})])
+    answers = iter(
+        [
+            httpx.Response(404, json={"detail": "Not Found"}),
+            httpx.Response(413, text="<html>Request Entity Too Large</html>"),
+            httpx.Response(200, text="not json"),
+            httpx.Response(200, json={"hello": 1}),
+        ]
+    )
 
     with Client("http://svc", transport=httpx.MockTransport(lambda r: next(answers)), retry=1) as c:
         with pytest.raises(RequestError, match="Not Found") as e1:
@@ -653,8 +719,11 @@ def test_batch_and_async_concurrency_through_uvicorn(stub) -> None:
     server, state = stub
     pairs = [(cloud(300 + k, k), cloud(400 + k, 10 + k) + np.float32(k)) for k in range(5)]
     with Client(server.url, compression="lz4", retry=fast_retry()) as c:
-        out = c.register_batch(pairs[:2] + [(cloud(2), cloud(300))] + [
-            {"source": pairs[2][0], "target": pairs[2][1], "profile": "outdoor"}])
+        out = c.register_batch(
+            pairs[:2]
+            + [(cloud(2), cloud(300))]
+            + [{"source": pairs[2][0], "target": pairs[2][1], "profile": "outdoor"}]
+        )
     assert isinstance(out[0], RegistrationResponse) and isinstance(out[3], RegistrationResponse)
     np.testing.assert_array_equal(out[1].T_target_source, centroid_transform(*pairs[1]))
     assert isinstance(out[2], RequestError) and out[2].code == "too_few_points" and out[2].status == 422
@@ -688,12 +757,14 @@ def _small_pair() -> tuple[np.ndarray, np.ndarray]:
     box = rng.uniform(0, 1, (600, 3)) * dims
     face = rng.integers(0, 3, 600)
     box[np.arange(600), face] = np.where(rng.random(600) < 0.5, 0.0, dims[face])  # on the box's faces
-    pts = np.concatenate([
-        np.c_[rng.uniform(-2, 2, 1500), rng.uniform(-2, 2, 1500), np.zeros(1500)],
-        np.c_[rng.uniform(-2, 2, 800), np.full(800, 2.0), rng.uniform(0, 1.5, 800)],
-        np.c_[np.full(800, -2.0), rng.uniform(-2, 2, 800), rng.uniform(0, 1.5, 800)],
-        box + [0.7, 0.3, 0.0],
-    ]).astype(np.float32)
+    pts = np.concatenate(
+        [
+            np.c_[rng.uniform(-2, 2, 1500), rng.uniform(-2, 2, 1500), np.zeros(1500)],
+            np.c_[rng.uniform(-2, 2, 800), np.full(800, 2.0), rng.uniform(0, 1.5, 800)],
+            np.c_[np.full(800, -2.0), rng.uniform(-2, 2, 800), rng.uniform(0, 1.5, 800)],
+            box + [0.7, 0.3, 0.0],
+        ]
+    ).astype(np.float32)
     T = make_transform(yaw_rotation(0.1), [0.1, -0.05, 0.0])
     return pts, transform_points(T, pts).astype(np.float32)
 

@@ -69,8 +69,16 @@ def test_a_survey_pair_is_sent_near_the_origin_and_the_pose_comes_back_in_map_fr
         s, t = wire_decode(body["source"]), wire_decode(body["target"])
         seen.append({"max_abs": float(max(np.abs(s).max(), np.abs(t).max())), "origin": body["source"].get("origin")})
         T = centroid_transform(s, t)
-        return {"T_target_source": T.tolist(), "fitness": 1.0, "inlier_rmse": 0.0, "solver": "stub",
-                "refined": False, "model": {}, "timings_ms": {}, "request_id": "x"}
+        return {
+            "T_target_source": T.tolist(),
+            "fitness": 1.0,
+            "inlier_rmse": 0.0,
+            "solver": "stub",
+            "refined": False,
+            "model": {},
+            "timings_ms": {},
+            "request_id": "x",
+        }
 
     def handler(request: httpx.Request) -> httpx.Response:
         body = json.loads(request.content)
@@ -80,11 +88,14 @@ def test_a_survey_pair_is_sent_near_the_origin_and_the_pose_comes_back_in_map_fr
 
     with Client("http://stub", transport=httpx.MockTransport(handler)) as c:
         if batch:
-            res = c.register_batch([{"source": tmp_path / "src.laz", "target": tmp_path / "tgt.laz",
-                                     "source_origin": UTM + [1, 2, 3]}])[0]
+            res = c.register_batch(
+                [{"source": tmp_path / "src.laz", "target": tmp_path / "tgt.laz", "source_origin": UTM + [1, 2, 3]}]
+            )[0]
         else:
             res = c.register(tmp_path / "src.laz", tmp_path / "tgt.laz", source_origin=UTM + [1, 2, 3])
     assert seen[0]["max_abs"] < 100  # float32 on the wire near the origin, not at 4.5e6 m
-    assert np.abs(np.asarray(seen[0]["origin"]) - ([1, 2, 3] + UTM - np.round((tgt.min(0) + tgt.max(0)) / 2))).max() < 1e-6
+    assert (
+        np.abs(np.asarray(seen[0]["origin"]) - ([1, 2, 3] + UTM - np.round((tgt.min(0) + tgt.max(0)) / 2))).max() < 1e-6
+    )
     np.testing.assert_allclose(res.T_target_source[:3, 3], shift, atol=2e-3)  # LAS's 1 mm scale, averaged
     np.testing.assert_allclose(res.translation, res.T_target_source[:3, 3])

@@ -44,27 +44,37 @@ def _b64(raw: bytes) -> str:
 RAW = cloud(10).tobytes()
 
 
-@pytest.mark.parametrize("data,count,dtype,compression,code,field", [
-    ("!!!!", 1, "float32", "none", "invalid_base64", "data"),
-    (_b64(RAW)[:-1], 10, "float32", "none", "invalid_base64", "data"),  # bad padding
-    (_b64(RAW)[:20] + "\n" + _b64(RAW)[20:], 10, "float32", "none", "invalid_base64", "data"),
-    (_b64(RAW), 10, "float32", "zstd", "decompression_failed", "data"),  # not compressed at all
-    (_b64(RAW), 10, "float32", "lz4", "decompression_failed", "data"),
-    (_b64(lz4.frame.compress(RAW)), 10, "float32", "zstd", "decompression_failed", "data"),  # wrong codec
-    (_b64(zstandard.ZstdCompressor().compress(RAW) + b"junk"), 10, "float32", "zstd", "decompression_failed", "data"),
-    (_b64(lz4.frame.compress(RAW)[:-6]), 10, "float32", "lz4", "decompression_failed", "data"),  # truncated
-    (_b64(RAW), 11, "float32", "none", "count_mismatch", "data"),
-    (_b64(RAW), 9, "float32", "none", "count_mismatch", "data"),
-    (_b64(RAW[:-4]), 10, "float32", "none", "byte_length", "data"),  # odd byte length
-    (_b64(RAW + b"\0"), 10, "float32", "none", "count_mismatch", "data"),  # more than count rows
-    (_b64(zstandard.ZstdCompressor().compress(RAW[:-4])), 10, "float32", "zstd", "byte_length", "data"),
-    (_b64(zstandard.ZstdCompressor().compress(RAW)), 9, "float32", "zstd", "count_mismatch", "data"),
-    (_b64(lz4.frame.compress(RAW)), 12, "float32", "lz4", "count_mismatch", "data"),
-    (_b64(RAW), 10, "float64", "none", "invalid_value", "dtype"),
-    (_b64(RAW), 10, "float32", "gzip", "invalid_value", "compression"),
-    (_b64(RAW[:-4]), 20, "float16", "none", "byte_length", "data"),
-    (_b64(RAW), 10, "float32", "none", "too_many_points", "count"),  # with max_points=5 below
-])
+@pytest.mark.parametrize(
+    "data,count,dtype,compression,code,field",
+    [
+        ("!!!!", 1, "float32", "none", "invalid_base64", "data"),
+        (_b64(RAW)[:-1], 10, "float32", "none", "invalid_base64", "data"),  # bad padding
+        (_b64(RAW)[:20] + "\n" + _b64(RAW)[20:], 10, "float32", "none", "invalid_base64", "data"),
+        (_b64(RAW), 10, "float32", "zstd", "decompression_failed", "data"),  # not compressed at all
+        (_b64(RAW), 10, "float32", "lz4", "decompression_failed", "data"),
+        (_b64(lz4.frame.compress(RAW)), 10, "float32", "zstd", "decompression_failed", "data"),  # wrong codec
+        (
+            _b64(zstandard.ZstdCompressor().compress(RAW) + b"junk"),
+            10,
+            "float32",
+            "zstd",
+            "decompression_failed",
+            "data",
+        ),
+        (_b64(lz4.frame.compress(RAW)[:-6]), 10, "float32", "lz4", "decompression_failed", "data"),  # truncated
+        (_b64(RAW), 11, "float32", "none", "count_mismatch", "data"),
+        (_b64(RAW), 9, "float32", "none", "count_mismatch", "data"),
+        (_b64(RAW[:-4]), 10, "float32", "none", "byte_length", "data"),  # odd byte length
+        (_b64(RAW + b"\0"), 10, "float32", "none", "count_mismatch", "data"),  # more than count rows
+        (_b64(zstandard.ZstdCompressor().compress(RAW[:-4])), 10, "float32", "zstd", "byte_length", "data"),
+        (_b64(zstandard.ZstdCompressor().compress(RAW)), 9, "float32", "zstd", "count_mismatch", "data"),
+        (_b64(lz4.frame.compress(RAW)), 12, "float32", "lz4", "count_mismatch", "data"),
+        (_b64(RAW), 10, "float64", "none", "invalid_value", "dtype"),
+        (_b64(RAW), 10, "float32", "gzip", "invalid_value", "compression"),
+        (_b64(RAW[:-4]), 20, "float16", "none", "byte_length", "data"),
+        (_b64(RAW), 10, "float32", "none", "too_many_points", "count"),  # with max_points=5 below
+    ],
+)
 def test_malformed(data, count, dtype, compression, code, field) -> None:
     max_points = 5 if code == "too_many_points" else None
     with pytest.raises(CodecError) as ei:

@@ -31,7 +31,9 @@ PAGES = {"/docs": "Register two point-cloud files", "/redoc": "Register two poin
 
 
 def _refs(html: str) -> list[str]:
-    return re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", html) + re.findall(r"""url:\s*['"]([^'"]+)['"]""", html)
+    return re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", html) + re.findall(
+        r"""url:\s*['"]([^'"]+)['"]""", html
+    )
 
 
 @pytest.mark.anyio
@@ -55,21 +57,42 @@ async def test_pages_reference_only_this_server(api_key) -> None:
 
 def _chromium(url: str, profile: Path, *extra: str) -> subprocess.CompletedProcess:
     if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} not found: install Debian's chromium (apt-get install -y chromium), "
-                    "as .ci/run does, or point $CHROMIUM at it")
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-           "--disable-component-update", "--no-first-run", f"--user-data-dir={profile}",
-           # air gap: every name but the loopback server resolves to nothing
-           "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
-           "--virtual-time-budget=15000", *extra, url]
+        pytest.fail(
+            f"{CHROMIUM} not found: install Debian's chromium (apt-get install -y chromium), "
+            "as .ci/run does, or point $CHROMIUM at it"
+        )
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--no-first-run",
+        f"--user-data-dir={profile}",
+        # air gap: every name but the loopback server resolves to nothing
+        "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+        "--virtual-time-budget=15000",
+        *extra,
+        url,
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
 class _Server:
     def __init__(self, app) -> None:
         self.port = free_port()
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_config=None,
-                                                    access_log=False, lifespan="on", log_level="warning"))
+        self.server = uvicorn.Server(
+            uvicorn.Config(
+                app,
+                host="127.0.0.1",
+                port=self.port,
+                log_config=None,
+                access_log=False,
+                lifespan="on",
+                log_level="warning",
+            )
+        )
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
     def __enter__(self) -> str:
@@ -120,4 +143,3 @@ def test_the_air_gap_really_cuts_cdn_pages_off(tmp_path: Path) -> None:
     assert dom.returncode == 0, dom.stderr[-2000:]
     assert "swagger-ui-bundle.js" in dom.stdout and "cdn" in dom.stdout  # the page asked the CDN...
     assert "Ping the stock app" not in dom.stdout  # ...and rendered nothing
-

@@ -23,8 +23,14 @@ from service.codecs import encode_point_array
 
 from .fakes import NO_FITNESS_FLOOR, make_settings, running_app
 
-OPERATIONS = [("/register", "POST"), ("/v1/register", "POST"), ("/register/batch", "POST"), ("/v1/models", "GET"),
-              ("/healthz", "GET"), ("/readyz", "GET")]
+OPERATIONS = [
+    ("/register", "POST"),
+    ("/v1/register", "POST"),
+    ("/register/batch", "POST"),
+    ("/v1/models", "GET"),
+    ("/healthz", "GET"),
+    ("/readyz", "GET"),
+]
 
 
 def check_answer(status: int, body: object, what: str) -> None:
@@ -39,8 +45,12 @@ def test_schemathesis_no_server_errors(live_server, path: str, method: str) -> N
     schema = schemathesis.openapi.from_dict(live_server.app.openapi())
     strategy = schema[path][method].as_strategy()
 
-    @settings(max_examples=100 if method == "POST" else 10, deadline=None, database=None,
-              suppress_health_check=list(HealthCheck))
+    @settings(
+        max_examples=100 if method == "POST" else 10,
+        deadline=None,
+        database=None,
+        suppress_health_check=list(HealthCheck),
+    )
     @given(case=strategy)
     def run(case) -> None:
         r = case.call(base_url=live_server.url, timeout=60)
@@ -97,14 +107,24 @@ async def test_awkward_geometry_never_5xx() -> None:
         answers: list[tuple[int, object, str]] = []
 
         @settings(max_examples=60, deadline=None, database=None, suppress_health_check=list(HealthCheck))
-        @given(src=clouds(), tgt=clouds(), profile=st.sampled_from(["indoor", "outdoor"]),
-               solver=st.sampled_from(["regression", "correspondence"]), refine=st.booleans(),
-               dtype=st.sampled_from(["float32", "float32", "float16"]))
+        @given(
+            src=clouds(),
+            tgt=clouds(),
+            profile=st.sampled_from(["indoor", "outdoor"]),
+            solver=st.sampled_from(["regression", "correspondence"]),
+            refine=st.booleans(),
+            dtype=st.sampled_from(["float32", "float32", "float16"]),
+        )
         def run(src, tgt, profile, solver, refine, dtype) -> None:
             with np.errstate(over="ignore"):  # float16 overflow is one of the cases (-> Inf -> 422)
                 source = encode_point_array(src, dtype=dtype)
-            body = {"source": source, "target": encode_point_array(tgt, compression="zstd"),
-                    "profile": profile, "solver": solver, "refine": refine}
+            body = {
+                "source": source,
+                "target": encode_point_array(tgt, compression="zstd"),
+                "profile": profile,
+                "solver": solver,
+                "refine": refine,
+            }
             fut = asyncio.run_coroutine_threadsafe(client.post("/register", json=body), loop)
             r = fut.result(120)
             check_answer(r.status_code, r.json(), f"{len(src)} {len(tgt)} {profile} {solver} {refine} {dtype}")

@@ -26,8 +26,11 @@ async def post(client, body: bytes, path: str = "/register"):
 
 async def test_structure_is_capped_before_validation(monkeypatch) -> None:
     async with running_app() as (client, _):
-        monkeypatch.setattr(RegisterRequest, "model_validate_json",
-                            classmethod(lambda cls, *a, **k: pytest.fail("pydantic ran on a hostile body")))
+        monkeypatch.setattr(
+            RegisterRequest,
+            "model_validate_json",
+            classmethod(lambda cls, *a, **k: pytest.fail("pydantic ran on a hostile body")),
+        )
         t0 = time.perf_counter()
         err = check_error(await post(client, json_unknown_keys(50_000)), 400, "json_too_complex", None)
         assert "50" in err["message"] and "':'" in err["message"]
@@ -35,8 +38,12 @@ async def test_structure_is_capped_before_validation(monkeypatch) -> None:
         check_error(await post(client, json_deep_nesting(10_000)), 400, "json_too_complex", None)
         origin = {**small_request(), "source": {**small_request()["source"], "origin": [1.0] * 100_000}}
         check_error(await post(client, json.dumps(origin).encode()), 400, "json_too_complex", None)
-        check_error(await post(client, b'{"pairs": [' + b"{}," * 5000 + b"{}]}", "/register/batch"),
-                    400, "json_too_complex", None)
+        check_error(
+            await post(client, b'{"pairs": [' + b"{}," * 5000 + b"{}]}", "/register/batch"),
+            400,
+            "json_too_complex",
+            None,
+        )
 
 
 async def test_a_full_batch_is_within_the_caps() -> None:

@@ -38,9 +38,15 @@ async def test_contract_over_http(live_server, tmp_path) -> None:
     pointio.write_ply(tmp_path / "s.ply", src)
     pointio.write_ply(tmp_path / "t.ply", tgt)
     async with httpx.AsyncClient(base_url=live_server.url, timeout=60) as client:
-        r = await client.post("/register", json={"source": encode_point_array(src, compression="zstd"),
-                                                  "target": encode_point_array(tgt, compression="zstd"),
-                                                  "solver": "regression", "refine": False})
+        r = await client.post(
+            "/register",
+            json={
+                "source": encode_point_array(src, compression="zstd"),
+                "target": encode_point_array(tgt, compression="zstd"),
+                "solver": "regression",
+                "refine": False,
+            },
+        )
         assert r.status_code == 200, r.text
         np.testing.assert_allclose(check_result(r.json(), "regression", False), T, atol=1e-4)
         with open(tmp_path / "s.ply", "rb") as a, open(tmp_path / "t.ply", "rb") as b:
@@ -68,9 +74,16 @@ async def test_32_in_flight_each_gets_its_own_answer(live_server) -> None:
         metrics_before = (await client.get("/metrics")).text
 
         async def one(i: int, src, tgt) -> dict:
-            r = await client.post("/register", json={"source": encode_point_array(src), "target": encode_point_array(tgt),
-                                                      "solver": "regression", "refine": i % 2 == 0},
-                                  headers={"X-Request-ID": f"c32-{i}"})
+            r = await client.post(
+                "/register",
+                json={
+                    "source": encode_point_array(src),
+                    "target": encode_point_array(tgt),
+                    "solver": "regression",
+                    "refine": i % 2 == 0,
+                },
+                headers={"X-Request-ID": f"c32-{i}"},
+            )
             assert r.status_code == 200, r.text
             return r.json()
 
@@ -98,11 +111,15 @@ def test_body_limit_on_a_real_socket(live_server) -> None:
     url = urlparse(live_server.url)
     limit = live_server.app.state.settings.max_body_bytes
     with socket.create_connection((url.hostname, url.port), timeout=10) as s:
-        s.sendall(b"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                  + f"Content-Length: {limit + 1}\r\n\r\n".encode() + b"{")
+        s.sendall(
+            b"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            + f"Content-Length: {limit + 1}\r\n\r\n".encode()
+            + b"{"
+        )
         data = b""
         while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < int(
-                re.search(rb"content-length: (\d+)", data.lower()).group(1)):
+            re.search(rb"content-length: (\d+)", data.lower()).group(1)
+        ):
             chunk = s.recv(65536)
             if not chunk:
                 break
@@ -117,7 +134,9 @@ def test_body_limit_on_a_real_socket(live_server) -> None:
         for _ in range(limit // len(chunk) + 2):
             yield chunk
 
-    r = httpx.post(f"{live_server.url}/register", content=gen(), headers={"content-type": "application/json"}, timeout=60)
+    r = httpx.post(
+        f"{live_server.url}/register", content=gen(), headers={"content-type": "application/json"}, timeout=60
+    )
     assert r.status_code == 413 and r.json()["error"]["code"] == "body_too_large"
     assert httpx.get(f"{live_server.url}/healthz").status_code == 200
 
@@ -136,8 +155,11 @@ async def test_real_pairs_within_profile_thresholds(live_server, real_pairs) -> 
         src_moved = apply(M, src)
         T_gt = compose(pair["T"], invert_transform(M))
         live_server.engines[prof.name].expect(src_moved, tgt, T_gt)
-        body = {"source": encode_point_array(src_moved, compression="zstd"),
-                "target": encode_point_array(tgt, compression="zstd"), "profile": prof.name}
+        body = {
+            "source": encode_point_array(src_moved, compression="zstd"),
+            "target": encode_point_array(tgt, compression="zstd"),
+            "profile": prof.name,
+        }
         async with sem:
             r = await client.post("/register", json=body)
         assert r.status_code == 200, r.text

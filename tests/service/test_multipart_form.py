@@ -34,8 +34,9 @@ def test_a_field_added_to_the_json_request_is_in_the_form() -> None:
     """What the initial guess of the trust issue will do: one field in the JSON model."""
 
     class WithGuess(RegisterRequest):
-        initial_guess: Optional[list[list[float]]] = Field(None, min_length=4, max_length=4,
-                                                           description="4x4 T_target_source to start from")
+        initial_guess: Optional[list[list[float]]] = Field(
+            None, min_length=4, max_length=4, description="4x4 T_target_source to start from"
+        )
 
     form = MultipartForm(WithGuess, PointArray)
     assert "initial_guess" in form.field_names and "initial_guess" in form.upload_model.model_fields
@@ -49,8 +50,15 @@ def test_a_field_added_to_the_json_request_is_in_the_form() -> None:
 
 def test_text_parts_are_read_as_their_types() -> None:
     f = REGISTER_FORM
-    got = f.read({"profile": [" outdoor "], "refine": ["TRUE"], "solver": ["null"], "source_origin": ["[1, 2.5, 3]"],
-                  "target_origin": ["4", "5", "6"]})  # an array as one JSON part, or one part per element
+    got = f.read(
+        {
+            "profile": [" outdoor "],
+            "refine": ["TRUE"],
+            "solver": ["null"],
+            "source_origin": ["[1, 2.5, 3]"],
+            "target_origin": ["4", "5", "6"],
+        }
+    )  # an array as one JSON part, or one part per element
     assert (got.profile, got.refine, got.solver) == ("outdoor", True, None)
     assert got.source_origin == [1.0, 2.5, 3.0] and got.target_origin == [4.0, 5.0, 6.0]
     assert f.read({"refine": ["0"]}).refine is False
@@ -64,8 +72,10 @@ def test_text_parts_are_read_as_their_types() -> None:
 def _files(tmp_path: Path, src: np.ndarray, tgt: np.ndarray) -> dict:
     pointio.write_ply(tmp_path / "s.ply", src)
     pointio.write_ply(tmp_path / "t.ply", tgt)
-    return {n: (f"{n}.ply", (tmp_path / f"{k}.ply").read_bytes(), "application/octet-stream")
-            for n, k in (("source", "s"), ("target", "t"))}
+    return {
+        n: (f"{n}.ply", (tmp_path / f"{k}.ply").read_bytes(), "application/octet-stream")
+        for n, k in (("source", "s"), ("target", "t"))
+    }
 
 
 @pytest.mark.parametrize("path", ["/register", "/register/upload", "/v1/register/upload"])
@@ -79,8 +89,9 @@ async def test_sensor_origins_travel_with_file_uploads(tmp_path: Path, path: str
     files = _files(tmp_path, src, tgt)
     common = {"solver": "regression", "refine": "false"}
     async with running_app(make_settings(), engines) as (client, _):
-        r = await client.post(path, files=files, data={**common, "source_origin": str(o_src),
-                                                       "target_origin": [str(v) for v in o_tgt]})
+        r = await client.post(
+            path, files=files, data={**common, "source_origin": str(o_src), "target_origin": [str(v) for v in o_tgt]}
+        )
         assert r.status_code == 200, r.text
         np.testing.assert_allclose(check_result(r.json(), "regression", False), T, atol=1e-4)
         r = await client.post(path, files=files, data=common)  # without them: another preprocessing,
@@ -96,8 +107,12 @@ async def test_bad_form_fields_name_the_field(tmp_path: Path) -> None:
     src, tgt, _ = make_pair(5)
     files = _files(tmp_path, src, tgt)
     async with running_app() as (client, _):
-        for data, field in (({"source_origin": "[1, 2]"}, "source_origin"), ({"refine": "perhaps"}, "refine"),
-                            ({"solver": ["hybrid", "fpfh"]}, "solver"), ({"colour": "red"}, "colour")):
+        for data, field in (
+            ({"source_origin": "[1, 2]"}, "source_origin"),
+            ({"refine": "perhaps"}, "refine"),
+            ({"solver": ["hybrid", "fpfh"]}, "solver"),
+            ({"colour": "red"}, "colour"),
+        ):
             r = await client.post("/register/upload", files=files, data=data)
             assert r.status_code == 422, (data, r.text)
             assert r.json()["error"]["field"] == field, r.json()

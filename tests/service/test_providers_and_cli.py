@@ -43,14 +43,19 @@ async def test_cuda_requested_falls_back_to_cpu_and_says_so() -> None:
             assert m["fallback"] is True
             assert m["profile"] == profile and m["n_points"] == 1024 and m["file"] == f"{profile}.onnx"
             assert m["voxel_size"] == {"indoor": 0.05, "outdoor": 0.3}[profile]
-        assert (await client.get("/readyz")).json()["models"] == {"indoor": "CPUExecutionProvider",
-                                                                 "outdoor": "CPUExecutionProvider"}
+        assert (await client.get("/readyz")).json()["models"] == {
+            "indoor": "CPUExecutionProvider",
+            "outdoor": "CPUExecutionProvider",
+        }
         # the real network answers (only the shape of the answer is checked here)
         rng = np.random.default_rng(0)
         from service.codecs import encode_point_array
 
-        body = {"source": encode_point_array(box_scene(rng, 3000)), "target": encode_point_array(box_scene(rng, 3000)),
-                "refine": False}
+        body = {
+            "source": encode_point_array(box_scene(rng, 3000)),
+            "target": encode_point_array(box_scene(rng, 3000)),
+            "refine": False,
+        }
         r = await client.post("/register", json=body)
         assert r.status_code == 200, r.text
         res = check_result(r.json())
@@ -75,8 +80,14 @@ def _env(**extra: str) -> dict[str, str]:
 
 @pytest.mark.skipif(HAS_CUDA, reason="this machine has CUDA")
 def test_cli_serve_require_cuda_exits_with_a_clear_error() -> None:
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--port", str(free_port())],
-                          cwd=REPO, env=_env(EQUIGSPR_REQUIRE_CUDA="1"), capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port())],
+        cwd=REPO,
+        env=_env(EQUIGSPR_REQUIRE_CUDA="1"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode != 0
     assert "EQUIGSPR_REQUIRE_CUDA" in proc.stderr and "CUDAExecutionProvider" in proc.stderr
 
@@ -84,8 +95,14 @@ def test_cli_serve_require_cuda_exits_with_a_clear_error() -> None:
 def test_cli_serve_on_the_shipped_models(tmp_path: Path) -> None:
     """`equigspr serve --host --port`, then `curl -F source=@a.ply -F target=@b.ply`."""
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-                            cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 90
@@ -134,5 +151,7 @@ def test_service_never_imports_torch() -> None:
         "assert not bad, bad\n"
         "print('ok')\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-3000:]

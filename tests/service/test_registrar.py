@@ -55,8 +55,10 @@ async def test_a_pair_whose_pool_shut_down_still_gets_its_pose(real_pairs):
 async def test_the_registrar_serves_each_model_with_its_metadata(tmp_path):
     from tests.tiny_onnx import write_model
 
-    settings = make_settings(indoor_model=write_model(tmp_path / "d.onnx", "indoor", descriptors=True),
-                             outdoor_model=write_model(tmp_path / "p.onnx", "outdoor", descriptors=False))
+    settings = make_settings(
+        indoor_model=write_model(tmp_path / "d.onnx", "indoor", descriptors=True),
+        outdoor_model=write_model(tmp_path / "p.onnx", "outdoor", descriptors=False),
+    )
     reg = Registrar(settings)
     await reg.start()
     try:

@@ -40,10 +40,14 @@ async def test_a_registration_past_its_deadline_is_504() -> None:
             r = await client.post("/register/batch", json={"pairs": [GOOD, GOOD]})
             assert r.status_code == 200
             assert [(x["status"], x["error"]["code"], x["error"]["field"]) for x in r.json()["results"]] == [
-                (504, "deadline_exceeded", "pairs[0]"), (504, "deadline_exceeded", "pairs[1]")]
+                (504, "deadline_exceeded", "pairs[0]"),
+                (504, "deadline_exceeded", "pairs[1]"),
+            ]
             assert released(app)
-            assert 'equigspr_http_errors_total{code="deadline_exceeded",route="/register",status="504"} 1.0' \
+            assert (
+                'equigspr_http_errors_total{code="deadline_exceeded",route="/register",status="504"} 1.0'
                 in (await client.get("/metrics")).text
+            )
     finally:
         gate.release()
 
@@ -52,7 +56,10 @@ async def test_a_body_denser_than_its_price_is_refused_before_decoding() -> None
     """zstd of a constant cloud: a tiny body that declares many points. Admission takes it
     (priced as float32), the declared count does not fit the budget: 503 before decoding."""
     dense = np.zeros((200_000, 3), np.float32)
-    body = {"source": encode_point_array(dense, compression="zstd"), "target": encode_point_array(dense, compression="zstd")}
+    body = {
+        "source": encode_point_array(dense, compression="zstd"),
+        "target": encode_point_array(dense, compression="zstd"),
+    }
     budget = points_cost(300_000)  # room for a KITTI-sized pair's body, not for 400k points
     async with running_app(make_settings(memory_budget_bytes=budget)) as (client, app):
         r = await client.post("/register", json=body)
@@ -117,8 +124,13 @@ async def test_a_file_part_without_a_filename_is_read_by_its_content(tmp_path) -
 
     pointio.write_ply(tmp_path / "s.ply", SRC)
     pointio.write_ply(tmp_path / "t.ply", TGT)
-    body, ctype = _multipart([("source", (tmp_path / "s.ply").read_bytes(), None),
-                              ("target", (tmp_path / "t.ply").read_bytes(), None), ("refine", b"false", None)])
+    body, ctype = _multipart(
+        [
+            ("source", (tmp_path / "s.ply").read_bytes(), None),
+            ("target", (tmp_path / "t.ply").read_bytes(), None),
+            ("refine", b"false", None),
+        ]
+    )
     async with running_app() as (client, app):
         r = await client.post("/register", content=body, headers={"content-type": ctype})
         assert r.status_code == 200, r.text

@@ -31,8 +31,11 @@ async def test_real_pairs_with_the_shipped_models(real_pairs) -> None:
             tgt = pointio.read_points(pair["target_path"])
             M = random_motion(np.random.default_rng(1000 + idx), prof.name, 2.0)
             T_gt = compose(pair["T"], invert_transform(M))
-            body = {"source": encode_point_array(transform_points(M, src).astype(np.float32), compression="zstd"),
-                    "target": encode_point_array(tgt, compression="zstd"), "profile": prof.name}
+            body = {
+                "source": encode_point_array(transform_points(M, src).astype(np.float32), compression="zstd"),
+                "target": encode_point_array(tgt, compression="zstd"),
+                "profile": prof.name,
+            }
             r = await client.post("/register", json=body)
             assert r.status_code == 200, r.text
             res = r.json()
@@ -52,8 +55,11 @@ async def test_a_scanned_hall_named_indoor_runs_at_the_outdoor_scale() -> None:
 
     p = make_pair("indoor", 1_000_123, scene="hall")
     indoor = PROFILES["indoor"]
-    body = {"source": encode_point_array(p.source.astype(np.float32), compression="zstd"),
-            "target": encode_point_array(p.target.astype(np.float32), compression="zstd"), "profile": "indoor"}
+    body = {
+        "source": encode_point_array(p.source.astype(np.float32), compression="zstd"),
+        "target": encode_point_array(p.target.astype(np.float32), compression="zstd"),
+        "profile": "indoor",
+    }
     async with running_app(make_settings(providers=["cpu"]), engines=None) as (client, _app):
         r = await client.post("/register", json=body)
     assert r.status_code == 200, r.text

@@ -26,7 +26,7 @@ async def chunks_of(body: bytes, size: int = 7, seen: list | None = None):
     for i in range(0, len(body), size):
         if seen is not None:
             seen.append(i)
-        yield body[i:i + size]
+        yield body[i : i + size]
 
 
 async def read(body: bytes, max_parts: int = 8, **kw):
@@ -35,8 +35,14 @@ async def read(body: bytes, max_parts: int = 8, **kw):
 
 async def test_files_with_and_without_filenames_and_text_parts() -> None:
     blob = bytes(range(256)) * 40  # holds CR, LF and dashes
-    body = (part("source", blob, "a.ply") + part("target", b"ply\nformat ...")  # no filename
-            + part("profile", b"outdoor") + part("source_origin", b"1.5") + part("source_origin", b"0") + END)
+    body = (
+        part("source", blob, "a.ply")
+        + part("target", b"ply\nformat ...")  # no filename
+        + part("profile", b"outdoor")
+        + part("source_origin", b"1.5")
+        + part("source_origin", b"0")
+        + END
+    )
     form = await read(body)
     assert form.files["source"].filename == "a.ply" and bytes(form.files["source"].data) == blob
     assert form.files["target"].filename is None and bytes(form.files["target"].data) == b"ply\nformat ..."
@@ -60,15 +66,22 @@ async def test_an_unknown_part_is_refused_as_soon_as_its_headers_are_in() -> Non
     assert max(seen) < 200  # the rest of the body was never read
 
 
-@pytest.mark.parametrize("body,status,code,field", [
-    (part("source", b"a", "a") + part("source", b"b", "b") + END, 422, "validation_error", "source"),
-    (part("profile", b"x" * (MAX_TEXT_BYTES + 1)) + END, 422, "validation_error", "profile"),
-    (part("profile", b"\xff\xfe") + END, 422, "validation_error", "profile"),
-    (b"".join(part("refine", b"1") for _ in range(9)) + END, 400, "invalid_multipart", None),
-    (part("source", b"a", "a", extra="X-Long: " + "y" * MAX_PART_HEADER_BYTES + "\r\n") + END, 400,
-     "invalid_multipart", None),
-    (b"--BOUNDARY\r\nContent-Type: text/plain\r\n\r\nno name\r\n" + END, 400, "invalid_multipart", None),
-])
+@pytest.mark.parametrize(
+    "body,status,code,field",
+    [
+        (part("source", b"a", "a") + part("source", b"b", "b") + END, 422, "validation_error", "source"),
+        (part("profile", b"x" * (MAX_TEXT_BYTES + 1)) + END, 422, "validation_error", "profile"),
+        (part("profile", b"\xff\xfe") + END, 422, "validation_error", "profile"),
+        (b"".join(part("refine", b"1") for _ in range(9)) + END, 400, "invalid_multipart", None),
+        (
+            part("source", b"a", "a", extra="X-Long: " + "y" * MAX_PART_HEADER_BYTES + "\r\n") + END,
+            400,
+            "invalid_multipart",
+            None,
+        ),
+        (b"--BOUNDARY\r\nContent-Type: text/plain\r\n\r\nno name\r\n" + END, 400, "invalid_multipart", None),
+    ],
+)
 async def test_malformed_forms(body: bytes, status: int, code: str, field: str | None) -> None:
     with pytest.raises(ApiError) as info:
         await read(body)

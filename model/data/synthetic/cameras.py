@@ -68,8 +68,9 @@ class DepthCamera:
     def depth_sigma(self, z: np.ndarray) -> np.ndarray:
         return self.noise_a + self.noise_b * (z - self.noise_z0) ** 2 + self.noise_c * z
 
-    def scan_frames(self, scene: Scene, poses: np.ndarray, rng: np.random.Generator,
-                    reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def scan_frames(
+        self, scene: Scene, poses: np.ndarray, rng: np.random.Generator, reference: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Back-projected points of frames at ``poses`` (F, 4, 4) world-from-camera.
 
         Returns (points (n, 3) float64 in the frame ``reference`` (world-from-reference,
@@ -95,8 +96,7 @@ class DepthCamera:
         tile_origin = np.repeat(poses[:, :3, 3], T, axis=0)
         tile_start = (np.arange(F)[:, None] * n + starts[None, :]).reshape(-1)
         tile_count = np.tile(counts, F)
-        hits = scene.caster.cast(tile_origin, dirs_t, tile_start, tile_count, rng,
-                                 max_range=self.max_depth * 1.5)
+        hits = scene.caster.cast(tile_origin, dirs_t, tile_start, tile_count, rng, max_range=self.max_depth * 1.5)
         inv = np.empty_like(order)
         inv[order] = np.arange(n)
         t = hits.t.reshape(F, n)[:, inv]  # back to image order
@@ -107,7 +107,7 @@ class DepthCamera:
         # projector shadow: along a row (an epipolar line), the projector sees a pixel at
         # column u - fx b / z; a pixel is shadowed when a pixel to its right maps at or
         # left of it there (the nearer surface blocks the projector's ray)
-        w = (np.broadcast_to(u[:, None, :], (F, hl, wl)) - self.fx * self.baseline / z.reshape(F, hl, wl))
+        w = np.broadcast_to(u[:, None, :], (F, hl, wl)) - self.fx * self.baseline / z.reshape(F, hl, wl)
         right_min = np.minimum.accumulate(w[:, :, ::-1], axis=2)[:, :, ::-1]
         right_min = np.concatenate([right_min[:, :, 1:], np.full((F, hl, 1), np.inf)], axis=2)
         shadow = (right_min < w - 0.5).reshape(F, n)

@@ -34,8 +34,14 @@ def clutter(rng: np.random.Generator, s: Support, n: int) -> list[Primitive]:
         if kind == "box":
             dims = np.array([rng.uniform(0.06, 0.35), rng.uniform(0.06, 0.3), rng.uniform(0.02, min(0.3, hmax))])
             dims[:2] = np.minimum(dims[:2], 2 * np.array(s.half) + 0.02)
-            out.append(box(base + [0, 0, dims[2] / 2], dims, s.yaw + rng.uniform(-0.6, 0.6),
-                           dropout=rng.choice([0.0, 0.0, 0.3])))
+            out.append(
+                box(
+                    base + [0, 0, dims[2] / 2],
+                    dims,
+                    s.yaw + rng.uniform(-0.6, 0.6),
+                    dropout=rng.choice([0.0, 0.0, 0.3]),
+                )
+            )
         elif kind == "cylinder":
             r = rng.uniform(0.025, 0.09)
             h = rng.uniform(0.06, min(0.32, hmax))
@@ -72,8 +78,13 @@ def furniture(rng: np.random.Generator, kind: str) -> tuple[list[Primitive], lis
             if rng.random() < 0.7:  # drawer unit
                 P.append(box((w / 2 - 0.22, 0, (h - th) / 2), (0.4, d - 0.1, h - th)))
             sw = rng.uniform(0.45, 0.7)
-            P.append(box((rng.uniform(-0.2, 0.2), d / 2 - 0.15, h + 0.12 + 0.18),
-                         (sw, 0.03, rng.uniform(0.28, 0.4)), dropout=0.5))  # monitor
+            P.append(
+                box(
+                    (rng.uniform(-0.2, 0.2), d / 2 - 0.15, h + 0.12 + 0.18),
+                    (sw, 0.03, rng.uniform(0.28, 0.4)),
+                    dropout=0.5,
+                )
+            )  # monitor
             P.append(box((0, d / 2 - 0.15, h + 0.06), (0.06, 0.06, 0.12)))  # stand
             P.append(box((0, -d / 2 + 0.15, h + 0.012), (0.45, 0.15, 0.024)))  # keyboard
         else:
@@ -168,8 +179,7 @@ def furniture(rng: np.random.Generator, kind: str) -> tuple[list[Primitive], lis
         r, h = rng.uniform(0.12, 0.22), rng.uniform(0.25, 0.5)
         P.append(cylinder((0, 0, h / 2), r, h))
         cr = rng.uniform(0.25, 0.5)
-        P.append(ellipsoid((0, 0, h + cr * 0.9), (cr, cr, cr * rng.uniform(0.8, 1.5)),
-                           porosity=0.3, penetration=0.08))
+        P.append(ellipsoid((0, 0, h + cr * 0.9), (cr, cr, cr * rng.uniform(0.8, 1.5)), porosity=0.3, penetration=0.08))
         return P, S, (2 * cr, 2 * cr)
     if kind == "boxes":  # a stack of cardboard boxes
         z = 0.0

@@ -24,20 +24,20 @@ from model.data.synthetic.raycast import Scene, grid_tiles, intersect
 
 #: Velodyne HDL-64E S2 elevations (datasheet: 26.8 deg vertical FOV, +2 to -24.8 deg):
 #: upper block of 32 lasers at 1/3 deg spacing, lower block of 32 at about 1/2 deg.
-HDL64E_ELEVATIONS_DEG = np.concatenate(
-    [np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)]
-)
+HDL64E_ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)])
 #: Velodyne HDL-32E: 32 lasers, +10.67 to -30.67 deg, 1.33 deg apart.
 HDL32E_ELEVATIONS_DEG = np.linspace(10.67, -30.67, 32)
 #: Ouster OS1-64 (uniform beam spacing): 64 beams over +-22.5 deg.
 OS1_64_ELEVATIONS_DEG = np.linspace(22.5, -22.5, 64)
 #: Hesai Pandar40P-like: +15 to -25 deg, dense (1/3 deg) between +2 and -6 deg, 1 deg and
 #: coarser outside.
-PANDAR40_ELEVATIONS_DEG = np.concatenate([
-    [15.0, 11.0, 8.0, 5.0, 3.0, 2.0],
-    np.linspace(1.67, -6.0, 24),
-    [-7.0, -8.0, -9.0, -10.0, -11.0, -12.0, -13.0, -14.0, -19.0, -25.0],
-])
+PANDAR40_ELEVATIONS_DEG = np.concatenate(
+    [
+        [15.0, 11.0, 8.0, 5.0, 3.0, 2.0],
+        np.linspace(1.67, -6.0, 24),
+        [-7.0, -8.0, -9.0, -10.0, -11.0, -12.0, -13.0, -14.0, -19.0, -25.0],
+    ]
+)
 #: Velodyne VLP-16: 16 lasers over +-15 deg, 2 deg apart.
 VLP16_ELEVATIONS_DEG = np.linspace(15.0, -15.0, 16)
 #: Ouster OS0-128 (uniform): 128 beams over +-45 deg.
@@ -58,10 +58,21 @@ class LidarScan:
 
 
 def cast_returns(
-    scene: Scene, pose: np.ndarray, d_s: np.ndarray, order: np.ndarray, starts: np.ndarray,
-    counts: np.ndarray, rng: np.random.Generator, *, min_range: float, max_range: float,
-    range_noise: float, dropout: float, range_ref: float,
-    ego: tuple = (), ego_rotation: np.ndarray | None = None,
+    scene: Scene,
+    pose: np.ndarray,
+    d_s: np.ndarray,
+    order: np.ndarray,
+    starts: np.ndarray,
+    counts: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    min_range: float,
+    max_range: float,
+    range_noise: float,
+    dropout: float,
+    range_ref: float,
+    ego: tuple = (),
+    ego_rotation: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Returns of rays ``d_s`` (N, 3) (unit, sensor frame) cast from ``pose``.
 
@@ -77,8 +88,9 @@ def cast_returns(
     """
     pose = np.asarray(pose, np.float64)
     d_w = np.einsum("ij,nj->ni", pose[:3, :3], d_s[order])
-    hits = scene.caster.cast(np.repeat(pose[None, :3, 3], len(starts), 0), d_w, starts, counts, rng,
-                             max_range=max_range)
+    hits = scene.caster.cast(
+        np.repeat(pose[None, :3, 3], len(starts), 0), d_w, starts, counts, rng, max_range=max_range
+    )
     inv = np.empty_like(order)
     inv[order] = np.arange(len(order))
     t, prim, cos_inc = hits.t[inv], hits.prim[inv], hits.cos_incidence[inv]
@@ -87,8 +99,12 @@ def cast_returns(
         n_r = len(d_s)
         dv32 = np.ascontiguousarray(d_v.T, np.float32)
         for c, s in ego:
-            te, _ = intersect("cylinder", np.repeat(-np.asarray(c, np.float32)[:, None], n_r, 1), dv32,
-                              np.repeat(np.asarray(s, np.float32)[:, None], n_r, 1))
+            te, _ = intersect(
+                "cylinder",
+                np.repeat(-np.asarray(c, np.float32)[:, None], n_r, 1),
+                dv32,
+                np.repeat(np.asarray(s, np.float32)[:, None], n_r, 1),
+            )
             t = np.where(te < t, np.inf, t)
     hit = np.isfinite(t) & (t >= min_range) & (t <= max_range)
     caster = scene.caster
@@ -133,15 +149,29 @@ class SpinningLidar:
         az = azimuth0 + 2 * np.pi * np.arange(self.n_azimuth)[None, :] / self.n_azimuth
         return np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), axis=-1)
 
-    def scan(self, scene: Scene, pose: np.ndarray, rng: np.random.Generator,
-             ego_rotation: np.ndarray | None = None) -> LidarScan:
+    def scan(
+        self, scene: Scene, pose: np.ndarray, rng: np.random.Generator, ego_rotation: np.ndarray | None = None
+    ) -> LidarScan:
         """A sweep from ``pose`` (world-from-sensor); points in the sensor frame.
         ``ego_rotation``: sensor-from-vehicle rotation of a tilted mount (default level)."""
         n_el = len(self.elevations_deg)
         d_s = self.ray_directions(rng.uniform(0, 2 * np.pi / self.n_azimuth)).reshape(-1, 3)
         order, starts, counts = grid_tiles(n_el, self.n_azimuth, self.tile_rings, self.tile_columns)
-        idx, r = cast_returns(scene, pose, d_s, order, starts, counts, rng, min_range=self.min_range,
-                              max_range=self.max_range, range_noise=self.range_noise, dropout=self.dropout,
-                              range_ref=self.range_ref, ego=self.ego, ego_rotation=ego_rotation)
+        idx, r = cast_returns(
+            scene,
+            pose,
+            d_s,
+            order,
+            starts,
+            counts,
+            rng,
+            min_range=self.min_range,
+            max_range=self.max_range,
+            range_noise=self.range_noise,
+            dropout=self.dropout,
+            range_ref=self.range_ref,
+            ego=self.ego,
+            ego_rotation=ego_rotation,
+        )
         ring, col = np.divmod(idx, self.n_azimuth)
         return LidarScan(d_s[idx] * r[:, None], ring, col)

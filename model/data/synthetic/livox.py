@@ -69,13 +69,25 @@ class LivoxLidar:
         ij = np.clip(((a + half) / step).astype(np.int64), 0, cells - 1)
         return d, ij[:, 0] * cells + ij[:, 1]
 
-    def scan(self, scene: Scene, pose: np.ndarray, rng: np.random.Generator,
-             ego_rotation: np.ndarray | None = None) -> LidarScan:
+    def scan(
+        self, scene: Scene, pose: np.ndarray, rng: np.random.Generator, ego_rotation: np.ndarray | None = None
+    ) -> LidarScan:
         """A scan from ``pose`` (world-from-sensor); points in the sensor frame.
         ``ego_rotation`` is accepted for the LiDAR interface and ignored (no vehicle in view)."""
         d_s, tile = self.ray_directions(rng)
         order, starts, counts = group_tiles(tile)
-        idx, r = cast_returns(scene, pose, d_s, order, starts, counts, rng, min_range=self.min_range,
-                              max_range=self.max_range, range_noise=self.range_noise, dropout=self.dropout,
-                              range_ref=self.range_ref)
+        idx, r = cast_returns(
+            scene,
+            pose,
+            d_s,
+            order,
+            starts,
+            counts,
+            rng,
+            min_range=self.min_range,
+            max_range=self.max_range,
+            range_noise=self.range_noise,
+            dropout=self.dropout,
+            range_ref=self.range_ref,
+        )
         return LidarScan(d_s[idx] * r[:, None], np.zeros(len(idx), np.int64), idx)

@@ -37,8 +37,9 @@ class Ground:
         return p.moved(self.rotation, np.zeros(3))
 
 
-def tree(rng: np.random.Generator, g: Ground, x: float, y: float, scale: float = 1.0,
-         conifer: bool = False) -> list[Primitive]:
+def tree(
+    rng: np.random.Generator, g: Ground, x: float, y: float, scale: float = 1.0, conifer: bool = False
+) -> list[Primitive]:
     """A trunk with a porous crown of 1-3 ellipsoids (deciduous) or a tall narrow one."""
     z0 = g.z(x, y)
     ht = rng.uniform(1.5, 4.0) * scale
@@ -47,21 +48,35 @@ def tree(rng: np.random.Generator, g: Ground, x: float, y: float, scale: float =
     if conifer:
         cr = rng.uniform(1.0, 2.5) * scale
         hc = cr * rng.uniform(2.0, 3.5)
-        out.append(ellipsoid((x, y, z0 + ht + hc * 0.6), (cr, cr, hc), 0.0, porosity=0.25, penetration=0.4,
-                             reflectivity=0.5))
+        out.append(
+            ellipsoid((x, y, z0 + ht + hc * 0.6), (cr, cr, hc), 0.0, porosity=0.25, penetration=0.4, reflectivity=0.5)
+        )
         return out
     cr = rng.uniform(1.5, 4.5) * scale
     for _ in range(int(rng.integers(1, 4))):
         c = (x + rng.normal(0, cr * 0.3), y + rng.normal(0, cr * 0.3), z0 + ht + cr * rng.uniform(0.7, 1.1))
-        out.append(ellipsoid(c, cr * rng.uniform(0.7, 1.1, 3), rng.uniform(0, np.pi), porosity=0.35,
-                             penetration=0.5, reflectivity=0.6))
+        out.append(
+            ellipsoid(
+                c,
+                cr * rng.uniform(0.7, 1.1, 3),
+                rng.uniform(0, np.pi),
+                porosity=0.35,
+                penetration=0.5,
+                reflectivity=0.6,
+            )
+        )
     return out
 
 
 def bush(rng: np.random.Generator, g: Ground, x: float, y: float, r: float | None = None) -> Primitive:
     r = rng.uniform(0.4, 1.6) if r is None else r
-    return ellipsoid((x, y, g.z(x, y) + r * 0.6), (r, r * rng.uniform(0.7, 1.3), r * rng.uniform(0.6, 0.9)),
-                     rng.uniform(0, np.pi), porosity=0.25, penetration=0.3)
+    return ellipsoid(
+        (x, y, g.z(x, y) + r * 0.6),
+        (r, r * rng.uniform(0.7, 1.3), r * rng.uniform(0.6, 0.9)),
+        rng.uniform(0, np.pi),
+        porosity=0.25,
+        penetration=0.3,
+    )
 
 
 def lamp_post(rng: np.random.Generator, g: Ground, x: float, y: float, arm_dir: float = 0.0) -> list[Primitive]:
@@ -90,8 +105,14 @@ def fence(rng: np.random.Generator, g: Ground, x0: float, y0: float, x1: float, 
     kind = rng.choice(["boards", "picket", "rails"])
     h = rng.uniform(0.8, 1.9)
     if kind == "boards":
-        return [box((cx, cy, z0 + h / 2 - 0.2), (L, rng.uniform(0.03, 0.08), h + 0.4), yaw,
-                    reflectivity=rng.uniform(0.2, 0.6))]
+        return [
+            box(
+                (cx, cy, z0 + h / 2 - 0.2),
+                (L, rng.uniform(0.03, 0.08), h + 0.4),
+                yaw,
+                reflectivity=rng.uniform(0.2, 0.6),
+            )
+        ]
     if kind == "picket":
         return [box((cx, cy, z0 + h / 2 - 0.2), (L, 0.05, h + 0.4), yaw, porosity=0.4, penetration=0.02)]
     out: list[Primitive] = []
@@ -105,7 +126,9 @@ def fence(rng: np.random.Generator, g: Ground, x0: float, y0: float, x1: float, 
     return out
 
 
-def house(rng: np.random.Generator, g: Ground, fx: float, fy: float, yaw: float) -> tuple[list[Primitive], float, float]:
+def house(
+    rng: np.random.Generator, g: Ground, fx: float, fy: float, yaw: float
+) -> tuple[list[Primitive], float, float]:
     """A detached house whose front wall (local -y) is centred at (fx, fy): walls (1-2
     storeys) with a gable or flat roof, sometimes a garage and a porch. Returns
     (primitives, width along the street, depth)."""
@@ -160,16 +183,22 @@ def bench(rng: np.random.Generator, g: Ground, x: float, y: float, yaw: float) -
 
 def rock(rng: np.random.Generator, g: Ground, x: float, y: float) -> Primitive:
     r = rng.uniform(0.3, 1.5)
-    return ellipsoid((x, y, g.z(x, y) + r * rng.uniform(0.0, 0.4)), r * rng.uniform(0.6, 1.4, 3),
-                     rng.uniform(0, np.pi), reflectivity=rng.uniform(0.2, 0.6))
+    return ellipsoid(
+        (x, y, g.z(x, y) + r * rng.uniform(0.0, 0.4)),
+        r * rng.uniform(0.6, 1.4, 3),
+        rng.uniform(0, np.pi),
+        reflectivity=rng.uniform(0.2, 0.6),
+    )
 
 
 def shed(rng: np.random.Generator, g: Ground, x: float, y: float, yaw: float) -> list[Primitive]:
     """A kiosk, shed or toilet block: a box with a flat overhanging roof."""
     w, d, h = rng.uniform(2, 6), rng.uniform(2, 4), rng.uniform(2.2, 3.2)
     z0 = g.z(x, y)
-    return [box((x, y, z0 + h / 2 - 0.3), (w, d, h + 0.6), yaw, reflectivity=rng.uniform(0.2, 0.7)),
-            box((x, y, z0 + h + 0.1), (w + 0.6, d + 0.6, 0.2), yaw)]
+    return [
+        box((x, y, z0 + h / 2 - 0.3), (w, d, h + 0.6), yaw, reflectivity=rng.uniform(0.2, 0.7)),
+        box((x, y, z0 + h + 0.1), (w + 0.6, d + 0.6, 0.2), yaw),
+    ]
 
 
 def pavilion(rng: np.random.Generator, g: Ground, x: float, y: float) -> list[Primitive]:

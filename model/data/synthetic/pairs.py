@@ -29,8 +29,14 @@ def _choose(rng: np.random.Generator, names: list[str]) -> str:
     return names[int(rng.integers(len(names)))]
 
 
-def _preset(profile: str, split: str | None, sensor: str | None, exclude_scenes: set[str],
-            rng: np.random.Generator, scene: str | None = None) -> SensorPreset:
+def _preset(
+    profile: str,
+    split: str | None,
+    sensor: str | None,
+    exclude_scenes: set[str],
+    rng: np.random.Generator,
+    scene: str | None = None,
+) -> SensorPreset:
     if split is not None and split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
     if sensor is not None:
@@ -42,8 +48,14 @@ def _preset(profile: str, split: str | None, sensor: str | None, exclude_scenes:
         if split is not None and p.split != split:
             raise ValueError(f"sensor {sensor!r} is in the {p.split} split, not {split}")
         return p
-    names = [p.name for p in SENSORS.values() if p.profile == profile and p.split == (split or "train")
-             and set(p.scenes) - exclude_scenes and (scene is None or scene in p.scenes)]
+    names = [
+        p.name
+        for p in SENSORS.values()
+        if p.profile == profile
+        and p.split == (split or "train")
+        and set(p.scenes) - exclude_scenes
+        and (scene is None or scene in p.scenes)
+    ]
     if not names:
         what = f"scene {scene!r}" if scene is not None else f"a scene outside {sorted(exclude_scenes)}"
         raise ValueError(f"no {split or 'train'} {profile} sensor scans {what}")
@@ -135,8 +147,7 @@ def make_pair(
         ValueError: unknown profile, split, sensor, scene or mount, or one that does not
         fit the others.
     """
-    r = draw_recipe(profile, seed, split=split, sensor=sensor, scene=scene, mount=mount,
-                    exclude_scenes=exclude_scenes)
+    r = draw_recipe(profile, seed, split=split, sensor=sensor, scene=scene, mount=mount, exclude_scenes=exclude_scenes)
     preset = r.preset
     opts = {**preset.options, **options}
     if preset.kind == "rgbd":
@@ -151,11 +162,17 @@ def make_pair(
         pair = make_tls_pair(seed, scene_type=r.scene, mount=MOUNTS[r.mount], **opts)
     else:
         raise ValueError(f"preset kind {preset.kind!r} has no pair maker")
-    pair.info.update({
-        "sensor": preset.name, "split": preset.split, "scene": r.scene, "mount": r.mount,
-        "noise_scale": r.noise_scale, "overlap": pair.overlap,
-        "rotation_deg": float(rotation_angle_deg(pair.T_target_source[:3, :3])),
-    })
+    pair.info.update(
+        {
+            "sensor": preset.name,
+            "split": preset.split,
+            "scene": r.scene,
+            "mount": r.mount,
+            "noise_scale": r.noise_scale,
+            "overlap": pair.overlap,
+            "rotation_deg": float(rotation_angle_deg(pair.T_target_source[:3, :3])),
+        }
+    )
     return pair
 
 

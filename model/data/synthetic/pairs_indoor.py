@@ -37,16 +37,16 @@ def _frame_visibility(points_w: np.ndarray, poses: np.ndarray, cam: DepthCamera)
             u = cam.fx * pc[:, 0] / z + cam.cx
             v = cam.fy * pc[:, 1] / z + cam.cy
         ok &= (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-        cell = (np.clip(np.nan_to_num(v) * gh / cam.height, 0, gh - 1).astype(np.int64) * gw
-                + np.clip(np.nan_to_num(u) * gw / cam.width, 0, gw - 1).astype(np.int64))
+        cell = np.clip(np.nan_to_num(v) * gh / cam.height, 0, gh - 1).astype(np.int64) * gw + np.clip(
+            np.nan_to_num(u) * gw / cam.width, 0, gw - 1
+        ).astype(np.int64)
         zb = np.full(gw * gh, np.inf)
         np.minimum.at(zb, cell[ok], z[ok])
         out[f] = ok & (z <= zb[cell] + 0.15 + 0.05 * z)
     return out
 
 
-def _fragment(scene: Scene, cam: DepthCamera, poses: np.ndarray, rng: np.random.Generator,
-              voxel: float) -> np.ndarray:
+def _fragment(scene: Scene, cam: DepthCamera, poses: np.ndarray, rng: np.random.Generator, voxel: float) -> np.ndarray:
     """Fuse frames into a fragment in the first camera's frame (voxel centroids, float32)."""
     pc, _ = cam.scan_frames(scene, poses, rng, reference=poses[0])
     frag, _ = voxel_downsample(pc, voxel)
@@ -131,21 +131,34 @@ def make_indoor_pair(
                     break
                 tried.add(k)
                 g = int(gaps[k])
-                frag_b = _fragment(scene, cam, poses[g:g + F], rng, voxel_size)
+                frag_b = _fragment(scene, cam, poses[g : g + F], rng, voxel_size)
                 T = compose(invert_transform(poses[g]), poses[0])
                 b5, _ = voxel_downsample(frag_b, OVERLAP_VOXEL["indoor"])
                 ov = overlap_voxels(a5, b5, T, "indoor")
                 if min_overlap <= ov <= max_overlap and len(b5) >= min_points:
                     return SyntheticPair(
-                        frag_a, frag_b, T, ov, "indoor", int(seed),
+                        frag_a,
+                        frag_b,
+                        T,
+                        ov,
+                        "indoor",
+                        int(seed),
                         info={
-                            "scene_key": scene_key, "scene": st.name, "mount": "handheld",
-                            "distance": float(np.linalg.norm(T[:3, 3])), "yaw_deg": _yaw_deg(poses[0], poses[g]),
-                            "gap_frames": g, "frames_per_fragment": F,
+                            "scene_key": scene_key,
+                            "scene": st.name,
+                            "mount": "handheld",
+                            "distance": float(np.linalg.norm(T[:3, 3])),
+                            "yaw_deg": _yaw_deg(poses[0], poses[g]),
+                            "gap_frames": g,
+                            "frames_per_fragment": F,
                             "target_overlap": float(target),
-                            "proxy_overlap": float(proxy[k]), "attempts": attempts, "scene_try": scene_try,
-                            "room": scene.room.tolist(), "n_primitives": len(scene.primitives),
-                            "P_world_source": poses[0].tolist(), "P_world_target": poses[g].tolist(),
+                            "proxy_overlap": float(proxy[k]),
+                            "attempts": attempts,
+                            "scene_try": scene_try,
+                            "room": scene.room.tolist(),
+                            "n_primitives": len(scene.primitives),
+                            "P_world_source": poses[0].tolist(),
+                            "P_world_target": poses[g].tolist(),
                             "voxel_size": voxel_size,
                         },
                     )

@@ -34,8 +34,16 @@ def _yaw_difference(rng: np.random.Generator, min_yaw: float, max_yaw: float, no
     return float(rng.uniform(min_yaw, max_yaw) * rng.choice([-1.0, 1.0]))
 
 
-def _car_poses(scene: OutdoorScene, rng: np.random.Generator, mrng: np.random.Generator, m: Mount,
-               min_distance: float, max_distance: float, min_yaw: float, max_yaw: float):
+def _car_poses(
+    scene: OutdoorScene,
+    rng: np.random.Generator,
+    mrng: np.random.Generator,
+    m: Mount,
+    min_distance: float,
+    max_distance: float,
+    min_yaw: float,
+    max_yaw: float,
+):
     """(P0, P1, sensor-from-vehicle rotation, yaw difference) of a car on the road, or None."""
     lane = scene.lane_half_width  # clear of cars parked at the curb
     heading = 0.0 if rng.random() < 0.5 else np.pi
@@ -62,8 +70,16 @@ def _car_poses(scene: OutdoorScene, rng: np.random.Generator, mrng: np.random.Ge
     return V0 @ M, V1 @ M, M[:3, :3].T, dyaw
 
 
-def _handheld_poses(scene: OutdoorScene, rng: np.random.Generator, m: Mount, min_distance: float,
-                    max_distance: float, min_yaw: float, max_yaw: float, look_along_path: bool):
+def _handheld_poses(
+    scene: OutdoorScene,
+    rng: np.random.Generator,
+    m: Mount,
+    min_distance: float,
+    max_distance: float,
+    min_yaw: float,
+    max_yaw: float,
+    look_along_path: bool,
+):
     """(P0, P1, None, yaw difference) of a pedestrian's sensor, or None where a pose is blocked."""
     walk = scene.walk_half_width
     x0, y0 = rng.uniform(-5, 5), rng.uniform(-walk, walk)
@@ -152,8 +168,7 @@ def make_outdoor_pair(
             if m.vehicle:
                 poses = _car_poses(scene, rng, mrng, m, min_distance, max_distance, min_yaw, max_yaw)
             else:
-                poses = _handheld_poses(scene, rng, m, min_distance, max_distance, min_yaw, max_yaw,
-                                        look_along_path)
+                poses = _handheld_poses(scene, rng, m, min_distance, max_distance, min_yaw, max_yaw, look_along_path)
             if poses is None:
                 continue
             P0, P1, ego_R, dyaw = poses
@@ -167,12 +182,27 @@ def make_outdoor_pair(
             if min_overlap <= ov <= max_overlap:
                 tilt = [float(np.degrees(np.arccos(np.clip(P[2, 2], -1, 1)))) for P in (P0, P1)]
                 return SyntheticPair(
-                    src, tgt, T, ov, "outdoor", int(seed),
-                    info={"scene_key": scene_key, "scene": st.name, "mount": m.name, "distance": d_true,
-                          "yaw_deg": float(np.degrees(dyaw)), "tilt_deg": tilt,
-                          "height": [float(P0[2, 3] - ground_point(scene, *P0[:2, 3])[2]),
-                                     float(P1[2, 3] - ground_point(scene, *P1[:2, 3])[2])],
-                          "attempts": attempt + 1, "n_primitives": len(scene.primitives),
-                          "P_world_source": P0.tolist(), "P_world_target": P1.tolist()},
+                    src,
+                    tgt,
+                    T,
+                    ov,
+                    "outdoor",
+                    int(seed),
+                    info={
+                        "scene_key": scene_key,
+                        "scene": st.name,
+                        "mount": m.name,
+                        "distance": d_true,
+                        "yaw_deg": float(np.degrees(dyaw)),
+                        "tilt_deg": tilt,
+                        "height": [
+                            float(P0[2, 3] - ground_point(scene, *P0[:2, 3])[2]),
+                            float(P1[2, 3] - ground_point(scene, *P1[:2, 3])[2]),
+                        ],
+                        "attempts": attempt + 1,
+                        "n_primitives": len(scene.primitives),
+                        "P_world_source": P0.tolist(),
+                        "P_world_target": P1.tolist(),
+                    },
                 )
     raise RuntimeError(f"no outdoor pair within overlap [{min_overlap}, {max_overlap}] for seed {seed}")

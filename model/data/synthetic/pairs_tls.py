@@ -87,12 +87,26 @@ def make_tls_pair(
             if min_overlap <= ov <= max_overlap:
                 yaw = math.atan2(T[1, 0], T[0, 0])
                 return SyntheticPair(
-                    src, tgt, T, ov, "indoor", int(seed),
-                    info={"scene_key": scene_key, "scene": st.name, "mount": m.name, "distance": d_true,
-                          "yaw_deg": math.degrees(yaw), "attempts": attempt + 1,
-                          "hall_kind": getattr(scene, "hall_kind", st.name), "room": scene.room.tolist(),
-                          "n_primitives": len(scene.primitives), "voxel_size": voxel_size,
-                          "P_world_source": P0.tolist(), "P_world_target": P1.tolist()},
+                    src,
+                    tgt,
+                    T,
+                    ov,
+                    "indoor",
+                    int(seed),
+                    info={
+                        "scene_key": scene_key,
+                        "scene": st.name,
+                        "mount": m.name,
+                        "distance": d_true,
+                        "yaw_deg": math.degrees(yaw),
+                        "attempts": attempt + 1,
+                        "hall_kind": getattr(scene, "hall_kind", st.name),
+                        "room": scene.room.tolist(),
+                        "n_primitives": len(scene.primitives),
+                        "voxel_size": voxel_size,
+                        "P_world_source": P0.tolist(),
+                        "P_world_target": P1.tolist(),
+                    },
                 )
             break  # the overlap is off: try another hall rather than more stations here
     raise RuntimeError(f"no TLS pair within overlap [{min_overlap}, {max_overlap}] for seed {seed}")

@@ -111,8 +111,7 @@ class RayCaster:
         self._planes = np.flatnonzero(self.kind_of == KINDS.index("plane"))
         # float32 per-primitive rows for the batched kernels: R_ij in row 3 i + j, then the
         # half sizes (12, P)
-        self._rs32 = np.concatenate(
-            [self.rotation.reshape(n, 9).T, self.size.T], axis=0).astype(np.float32)
+        self._rs32 = np.concatenate([self.rotation.reshape(n, 9).T, self.size.T], axis=0).astype(np.float32)
 
     def cast(
         self,
@@ -159,8 +158,9 @@ class RayCaster:
             for kind in ("box", "cylinder", "ellipsoid"):
                 sel = self.kind_of[cand_prim] == KINDS.index(kind)
                 if np.any(sel):
-                    self._cast_kind(kind, cand_tile[sel], cand_prim[sel], tile_origin,
-                                    d32, tile_start, tile_count, state, rng)
+                    self._cast_kind(
+                        kind, cand_tile[sel], cand_prim[sel], tile_origin, d32, tile_start, tile_count, state, rng
+                    )
 
         best_t[best_t > max_range] = np.inf
         miss = ~np.isfinite(best_t)
@@ -244,8 +244,9 @@ class RayCaster:
             dl = d[:, win]
             n_loc = _local_normal(kind, o[:, win] + t[win].astype(np.float32) * dl, s[:, win])
             Rw = Rm[:, win]
-            best_n[:, wr] = [Rw[3 * i] * n_loc[0] + Rw[3 * i + 1] * n_loc[1] + Rw[3 * i + 2] * n_loc[2]
-                             for i in range(3)]
+            best_n[:, wr] = [
+                Rw[3 * i] * n_loc[0] + Rw[3 * i + 1] * n_loc[1] + Rw[3 * i + 2] * n_loc[2] for i in range(3)
+            ]
             cos = np.abs(n_loc[0] * dl[0] + n_loc[1] * dl[1] + n_loc[2] * dl[2])
             if np.any(pair_porous):  # returns from inside foliage: leaves of random orientation
                 wporous = self.porosity[wp] > 0
@@ -265,8 +266,9 @@ def _local_normal(kind: str, x: np.ndarray, s: np.ndarray) -> np.ndarray:
         if kind == "cylinder":  # cap where |z| / hz exceeds the radial coordinate, else radial
             qx, qy = x[0] / s[0], x[1] / s[1]
             cap = np.abs(x[2] / s[2]) > np.hypot(qx, qy)
-            n = np.stack([np.where(cap, 0, qx / s[0]), np.where(cap, 0, qy / s[1]),
-                          np.where(cap, np.sign(x[2]), 0)]).astype(np.float32)
+            n = np.stack(
+                [np.where(cap, 0, qx / s[0]), np.where(cap, 0, qy / s[1]), np.where(cap, np.sign(x[2]), 0)]
+            ).astype(np.float32)
         else:  # ellipsoid: gradient of sum (x / s)^2
             n = x / (s * s)
         return n / np.maximum(np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), np.float32(1e-12))

@@ -28,19 +28,42 @@ class SceneType:
 SCENES: dict[str, SceneType] = {
     s.name: s
     for s in (
-        SceneType("room", "indoor", IndoorScene.random,
-                  "a furnished room 3-8 m (3DMatch-like): shelves, cabinets, sofas, tables, clutter"),
-        SceneType("office", "indoor", OfficeScene.random,
-                  "an open-plan office 8-15 m: desk clusters with partitions along an aisle, cabinets, "
-                  "ceiling panels"),
-        SceneType("hall", "indoor", HallScene.random,
-                  "a hall 10-30 m across, 4-10 m high: warehouse racks, a lobby or a large open-plan office"),
-        SceneType("street", "outdoor", OutdoorScene.random,
-                  "an urban canyon (KITTI-like): building rows, sidewalks, poles, trees, parked cars"),
-        SceneType("suburb", "outdoor", SuburbScene.random,
-                  "detached houses with gable roofs set back from a narrow road, fences, hedges, many trees"),
-        SceneType("park", "outdoor", ParkScene.random,
-                  "open sloped ground with mounds, tree clusters, bushes, rocks, a path, sparse structures"),
+        SceneType(
+            "room",
+            "indoor",
+            IndoorScene.random,
+            "a furnished room 3-8 m (3DMatch-like): shelves, cabinets, sofas, tables, clutter",
+        ),
+        SceneType(
+            "office",
+            "indoor",
+            OfficeScene.random,
+            "an open-plan office 8-15 m: desk clusters with partitions along an aisle, cabinets, ceiling panels",
+        ),
+        SceneType(
+            "hall",
+            "indoor",
+            HallScene.random,
+            "a hall 10-30 m across, 4-10 m high: warehouse racks, a lobby or a large open-plan office",
+        ),
+        SceneType(
+            "street",
+            "outdoor",
+            OutdoorScene.random,
+            "an urban canyon (KITTI-like): building rows, sidewalks, poles, trees, parked cars",
+        ),
+        SceneType(
+            "suburb",
+            "outdoor",
+            SuburbScene.random,
+            "detached houses with gable roofs set back from a narrow road, fences, hedges, many trees",
+        ),
+        SceneType(
+            "park",
+            "outdoor",
+            ParkScene.random,
+            "open sloped ground with mounds, tree clusters, bushes, rocks, a path, sparse structures",
+        ),
     )
 }
 

@@ -67,8 +67,7 @@ class IndoorScene(Scene):
         # wall furniture
         n_wall = rng.integers(5, 13)
         for _ in range(n_wall):
-            kind = rng.choice(["shelf", "shelf", "cabinet", "cabinet", "counter", "sofa", "desk", "desk",
-                               "wardrobe"])
+            kind = rng.choice(["shelf", "shelf", "cabinet", "cabinet", "counter", "sofa", "desk", "desk", "wardrobe"])
             piece, sup, (w, d) = furniture(rng, kind)
             slot = wall_slot(w, d)
             if slot is None:
@@ -93,8 +92,9 @@ class IndoorScene(Scene):
 
         # free-standing: tables with chairs, lamps, bins, plants, boxes
         for _ in range(rng.integers(2, 8)):
-            kind = rng.choice(["table", "table", "table", "lamp", "bin", "plant", "boxes", "chair", "chair",
-                               "armchair"])
+            kind = rng.choice(
+                ["table", "table", "table", "lamp", "bin", "plant", "boxes", "chair", "chair", "armchair"]
+            )
             piece, sup, (w, d) = furniture(rng, kind)
             for _ in range(10):
                 c = np.array([rng.uniform(-hx + 0.4, hx - 0.4), rng.uniform(-hy + 0.4, hy - 0.4)])

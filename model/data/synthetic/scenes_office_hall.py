@@ -62,8 +62,9 @@ def _desk(rng: np.random.Generator, w: float, d: float) -> tuple[list[Primitive]
     for sx in (-1, 1):
         P.append(box((sx * (w / 2 - 0.03), 0, (h - 0.03) / 2), (0.04, d - 0.1, h - 0.03)))
     for _ in range(int(rng.integers(1, 3))):
-        P.append(box((rng.uniform(-w / 4, w / 4), d / 2 - 0.2, h + 0.3), (rng.uniform(0.45, 0.65), 0.03, 0.32),
-                     dropout=0.5))
+        P.append(
+            box((rng.uniform(-w / 4, w / 4), d / 2 - 0.2, h + 0.3), (rng.uniform(0.45, 0.65), 0.03, 0.32), dropout=0.5)
+        )
     if rng.random() < 0.7:
         P.append(box((w / 2 - 0.25, 0.0, 0.3), (0.4, 0.55, 0.6)))
     chair, _, _ = furniture(rng, "chair")
@@ -100,12 +101,17 @@ def _ceiling_panels(rng: np.random.Generator, Lx: float, Ly: float, H: float, pi
     return out
 
 
-def _wall_items(rng: np.random.Generator, Lx: float, Ly: float, H: float, n_windows: int, n_boards: int,
-                n_doors: int) -> list[Primitive]:
+def _wall_items(
+    rng: np.random.Generator, Lx: float, Ly: float, H: float, n_windows: int, n_boards: int, n_doors: int
+) -> list[Primitive]:
     """Windows (glass: no return), whiteboards and doors on the four walls."""
     out = []
-    walls = [((Lx / 2, 0.0), np.pi / 2, Ly), ((-Lx / 2, 0.0), -np.pi / 2, Ly),
-             ((0.0, Ly / 2), np.pi, Lx), ((0.0, -Ly / 2), 0.0, Lx)]
+    walls = [
+        ((Lx / 2, 0.0), np.pi / 2, Ly),
+        ((-Lx / 2, 0.0), -np.pi / 2, Ly),
+        ((0.0, Ly / 2), np.pi, Lx),
+        ((0.0, -Ly / 2), 0.0, Lx),
+    ]
     items = ["window"] * n_windows + ["board"] * n_boards + ["door"] * n_doors
     for item in items:
         (cx, cy), yaw, length = walls[rng.integers(4)]
@@ -124,8 +130,9 @@ def _wall_items(rng: np.random.Generator, Lx: float, Ly: float, H: float, n_wind
     return out
 
 
-def _wall_furniture(rng: np.random.Generator, floor: _Floor, Lx: float, Ly: float, n: int,
-                    kinds: tuple[str, ...]) -> tuple[list[Primitive], list[Support]]:
+def _wall_furniture(
+    rng: np.random.Generator, floor: _Floor, Lx: float, Ly: float, n: int, kinds: tuple[str, ...]
+) -> tuple[list[Primitive], list[Support]]:
     """Up to ``n`` pieces of ``kinds`` with their backs on a wall."""
     P: list[Primitive] = []
     S: list[Support] = []
@@ -162,8 +169,16 @@ def _clutter_on(rng: np.random.Generator, supports: list[Support], cap: int) -> 
     return out
 
 
-def _desk_area(rng: np.random.Generator, floor: _Floor, x0: float, x1: float, y0: float, y1: float,
-               max_clusters: int, max_desks: int = 8) -> tuple[list[Primitive], list[Support]]:
+def _desk_area(
+    rng: np.random.Generator,
+    floor: _Floor,
+    x0: float,
+    x1: float,
+    y0: float,
+    y1: float,
+    max_clusters: int,
+    max_desks: int = 8,
+) -> tuple[list[Primitive], list[Support]]:
     """Desk clusters (partition along y, up to ``max_desks`` desks a row) side by side along
     x in [x0, x1] x [y0, y1]."""
     P: list[Primitive] = []
@@ -203,8 +218,14 @@ class OfficeScene(IndoorScene):
             P2, S2 = _desk_area(rng, floor, -hx + 0.6, hx - 0.6, y0, y1, 6)
             prims += P2
             S += S2
-        P, S2 = _wall_furniture(rng, floor, Lx, Ly, int(rng.integers(4, 10)),
-                                ("cabinet", "cabinet", "shelf", "wardrobe", "counter", "plant", "bin"))
+        P, S2 = _wall_furniture(
+            rng,
+            floor,
+            Lx,
+            Ly,
+            int(rng.integers(4, 10)),
+            ("cabinet", "cabinet", "shelf", "wardrobe", "counter", "plant", "bin"),
+        )
         prims += P
         S += S2
         for _ in range(int(rng.integers(0, 3))):  # pillars at the aisle's edge
@@ -240,10 +261,18 @@ def _rack_row(rng: np.random.Generator, L: float, depth: float, levels: int, lev
             for sy in (-1, 1):
                 if rng.random() < 0.65:
                     hgt = rng.uniform(0.4, level_h - 0.25)
-                    P.append(box((-L / 2 + (i + 0.5) * bay + rng.normal(0, 0.1), sy * depth / 4,
-                                  k * level_h + 0.15 + hgt / 2 + (0.0 if k == 0 else 0.0)),
-                                 (bay * rng.uniform(0.5, 0.85), depth / 2 * rng.uniform(0.7, 0.95), hgt),
-                                 dropout=rng.choice([0.0, 0.0, 0.3]), reflectivity=rng.uniform(0.2, 0.8)))
+                    P.append(
+                        box(
+                            (
+                                -L / 2 + (i + 0.5) * bay + rng.normal(0, 0.1),
+                                sy * depth / 4,
+                                k * level_h + 0.15 + hgt / 2 + (0.0 if k == 0 else 0.0),
+                            ),
+                            (bay * rng.uniform(0.5, 0.85), depth / 2 * rng.uniform(0.7, 0.95), hgt),
+                            dropout=rng.choice([0.0, 0.0, 0.3]),
+                            reflectivity=rng.uniform(0.2, 0.8),
+                        )
+                    )
     return P
 
 
@@ -283,8 +312,11 @@ class HallScene(IndoorScene):
                 piece, _, (w, d) = furniture(rng, "boxes")
                 pallet = box((0, 0, 0.07), (1.2, 1.0, 0.14))
                 if floor.take(x, y, 0.0, 1.3, 1.3, 0.4):
-                    prims += place([pallet] + [p.moved(np.eye(3), np.array([0, 0, 0.14])) for p in piece],
-                                   rng.uniform(0, np.pi), (x, y, 0.0))
+                    prims += place(
+                        [pallet] + [p.moved(np.eye(3), np.array([0, 0, 0.14])) for p in piece],
+                        rng.uniform(0, np.pi),
+                        (x, y, 0.0),
+                    )
             for x in np.arange(-hx + 3, hx, rng.uniform(4, 8)):  # roof trusses
                 prims.append(box((x, 0, H - 0.4), (0.3, Ly - 0.1, 0.6), reflectivity=0.5))
             prims += _wall_items(rng, Lx, Ly, H, int(rng.integers(0, 4)), 0, int(rng.integers(1, 4)))
@@ -323,8 +355,11 @@ class HallScene(IndoorScene):
                 sx = rng.uniform(-hx + 3, hx - 3)
                 run = steps * 0.28
                 for i in range(0, steps, 3):  # a stair block in flights of three steps
-                    prims.append(box((sx + 0.7, hy - dm - run + i * 0.28 + 0.42, (i + 3) * 0.18 / 2),
-                                     (1.4, 0.84, (i + 3) * 0.18)))
+                    prims.append(
+                        box(
+                            (sx + 0.7, hy - dm - run + i * 0.28 + 0.42, (i + 3) * 0.18 / 2), (1.4, 0.84, (i + 3) * 0.18)
+                        )
+                    )
             prims += _wall_items(rng, Lx, Ly, H, int(rng.integers(2, 7)), 0, int(rng.integers(1, 4)))
         else:  # open-plan office
             aisle = rng.uniform(1.8, 2.6)
@@ -343,8 +378,14 @@ class HallScene(IndoorScene):
                         prims.append(box((x + sx * w / 2, y + sy * d / 2, H / 2), (bw, bd, H), dropout=0.9))
                     table, sup, _ = furniture(rng, "table")
                     prims += place(table, 0.0, (x, y, 0.0))
-            P, S = _wall_furniture(rng, floor, Lx, Ly, min(int(rng.integers(4, 12)), groups),
-                                   ("cabinet", "shelf", "wardrobe", "plant", "counter"))
+            P, S = _wall_furniture(
+                rng,
+                floor,
+                Lx,
+                Ly,
+                min(int(rng.integers(4, 12)), groups),
+                ("cabinet", "shelf", "wardrobe", "plant", "counter"),
+            )
             prims += P
             supports += S
             prims += _wall_items(rng, Lx, Ly, H, int(rng.integers(2, 8)), int(rng.integers(0, 4)), 2)

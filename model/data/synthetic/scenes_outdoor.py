@@ -77,8 +77,11 @@ class OutdoorScene(Scene):
             curb = rng.uniform(0.1, 0.16)
             while x < extent:
                 seg = rng.uniform(10, 60)
-                prims.append(on_ground(box((x + seg / 2, side * (road + walk / 2), curb / 2), (seg, walk, curb),
-                                           reflectivity=0.3)))
+                prims.append(
+                    on_ground(
+                        box((x + seg / 2, side * (road + walk / 2), curb / 2), (seg, walk, curb), reflectivity=0.3)
+                    )
+                )
                 x += seg + (rng.uniform(3, 8) if rng.random() < 0.5 else 0.0)
             # building blocks with gaps, facades set back from the sidewalk
             x = -extent
@@ -93,25 +96,50 @@ class OutdoorScene(Scene):
                 cx, cy = x + w / 2, yf + side * depth / 2
                 z0 = ground_z(cx, cy)
                 yaw = rng.normal(0, 0.03)
-                prims.append(box((cx, cy, z0 + height / 2 - 1.0), (w, depth, height + 2.0), yaw,
-                                 reflectivity=rng.uniform(0.2, 0.7)))
+                prims.append(
+                    box(
+                        (cx, cy, z0 + height / 2 - 1.0),
+                        (w, depth, height + 2.0),
+                        yaw,
+                        reflectivity=rng.uniform(0.2, 0.7),
+                    )
+                )
                 if rng.random() < 0.4:  # balconies / awning / bay
                     for _ in range(int(rng.integers(1, 4))):
                         bw = rng.uniform(1.5, min(6.0, w - 0.5))
                         zb = z0 + rng.uniform(2.5, max(2.6, height - 1.0))
-                        prims.append(box((cx + rng.uniform(-w / 2 + bw / 2, w / 2 - bw / 2), yf - side * 0.6, zb),
-                                         (bw, 1.2, rng.uniform(0.15, 1.0)), yaw))
+                        prims.append(
+                            box(
+                                (cx + rng.uniform(-w / 2 + bw / 2, w / 2 - bw / 2), yf - side * 0.6, zb),
+                                (bw, 1.2, rng.uniform(0.15, 1.0)),
+                                yaw,
+                            )
+                        )
                 if setback > 2.0 and rng.random() < 0.75:  # hedge, fence or wall in the front yard
                     hh = rng.uniform(0.6, 2.0)
                     hedge = rng.random() < 0.5
                     at = (cx, yf - side * rng.uniform(0.5, setback - 0.5), ground_z(cx, yf) + hh / 2 - 0.2)
-                    prims.append(box(at, (w * rng.uniform(0.6, 1.0), rng.uniform(0.2, 1.0), hh + 0.4), yaw,
-                                     porosity=0.2 if hedge else 0.0, penetration=0.15 if hedge else 0.0))
+                    prims.append(
+                        box(
+                            at,
+                            (w * rng.uniform(0.6, 1.0), rng.uniform(0.2, 1.0), hh + 0.4),
+                            yaw,
+                            porosity=0.2 if hedge else 0.0,
+                            penetration=0.15 if hedge else 0.0,
+                        )
+                    )
                 for _ in range(int(rng.integers(0, 4)) if setback > 3.0 else 0):  # yard shrubs
                     r = rng.uniform(0.5, 1.8)
                     bx, by = x + rng.uniform(0, w), yf - side * rng.uniform(r, max(setback - 0.5, r + 0.1))
-                    prims.append(ellipsoid((bx, by, ground_z(bx, by) + r * 0.7), (r, r * rng.uniform(0.7, 1.3), r),
-                                           rng.uniform(0, np.pi), porosity=0.3, penetration=0.3))
+                    prims.append(
+                        ellipsoid(
+                            (bx, by, ground_z(bx, by) + r * 0.7),
+                            (r, r * rng.uniform(0.7, 1.3), r),
+                            rng.uniform(0, np.pi),
+                            porosity=0.3,
+                            penetration=0.3,
+                        )
+                    )
                 x += w
             # a second row behind, seen through the gaps
             x = -extent
@@ -119,8 +147,13 @@ class OutdoorScene(Scene):
                 w = rng.uniform(10, 40)
                 cy = side * (road + walk + rng.uniform(25, 45))
                 h = rng.uniform(6, 35)
-                prims.append(box((x + w / 2, cy, ground_z(x, cy) + h / 2 - 1), (w, rng.uniform(10, 25), h + 2),
-                                 rng.normal(0, 0.05)))
+                prims.append(
+                    box(
+                        (x + w / 2, cy, ground_z(x, cy) + h / 2 - 1),
+                        (w, rng.uniform(10, 25), h + 2),
+                        rng.normal(0, 0.05),
+                    )
+                )
                 x += w + rng.uniform(0, 15)
             # poles: street lights (with arm), signs, posts
             x = -extent + rng.uniform(0, 10)
@@ -132,12 +165,24 @@ class OutdoorScene(Scene):
                 prims.append(cylinder((x, yp, z0 + hp / 2 - 0.5), r, hp + 1.0, reflectivity=0.4))
                 if hp > 5 and rng.random() < 0.7:  # lamp arm over the road
                     arm = rng.uniform(1.0, 3.0)
-                    prims.append(cylinder((x, yp - side * arm / 2, z0 + hp), 0.05, arm,
-                                          R=np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])))
+                    prims.append(
+                        cylinder(
+                            (x, yp - side * arm / 2, z0 + hp),
+                            0.05,
+                            arm,
+                            R=np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
+                        )
+                    )
                     prims.append(box((x, yp - side * arm, z0 + hp - 0.1), (0.6, 0.3, 0.15)))
                 elif rng.random() < 0.5:  # a sign
-                    prims.append(box((x, yp, z0 + hp - 0.4), (rng.uniform(0.05, 0.7), 0.05, rng.uniform(0.4, 0.9)),
-                                     rng.uniform(-1.7, 1.7), reflectivity=0.9))
+                    prims.append(
+                        box(
+                            (x, yp, z0 + hp - 0.4),
+                            (rng.uniform(0.05, 0.7), 0.05, rng.uniform(0.4, 0.9)),
+                            rng.uniform(-1.7, 1.7),
+                            reflectivity=0.9,
+                        )
+                    )
                 x += rng.uniform(8, 35)
             # trees: trunk + porous crown of 1-3 ellipsoids; some bushes
             x = -extent + rng.uniform(0, 10)
@@ -146,19 +191,30 @@ class OutdoorScene(Scene):
                 z0 = ground_z(x, yt)
                 if rng.random() < 0.25:  # bush
                     r = rng.uniform(0.5, 1.5)
-                    prims.append(ellipsoid((x, yt, z0 + r * 0.6), (r, r * rng.uniform(0.7, 1.3), r * 0.8),
-                                           rng.uniform(0, np.pi), porosity=0.25, penetration=0.3))
+                    prims.append(
+                        ellipsoid(
+                            (x, yt, z0 + r * 0.6),
+                            (r, r * rng.uniform(0.7, 1.3), r * 0.8),
+                            rng.uniform(0, np.pi),
+                            porosity=0.25,
+                            penetration=0.3,
+                        )
+                    )
                 else:
                     ht = rng.uniform(1.8, 4.0)
                     rt = rng.uniform(0.1, 0.35)
                     prims.append(cylinder((x, yt, z0 + ht / 2 - 0.3), rt, ht + 0.6 + 1.0, reflectivity=0.4))
                     cr = rng.uniform(1.5, 4.5)
                     for _ in range(int(rng.integers(1, 4))):
-                        c = (x + rng.normal(0, cr * 0.3), yt + rng.normal(0, cr * 0.3),
-                             z0 + ht + cr * rng.uniform(0.7, 1.1))
+                        c = (
+                            x + rng.normal(0, cr * 0.3),
+                            yt + rng.normal(0, cr * 0.3),
+                            z0 + ht + cr * rng.uniform(0.7, 1.1),
+                        )
                         ax = cr * rng.uniform(0.7, 1.1, 3)
-                        prims.append(ellipsoid(c, ax, rng.uniform(0, np.pi), porosity=0.35, penetration=0.5,
-                                               reflectivity=0.6))
+                        prims.append(
+                            ellipsoid(c, ax, rng.uniform(0, np.pi), porosity=0.35, penetration=0.5, reflectivity=0.6)
+                        )
                 x += rng.uniform(4, 20)
             # parked cars along the curb (not in front of the sensor's lane)
             x = -70 + rng.uniform(0, 6)
@@ -166,8 +222,12 @@ class OutdoorScene(Scene):
                 if rng.random() < 0.65:
                     L, W = rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9)
                     yc = side * (road - W / 2 - rng.uniform(0.1, 0.5))
-                    prims += [on_ground(p) for p in car(rng, L, W, (x + L / 2, yc), rng.normal(0, 0.04)
-                                                         + (0.0 if rng.random() < 0.8 else np.pi))]
+                    prims += [
+                        on_ground(p)
+                        for p in car(
+                            rng, L, W, (x + L / 2, yc), rng.normal(0, 0.04) + (0.0 if rng.random() < 0.8 else np.pi)
+                        )
+                    ]
                     x += L + rng.uniform(0.5, 3.0)
                 else:
                     x += rng.uniform(3.0, 15.0)
@@ -187,8 +247,12 @@ def car(rng: np.random.Generator, L: float, W: float, xy: Any, yaw: float) -> li
     paint = {"reflectivity": rng.uniform(0.1, 0.9), "dropout": rng.choice([0.0, 0.0, 0.2])}
     local = [
         box((0, 0, (hb0 + hb1) / 2), (L, W, hb1 - hb0), **paint),
-        box((rng.uniform(-0.3, 0.1) * L, 0, (hb1 + hc) / 2), (L * rng.uniform(0.45, 0.6), W - 0.1, hc - hb1),
-            dropout=0.5, reflectivity=0.2),  # windows: glass returns little
+        box(
+            (rng.uniform(-0.3, 0.1) * L, 0, (hb1 + hc) / 2),
+            (L * rng.uniform(0.45, 0.6), W - 0.1, hc - hb1),
+            dropout=0.5,
+            reflectivity=0.2,
+        ),  # windows: glass returns little
     ]
     rw = rng.uniform(0.3, 0.36)
     axle = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # local z -> y: axis across the car
@@ -211,8 +275,9 @@ class SuburbScene(OutdoorScene):
             walk = rng.uniform(1.2, 2.0) if rng.random() < 0.5 else 0.0
             walks.append(walk)
             if walk:
-                prims.append(g.follow(box((0, side * (road + walk / 2), 0.06), (2 * extent, walk, 0.12),
-                                          reflectivity=0.3)))
+                prims.append(
+                    g.follow(box((0, side * (road + walk / 2), 0.06), (2 * extent, walk, 0.12), reflectivity=0.3))
+                )
             edge = road + walk
             x = -extent
             while x < extent:
@@ -226,24 +291,39 @@ class SuburbScene(OutdoorScene):
                 if lot > w + 3.5 and rng.random() < 0.6:  # a car in the driveway
                     cx = x + lot / 2 + (w / 2 + 1.5) * rng.choice([-1.0, 1.0])
                     cy = side * (edge + rng.uniform(1.5, max(setback - 2.5, 1.6)))
-                    prims += [g.follow(p) for p in car(rng, rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9),
-                                                       (cx, cy), np.pi / 2 + rng.normal(0, 0.1))]
+                    prims += [
+                        g.follow(p)
+                        for p in car(
+                            rng, rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9), (cx, cy), np.pi / 2 + rng.normal(0, 0.1)
+                        )
+                    ]
                 if rng.random() < 0.6:  # a fence or hedge between lots, toward the back yard
                     y0, y1 = side * (edge + rng.uniform(0.5, setback)), side * (back + rng.uniform(3, 10))
                     if rng.random() < 0.7:
                         prims += fence(rng, g, x, y0, x, y1)
                     else:
                         hh = rng.uniform(0.8, 2.2)
-                        prims.append(box((x, (y0 + y1) / 2, g.z(x, (y0 + y1) / 2) + hh / 2 - 0.2),
-                                         (rng.uniform(0.4, 1.0), abs(y1 - y0), hh + 0.4), porosity=0.2,
-                                         penetration=0.15))
+                        prims.append(
+                            box(
+                                (x, (y0 + y1) / 2, g.z(x, (y0 + y1) / 2) + hh / 2 - 0.2),
+                                (rng.uniform(0.4, 1.0), abs(y1 - y0), hh + 0.4),
+                                porosity=0.2,
+                                penetration=0.15,
+                            )
+                        )
                 if rng.random() < 0.4:  # along the road
                     yf = side * (edge + rng.uniform(0.3, 1.0))
                     prims += fence(rng, g, x + 1.0, yf, x + lot - 1.0, yf)
                 for _ in range(int(rng.integers(1, 6))):  # yard trees, front and back
                     tx = x + rng.uniform(0, lot)
-                    ty = side * (edge + (rng.uniform(1.5, setback - 1.0) if rng.random() < 0.5 and setback > 3
-                                         else back + rng.uniform(2, 12)))
+                    ty = side * (
+                        edge
+                        + (
+                            rng.uniform(1.5, setback - 1.0)
+                            if rng.random() < 0.5 and setback > 3
+                            else back + rng.uniform(2, 12)
+                        )
+                    )
                     prims += tree(rng, g, tx, ty, rng.uniform(0.6, 1.3), conifer=rng.random() < 0.25)
                 for _ in range(int(rng.integers(0, 5))):
                     prims.append(bush(rng, g, x + rng.uniform(0, lot), side * (edge + rng.uniform(0.8, setback))))
@@ -262,8 +342,10 @@ class SuburbScene(OutdoorScene):
             while x < 60:
                 if rng.random() < 0.3:
                     L, W = rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9)
-                    prims += [g.follow(p) for p in car(rng, L, W, (x + L / 2, side * (road - W / 2 - 0.2)),
-                                                       rng.normal(0, 0.04))]
+                    prims += [
+                        g.follow(p)
+                        for p in car(rng, L, W, (x + L / 2, side * (road - W / 2 - 0.2)), rng.normal(0, 0.04))
+                    ]
                     x += L + rng.uniform(1.0, 6.0)
                 else:
                     x += rng.uniform(5.0, 20.0)
@@ -286,8 +368,10 @@ class ParkScene(OutdoorScene):
         g = Ground.random(rng, 0.08, 0.05)
         path = rng.uniform(1.2, 2.5)
         extent = 100.0
-        prims: list[Primitive] = [g.primitive(),
-                                  g.follow(box((0, 0, 0.02), (2 * extent, 2 * path, 0.04), reflectivity=0.25))]
+        prims: list[Primitive] = [
+            g.primitive(),
+            g.follow(box((0, 0, 0.02), (2 * extent, 2 * path, 0.04), reflectivity=0.25)),
+        ]
         half_y = 70.0
 
         def spot(min_abs_y: float = 0.0) -> tuple[float, float]:
@@ -299,8 +383,11 @@ class ParkScene(OutdoorScene):
         for _ in range(int(rng.integers(2, 7))):  # mounds: caps of flat ellipsoids
             x, y = spot(path + 12.0)
             a, b, c = rng.uniform(6, 20), rng.uniform(5, 15), rng.uniform(1.0, 3.5)
-            prims.append(ellipsoid((x, y, g.z(x, y) - c * rng.uniform(0.3, 0.7)), (a, b, c), rng.uniform(0, np.pi),
-                                   reflectivity=0.35))
+            prims.append(
+                ellipsoid(
+                    (x, y, g.z(x, y) - c * rng.uniform(0.3, 0.7)), (a, b, c), rng.uniform(0, np.pi), reflectivity=0.35
+                )
+            )
         for _ in range(int(rng.integers(4, 11))):  # clusters of trees
             cx, cy = spot(path + 4.0)
             r = rng.uniform(3, 12)
@@ -344,8 +431,9 @@ class ParkScene(OutdoorScene):
             while x < extent:
                 w, h = rng.uniform(10, 40), rng.uniform(6, 30)
                 cy = side * rng.uniform(half_y + 5, half_y + 30)
-                prims.append(box((x + w / 2, cy, g.z(x, cy) + h / 2 - 1), (w, rng.uniform(10, 25), h + 2),
-                                 rng.normal(0, 0.05)))
+                prims.append(
+                    box((x + w / 2, cy, g.z(x, cy) + h / 2 - 1), (w, rng.uniform(10, 25), h + 2), rng.normal(0, 0.05))
+                )
                 x += w + rng.uniform(0, 20)
         scene = cls(prims)
         scene.ground_rotation = g.rotation

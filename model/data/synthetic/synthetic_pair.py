@@ -56,6 +56,7 @@ def overlap_ratio(source: np.ndarray, target: np.ndarray, T_target_source: np.nd
 def overlap_voxels(src: np.ndarray, tgt: np.ndarray, T_target_source: np.ndarray, profile: str) -> float:
     if len(src) == 0 or len(tgt) == 0:
         return 0.0
-    d, _ = cKDTree(tgt).query(apply_transform(T_target_source, src), k=1,
-                              distance_upper_bound=OVERLAP_DISTANCE[profile] * 1.01)
+    d, _ = cKDTree(tgt).query(
+        apply_transform(T_target_source, src), k=1, distance_upper_bound=OVERLAP_DISTANCE[profile] * 1.01
+    )
     return float(np.mean(d <= OVERLAP_DISTANCE[profile]))

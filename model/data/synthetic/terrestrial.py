@@ -54,13 +54,25 @@ class TerrestrialScanner:
         tile = (r // per) * n_tc + c // per
         return d, tile
 
-    def scan(self, scene: Scene, pose: np.ndarray, rng: np.random.Generator,
-             ego_rotation: np.ndarray | None = None) -> LidarScan:
+    def scan(
+        self, scene: Scene, pose: np.ndarray, rng: np.random.Generator, ego_rotation: np.ndarray | None = None
+    ) -> LidarScan:
         """A full-dome scan from ``pose`` (world-from-sensor); points in the sensor frame.
         ``ego_rotation`` is accepted for the LiDAR interface and ignored (no vehicle)."""
         d_s, tile = self.ray_directions(rng.uniform(0, np.radians(self.step_deg)))
         order, starts, counts = group_tiles(tile)
-        idx, r = cast_returns(scene, pose, d_s, order, starts, counts, rng, min_range=self.min_range,
-                              max_range=self.max_range, range_noise=self.range_noise, dropout=self.dropout,
-                              range_ref=self.range_ref)
+        idx, r = cast_returns(
+            scene,
+            pose,
+            d_s,
+            order,
+            starts,
+            counts,
+            rng,
+            min_range=self.min_range,
+            max_range=self.max_range,
+            range_noise=self.range_noise,
+            dropout=self.dropout,
+            range_ref=self.range_ref,
+        )
         return LidarScan(d_s[idx] * r[:, None], np.zeros(len(idx), np.int64), idx)

@@ -92,8 +92,9 @@ def hand_held_trajectory(rng: np.random.Generator, scene: IndoorScene, n: int, f
     return poses
 
 
-def vehicle_pose(scene: OutdoorScene, x: float, y: float, yaw: float, rng: np.random.Generator,
-                  height: float) -> np.ndarray:
+def vehicle_pose(
+    scene: OutdoorScene, x: float, y: float, yaw: float, rng: np.random.Generator, height: float
+) -> np.ndarray:
     """World-from-sensor: on the sloped ground at (x, y), heading ``yaw`` in the street,
     ``height`` above the ground, small suspension pitch/roll."""
     Rg = scene.ground_rotation
@@ -110,8 +111,9 @@ def ground_point(scene: OutdoorScene, x: float, y: float) -> np.ndarray:
     return np.array([x, y, -(n[0] * x + n[1] * y) / n[2]])
 
 
-def handheld_pose(scene: OutdoorScene, x: float, y: float, yaw: float, rng: np.random.Generator,
-                  height: float, max_tilt_deg: float) -> np.ndarray:
+def handheld_pose(
+    scene: OutdoorScene, x: float, y: float, yaw: float, rng: np.random.Generator, height: float, max_tilt_deg: float
+) -> np.ndarray:
     """World-from-sensor for a hand-held or backpack sensor: ``height`` above the ground at
     (x, y) along the vertical (the operator stands upright), heading ``yaw``, tilted from
     the vertical by up to ``max_tilt_deg`` in a random direction."""

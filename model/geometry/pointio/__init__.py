@@ -124,8 +124,9 @@ def _run(view: memoryview, label: str | None, fmt: str | None, job: Callable[[st
         raise
 
 
-def read_points(source: PathLike | BytesLike, fmt: str | None = None, *, max_points: int | None = None,
-                max_bytes: int | None = None) -> np.ndarray:
+def read_points(
+    source: PathLike | BytesLike, fmt: str | None = None, *, max_points: int | None = None, max_bytes: int | None = None
+) -> np.ndarray:
     """Read a point cloud and return its x, y, z as a new float32 array of shape (n, 3).
 
     Args:
@@ -167,8 +168,9 @@ def _probe_las(view: memoryview) -> CloudHeader:
     info = las_header(view)
     record = laspy.PointFormat(info.point_format).size
     # laspy reads from a copy of the file, then the records, then float64 x, y, z
-    return CloudHeader("laz" if info.compressed else "las", info.point_count,
-                       len(view) + info.point_count * (record + 24))
+    return CloudHeader(
+        "laz" if info.compressed else "las", info.point_count, len(view) + info.point_count * (record + 24)
+    )
 
 
 def _read_las(view: memoryview, limits: ReadLimits) -> np.ndarray:

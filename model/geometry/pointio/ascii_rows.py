@@ -51,7 +51,7 @@ def is_blank(view: memoryview, start: int) -> bool:
 
 def _blank_chunked(view: memoryview, start: int) -> bool:
     for pos in range(start, len(view), _CHUNK):
-        if bytes(view[pos:pos + _CHUNK]).strip():
+        if bytes(view[pos : pos + _CHUNK]).strip():
             return False
     return True
 
@@ -77,15 +77,16 @@ def loadtxt(text_view: memoryview, rows: int, fmt: str, usecols: tuple[int, ...]
             return np.empty((0, 0), dtype=np.float64)
         # Without usecols, parsing every column is what makes loadtxt reject rows whose
         # column count differs. A binary stream: loadtxt reads it a chunk at a time.
-        return np.loadtxt(io.BytesIO(view), dtype=np.float64, comments=None, ndmin=2, max_rows=rows,
-                          encoding="ascii", usecols=usecols)
+        return np.loadtxt(
+            io.BytesIO(view), dtype=np.float64, comments=None, ndmin=2, max_rows=rows, encoding="ascii", usecols=usecols
+        )
 
     try:
         return parse(text_view)
     except ValueError as exc:
         # A body cut mid-line fails on its partial last line; without that line it
         # parses to fewer rows than declared, which the caller reports as truncation.
-        text = bytes(text_view[-min(len(text_view), 4096):])
+        text = bytes(text_view[-min(len(text_view), 4096) :])
         cut = text.rfind(b"\n")
         if not text.endswith(b"\n") and cut >= 0:
             keep = len(text_view) - (len(text) - cut - 1)
@@ -101,6 +102,5 @@ def loadtxt(text_view: memoryview, rows: int, fmt: str, usecols: tuple[int, ...]
 
 def ascii_shape_message(table: np.ndarray, rows: int, cols: int, what: str) -> str:
     if table.shape[0] < rows:
-        return (f"truncated ascii body: the header declares {rows} {what} rows "
-                f"but only {table.shape[0]} are present")
+        return f"truncated ascii body: the header declares {rows} {what} rows but only {table.shape[0]} are present"
     return f"ascii rows have {table.shape[1]} values; the header declares {cols}"

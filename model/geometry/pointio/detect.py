@@ -7,8 +7,15 @@ from typing import Union
 
 from .errors import PointCloudFormatError
 
-__all__ = ["SUPPORTED_FORMATS", "MAX_HEADER_BYTES", "BytesLike", "normalise_format", "sniff", "detect_format",
-           "wrong_format_hint"]
+__all__ = [
+    "SUPPORTED_FORMATS",
+    "MAX_HEADER_BYTES",
+    "BytesLike",
+    "normalise_format",
+    "sniff",
+    "detect_format",
+    "wrong_format_hint",
+]
 
 SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "npy", "bin", "las", "laz")  # las / laz: ../lasio.py
 
@@ -24,9 +31,7 @@ MAX_HEADER_BYTES = 1 << 20
 def normalise_format(fmt: str) -> str:
     name = str(fmt).strip().lower().lstrip(".")
     if name not in SUPPORTED_FORMATS:
-        raise PointCloudFormatError(
-            f"unknown point-cloud format {fmt!r}; supported: {', '.join(SUPPORTED_FORMATS)}"
-        )
+        raise PointCloudFormatError(f"unknown point-cloud format {fmt!r}; supported: {', '.join(SUPPORTED_FORMATS)}")
     return name
 
 

@@ -24,8 +24,10 @@ class TooManyPointsError(PointCloudFormatError):
     raised before any of them is read."""
 
     def __init__(self, fmt: str, count: int, limit: int) -> None:
-        super().__init__(f"{_LABELS.get(fmt, fmt)}: the header declares {count} points, over the limit of "
-                         f"{limit} points per cloud", fmt)
+        super().__init__(
+            f"{_LABELS.get(fmt, fmt)}: the header declares {count} points, over the limit of {limit} points per cloud",
+            fmt,
+        )
         self.count = count
         self.limit = limit
 
@@ -35,8 +37,9 @@ class DecodeTooLargeError(PointCloudFormatError):
     more than the caller allows (``limit``); raised before allocating."""
 
     def __init__(self, fmt: str, nbytes: int, limit: int, what: str) -> None:
-        super().__init__(f"{_LABELS.get(fmt, fmt)}: {what} needs {nbytes} bytes to decode, over the limit of "
-                         f"{limit} bytes", fmt)
+        super().__init__(
+            f"{_LABELS.get(fmt, fmt)}: {what} needs {nbytes} bytes to decode, over the limit of {limit} bytes", fmt
+        )
         self.nbytes = nbytes
         self.limit = limit
 

@@ -13,8 +13,11 @@ __all__ = ["read_bin", "probe_bin"]
 def probe_bin(view: memoryview) -> CloudHeader:
     """The record count of a KITTI scan (its length / 16)."""
     if len(view) % 16:
-        raise format_error("bin", f"length {len(view)} bytes is not a multiple of 16 (one record is "
-                           "float32 x, y, z, intensity); the file is truncated or not a KITTI scan")
+        raise format_error(
+            "bin",
+            f"length {len(view)} bytes is not a multiple of 16 (one record is "
+            "float32 x, y, z, intensity); the file is truncated or not a KITTI scan",
+        )
     return CloudHeader("bin", len(view) // 16, 0)
 
 

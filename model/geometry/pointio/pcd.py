@@ -21,15 +21,22 @@ _LZF_MAX_RATIO = 88
 PCD_ENCODINGS = ("ascii", "binary", "binary_compressed")
 _PCD_TYPES = {"F": "f", "U": "u", "I": "i"}
 _PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
-_PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT",
-             "VIEWPOINT", "POINTS", "DATA")
+_PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 
 
 class _PcdHeader:
     """The parts of a PCD header needed to locate x, y, z."""
 
-    def __init__(self, fields: list[str], sizes: list[int], types: list[str],
-                 counts: list[int], points: int, encoding: str, body: int) -> None:
+    def __init__(
+        self,
+        fields: list[str],
+        sizes: list[int],
+        types: list[str],
+        counts: list[int],
+        points: int,
+        encoding: str,
+        body: int,
+    ) -> None:
         self.fields, self.sizes, self.types, self.counts = fields, sizes, types, counts
         self.points, self.encoding, self.body = points, encoding, body
 
@@ -51,8 +58,9 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
     while True:
         nl = prefix.find(b"\n", pos)
         if nl < 0:
-            where = (f"within the first {MAX_HEADER_BYTES} bytes"
-                     if len(view) > MAX_HEADER_BYTES else "before the data ends")
+            where = (
+                f"within the first {MAX_HEADER_BYTES} bytes" if len(view) > MAX_HEADER_BYTES else "before the data ends"
+            )
             raise format_error("pcd", f"truncated or bad header: no 'DATA' line {where}")
         raw, pos = prefix[pos:nl], nl + 1
         if raw.lstrip().startswith(b"#"):
@@ -60,8 +68,9 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
         try:
             line = raw.decode("ascii").strip()
         except UnicodeDecodeError:
-            raise format_error("pcd", f"bad header: non-ASCII bytes in line {raw[:40]!r}"
-                       + wrong_format_hint(view, "pcd")) from None
+            raise format_error(
+                "pcd", f"bad header: non-ASCII bytes in line {raw[:40]!r}" + wrong_format_hint(view, "pcd")
+            ) from None
         if not line or line.startswith("#"):
             continue
         key, *values = line.split()
@@ -69,8 +78,11 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
         if key == "COLUMNS":  # the pre-0.7 name of FIELDS, still accepted by PCL
             key = "FIELDS"
         if key not in _PCD_KEYS:
-            raise format_error("pcd", f"bad header: unknown line {line[:60]!r}; expected one of "
-                       f"{', '.join(_PCD_KEYS)}" + wrong_format_hint(view, "pcd"))
+            raise format_error(
+                "pcd",
+                f"bad header: unknown line {line[:60]!r}; expected one of "
+                f"{', '.join(_PCD_KEYS)}" + wrong_format_hint(view, "pcd"),
+            )
         if key in entries:
             raise format_error("pcd", f"bad header: {key} appears twice")
         entries[key] = values
@@ -87,9 +99,12 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
     types = [t.upper() for t in entries.get("TYPE", ["F"] * len(fields))]
     counts = _pcd_ints("COUNT", entries["COUNT"]) if "COUNT" in entries else [1] * len(fields)
     if not fields or not (len(fields) == len(sizes) == len(types) == len(counts)):
-        raise format_error("pcd", f"bad header: FIELDS, SIZE, TYPE and COUNT must list the same "
-                   f"number of entries (got {len(fields)}, {len(sizes)}, {len(types)}, "
-                   f"{len(counts)})")
+        raise format_error(
+            "pcd",
+            f"bad header: FIELDS, SIZE, TYPE and COUNT must list the same "
+            f"number of entries (got {len(fields)}, {len(sizes)}, {len(types)}, "
+            f"{len(counts)})",
+        )
     for f, s, t, c in zip(fields, sizes, types, counts):
         if t not in _PCD_SIZES or s not in _PCD_SIZES[t]:
             raise format_error("pcd", f"bad header: field {f!r} has unsupported TYPE {t} SIZE {s}")
@@ -97,8 +112,11 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
             raise format_error("pcd", f"bad header: field {f!r} has COUNT {c}; must be >= 1")
     for axis in XYZ:
         if fields.count(axis) != 1:
-            raise format_error("pcd", f"field {axis!r} {'is missing' if axis not in fields else 'appears twice'}"
-                       f" (fields: {' '.join(fields)})")
+            raise format_error(
+                "pcd",
+                f"field {axis!r} {'is missing' if axis not in fields else 'appears twice'}"
+                f" (fields: {' '.join(fields)})",
+            )
         if counts[fields.index(axis)] != 1:
             raise format_error("pcd", f"field {axis!r} has COUNT {counts[fields.index(axis)]}; expected 1")
 
@@ -112,8 +130,7 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
             raise format_error("pcd", "bad header: WIDTH and HEIGHT must be non-negative integers")
         points = width[0] * height[0]
         if declared is not None and declared[0] != points:
-            raise format_error("pcd", f"bad header: POINTS {declared[0]} does not equal "
-                       f"WIDTH x HEIGHT = {points}")
+            raise format_error("pcd", f"bad header: POINTS {declared[0]} does not equal WIDTH x HEIGHT = {points}")
     else:
         points = declared[0]  # old files: POINTS alone, an unorganised cloud
     encoding = (entries["DATA"] or [""])[0].lower()
@@ -125,9 +142,12 @@ def _parse_pcd_header(view: memoryview) -> _PcdHeader:
 def _ascii_counts(h: _PcdHeader) -> dict[int, list[int]]:
     # PCL's reader expects tokens for "_" padding fields, its writer emits none:
     # accept rows with or without them ({values per row: values per field}).
-    return {sum(h.counts): h.counts,
-            sum(0 if f == "_" else c for f, c in zip(h.fields, h.counts)):
-                [0 if f == "_" else c for f, c in zip(h.fields, h.counts)]}
+    return {
+        sum(h.counts): h.counts,
+        sum(0 if f == "_" else c for f, c in zip(h.fields, h.counts)): [
+            0 if f == "_" else c for f, c in zip(h.fields, h.counts)
+        ],
+    }
 
 
 def _plan(view: memoryview, limits: ReadLimits) -> tuple[_PcdHeader, int]:
@@ -141,23 +161,34 @@ def _plan(view: memoryview, limits: ReadLimits) -> tuple[_PcdHeader, int]:
         counts = _ascii_counts(h)
         least = min(counts) * n * 2
         if least > remaining + 1:
-            raise format_error("pcd", f"truncated ascii body: {n} points of {min(counts)} values need "
-                               f"at least {least} bytes, but only {remaining} follow the header")
+            raise format_error(
+                "pcd",
+                f"truncated ascii body: {n} points of {min(counts)} values need "
+                f"at least {least} bytes, but only {remaining} follow the header",
+            )
         end = skip_lines(view, h.body, n)
         if end >= 0 and not is_blank(view, end):
-            raise format_error("pcd", f"the ascii body holds more rows than the header declares ({n} points); "
-                               "fix WIDTH, HEIGHT and POINTS")
+            raise format_error(
+                "pcd",
+                f"the ascii body holds more rows than the header declares ({n} points); fix WIDTH, HEIGHT and POINTS",
+            )
         decode = ascii_decode_bytes((end if end >= 0 else len(view)) - h.body, n, max(counts))
     elif h.encoding == "binary":
         if n * point_size > remaining:
-            raise format_error("pcd", f"truncated binary body: the header declares {n} points of "
-                               f"{point_size} bytes ({n * point_size} bytes), but only {remaining} "
-                               "bytes follow the header")
+            raise format_error(
+                "pcd",
+                f"truncated binary body: the header declares {n} points of "
+                f"{point_size} bytes ({n * point_size} bytes), but only {remaining} "
+                "bytes follow the header",
+            )
         if n * point_size < remaining:
             extra = remaining - n * point_size
             what = f"{extra // point_size} points" if extra % point_size == 0 else f"{extra} bytes"
-            raise format_error("pcd", f"the binary body holds {what} more than the header declares ({n} points); "
-                               "fix WIDTH, HEIGHT and POINTS")
+            raise format_error(
+                "pcd",
+                f"the binary body holds {what} more than the header declares ({n} points); "
+                "fix WIDTH, HEIGHT and POINTS",
+            )
         decode = 0
     else:
         decode = 0 if n == 0 else _compressed_size(view, h, remaining, point_size)
@@ -171,16 +202,23 @@ def _compressed_size(view: memoryview, h: _PcdHeader, remaining: int, point_size
         raise format_error("pcd", "truncated binary_compressed body: the 8-byte size prefix is missing")
     csize, usize = struct.unpack_from("<II", view, h.body)
     if csize > remaining - 8:
-        raise format_error("pcd", f"truncated binary_compressed body: the block is {csize} bytes "
-                           f"but only {remaining - 8} follow")
+        raise format_error(
+            "pcd", f"truncated binary_compressed body: the block is {csize} bytes but only {remaining - 8} follow"
+        )
     unpadded = sum(0 if f == "_" else s * c for f, s, c in zip(h.fields, h.sizes, h.counts))
     if usize not in (n * point_size, n * unpadded):
-        raise format_error("pcd", f"corrupt binary_compressed body: the header declares {n} points "
-                           f"of {point_size} bytes ({n * point_size} bytes) but the block says it "
-                           f"holds {usize} bytes")
+        raise format_error(
+            "pcd",
+            f"corrupt binary_compressed body: the header declares {n} points "
+            f"of {point_size} bytes ({n * point_size} bytes) but the block says it "
+            f"holds {usize} bytes",
+        )
     if usize > _LZF_MAX_RATIO * csize + 64:
-        raise format_error("pcd", f"corrupt binary_compressed body: {csize} compressed bytes cannot "
-                           f"hold {usize} bytes (LZF expands at most {_LZF_MAX_RATIO}x)")
+        raise format_error(
+            "pcd",
+            f"corrupt binary_compressed body: {csize} compressed bytes cannot "
+            f"hold {usize} bytes (LZF expands at most {_LZF_MAX_RATIO}x)",
+        )
     return csize + usize
 
 
@@ -202,7 +240,7 @@ def read_pcd(view: memoryview, limits: ReadLimits = NO_LIMITS) -> np.ndarray:
 
     if h.encoding == "ascii":
         counts = _ascii_counts(h)
-        table = loadtxt(view[h.body:], n, "pcd")
+        table = loadtxt(view[h.body :], n, "pcd")
         if table.shape[0] != n or table.shape[1] not in counts:
             raise format_error("pcd", ascii_shape_message(table, n, sum(h.counts), "point"))
         starts = np.cumsum([0] + counts[table.shape[1]])
@@ -210,10 +248,14 @@ def read_pcd(view: memoryview, limits: ReadLimits = NO_LIMITS) -> np.ndarray:
 
     if h.encoding == "binary":
         offsets = np.cumsum([0] + widths)
-        rec_dtype = np.dtype({"names": list(XYZ),
-                              "formats": [h.dtype_of(i) for i in ix],
-                              "offsets": [int(offsets[i]) for i in ix],
-                              "itemsize": point_size})
+        rec_dtype = np.dtype(
+            {
+                "names": list(XYZ),
+                "formats": [h.dtype_of(i) for i in ix],
+                "offsets": [int(offsets[i]) for i in ix],
+                "itemsize": point_size,
+            }
+        )
         rec = np.frombuffer(view, dtype=rec_dtype, count=n, offset=h.body)
         return xyz_from_fields(rec)
 
@@ -226,13 +268,14 @@ def read_pcd(view: memoryview, limits: ReadLimits = NO_LIMITS) -> np.ndarray:
 
     try:
         # the output buffer is exactly the declared (and checked) size: lzf stops there
-        raw = lzf.decompress(bytes(view[h.body + 8: h.body + 8 + csize]), usize)
+        raw = lzf.decompress(bytes(view[h.body + 8 : h.body + 8 + csize]), usize)
     except Exception as exc:  # lzf raises its own error types on corrupt input
         raise format_error("pcd", f"corrupt binary_compressed body: LZF decompression failed ({exc})") from None
     if raw is None or len(raw) != usize:
         got = "more" if raw is None else len(raw)
-        raise format_error("pcd", f"corrupt binary_compressed body: LZF block decompressed to {got} "
-                           f"bytes, expected {usize}")
+        raise format_error(
+            "pcd", f"corrupt binary_compressed body: LZF block decompressed to {got} bytes, expected {usize}"
+        )
     blocks = np.cumsum([0] + [n * w for w in layout])
     out = np.empty((n, 3), dtype=np.float32)
     for j, i in enumerate(ix):

@@ -52,8 +52,9 @@ class _Layout:
 def _header(view: memoryview) -> tuple[plyfile.PlyHeaderLines, int]:
     prefix = bytes(view[:MAX_HEADER_BYTES])
     if not prefix.startswith((b"ply\n", b"ply\r\n", b"ply\r")):
-        raise format_error("ply", "not a PLY file: it does not start with 'ply' and a newline"
-                           + wrong_format_hint(view, "ply"))
+        raise format_error(
+            "ply", "not a PLY file: it does not start with 'ply' and a newline" + wrong_format_hint(view, "ply")
+        )
     stream = io.BytesIO(prefix)
     try:
         # plyfile's own header parser (private, stable across plyfile 1.x; pinned).
@@ -62,8 +63,9 @@ def _header(view: memoryview) -> tuple[plyfile.PlyHeaderLines, int]:
         raise format_error("ply", "the header contains non-ASCII bytes") from None
     except plyfile.PlyHeaderParseError as exc:
         if "early end-of-file" in str(exc):
-            where = (f"within the first {MAX_HEADER_BYTES} bytes"
-                     if len(view) > MAX_HEADER_BYTES else "before the data ends")
+            where = (
+                f"within the first {MAX_HEADER_BYTES} bytes" if len(view) > MAX_HEADER_BYTES else "before the data ends"
+            )
             raise format_error("ply", f"truncated header: no 'end_header' line {where}") from None
         raise format_error("ply", f"bad header: {exc}") from None
     return header, stream.tell()
@@ -95,15 +97,21 @@ def _row_dtype(view: memoryview, element: plyfile.PlyElement, offset: int, order
     if lists and element.count:
         need = element.count * dtype.itemsize
         if offset + need > len(view):
-            raise format_error("ply", f"element '{element.name}' before the vertices has lists of varying length "
-                               "or a truncated body; only fixed-length lists can be skipped. Write the vertex "
-                               "element first")
+            raise format_error(
+                "ply",
+                f"element '{element.name}' before the vertices has lists of varying length "
+                "or a truncated body; only fixed-length lists can be skipped. Write the vertex "
+                "element first",
+            )
         rows = np.frombuffer(view, dtype, count=element.count, offset=offset)
         for name, n in lists:
             if not (rows[name] == n).all():
-                raise format_error("ply", f"element '{element.name}' has lists of varying length "
-                                   f"('{name[:-5]}': {n} in the first row, not in every row); the vertices are "
-                                   "read only past fixed-length rows. Write the vertex element first")
+                raise format_error(
+                    "ply",
+                    f"element '{element.name}' has lists of varying length "
+                    f"('{name[:-5]}': {n} in the first row, not in every row); the vertices are "
+                    "read only past fixed-length rows. Write the vertex element first",
+                )
     return dtype
 
 
@@ -121,9 +129,12 @@ def _layout(view: memoryview, limits: ReadLimits = NO_LIMITS) -> _Layout:
     props = {p.name: p for p in vertex.properties}
     missing = [a for a in XYZ if a not in props]
     if missing:
-        raise format_error("ply", f"vertex element has no {'/'.join(missing)} propert"
-                           f"{'y' if len(missing) == 1 else 'ies'} "
-                           f"(properties: {', '.join(props) or 'none'})")
+        raise format_error(
+            "ply",
+            f"vertex element has no {'/'.join(missing)} propert"
+            f"{'y' if len(missing) == 1 else 'ies'} "
+            f"(properties: {', '.join(props) or 'none'})",
+        )
     if any(isinstance(props[a], plyfile.PlyListProperty) for a in XYZ):
         raise format_error("ply", "vertex x/y/z are list properties; expected scalars")
     limits.check_points("ply", vertex.count)  # before the body is looked at
@@ -134,17 +145,25 @@ def _layout(view: memoryview, limits: ReadLimits = NO_LIMITS) -> _Layout:
 
 
 def _truncated(vertex: plyfile.PlyElement, several: bool, need: int, remaining: int) -> Exception:
-    return format_error("ply", f"truncated body: the header declares {vertex.count} vertices"
-                        f"{' (and other elements)' if several else ''}, which need at least {need} bytes, "
-                        f"but only {remaining} bytes follow the header")
+    return format_error(
+        "ply",
+        f"truncated body: the header declares {vertex.count} vertices"
+        f"{' (and other elements)' if several else ''}, which need at least {need} bytes, "
+        f"but only {remaining} bytes follow the header",
+    )
 
 
 def _binary_layout(view: memoryview, elements: list, index: int, body: int, remaining: int, order: str) -> _Layout:
     vertex = elements[index]
     # a quick lower bound first: a header claiming 10**12 rows never gets further
-    least = sum(e.count * sum(np.dtype(p.list_dtype(order)[0] if isinstance(p, plyfile.PlyListProperty)
-                                       else p.dtype(order)).itemsize for p in e.properties)
-                for e in elements[:index + 1])
+    least = sum(
+        e.count
+        * sum(
+            np.dtype(p.list_dtype(order)[0] if isinstance(p, plyfile.PlyListProperty) else p.dtype(order)).itemsize
+            for p in e.properties
+        )
+        for e in elements[: index + 1]
+    )
     if least > remaining:
         raise _truncated(vertex, index > 0, least, remaining)
     pos = body
@@ -156,7 +175,7 @@ def _binary_layout(view: memoryview, elements: list, index: int, body: int, rema
         raise _truncated(vertex, index > 0, end - body, remaining)
     # the rest must hold exactly the elements after the vertices (when their size is knowable)
     tail = end
-    for e in elements[index + 1:]:
+    for e in elements[index + 1 :]:
         try:
             tail += e.count * _row_dtype(view, e, tail, order).itemsize
         except Exception:
@@ -164,43 +183,59 @@ def _binary_layout(view: memoryview, elements: list, index: int, body: int, rema
             break
     if tail >= 0 and tail != len(view):
         extra = len(view) - tail
-        what = f"{extra // dtype.itemsize} vertices" if index == len(elements) - 1 and extra > 0 and \
-            extra % dtype.itemsize == 0 else f"{abs(extra)} bytes"
-        raise format_error("ply", f"the body holds {what} {'more' if extra > 0 else 'less'} than the header "
-                           f"declares ({vertex.count} vertices); fix the header's counts")
+        what = (
+            f"{extra // dtype.itemsize} vertices"
+            if index == len(elements) - 1 and extra > 0 and extra % dtype.itemsize == 0
+            else f"{abs(extra)} bytes"
+        )
+        raise format_error(
+            "ply",
+            f"the body holds {what} {'more' if extra > 0 else 'less'} than the header "
+            f"declares ({vertex.count} vertices); fix the header's counts",
+        )
     return _Layout(False, vertex.count, start, end, dtype, [p.name for p in vertex.properties])
 
 
 def _ascii_layout(view: memoryview, elements: list, index: int, body: int, remaining: int) -> _Layout:
     vertex = elements[index]
     # at least one character and one separator per token
-    least = sum(e.count * 2 * len(e.properties) for e in elements[:index + 1])
+    least = sum(e.count * 2 * len(e.properties) for e in elements[: index + 1])
     if least > remaining + 1:  # +1: the last row may lack its newline
         raise _truncated(vertex, index > 0, least, remaining)
     before = sum(e.count for e in elements[:index])
     start = skip_lines(view, body, before)
     if start < 0:
-        raise format_error("ply", f"truncated ascii body: fewer than the {before} rows the elements before the "
-                           "vertices declare")
+        raise format_error(
+            "ply", f"truncated ascii body: fewer than the {before} rows the elements before the vertices declare"
+        )
     end = skip_lines(view, start, vertex.count)
     if end < 0:
         end = len(view)  # short: the parser reports how many rows there are
     else:
-        after = sum(e.count for e in elements[index + 1:])
+        after = sum(e.count for e in elements[index + 1 :])
         tail = skip_lines(view, end, after)
         if tail < 0:
-            raise format_error("ply", f"truncated body: the header declares {after} rows after the "
-                               f"{vertex.count} vertices, fewer follow them")
+            raise format_error(
+                "ply",
+                f"truncated body: the header declares {after} rows after the "
+                f"{vertex.count} vertices, fewer follow them",
+            )
         if not is_blank(view, tail):
-            raise format_error("ply", f"the ascii body holds more rows than the header declares ({vertex.count} "
-                               f"vertices{f' and {after} other rows' if after else ''}); fix the header's counts")
+            raise format_error(
+                "ply",
+                f"the ascii body holds more rows than the header declares ({vertex.count} "
+                f"vertices{f' and {after} other rows' if after else ''}); fix the header's counts",
+            )
     token_of = None
     if any(isinstance(p, plyfile.PlyListProperty) for p in vertex.properties):
         names = [p.name for p in vertex.properties]
         first_list = next(i for i, p in enumerate(vertex.properties) if isinstance(p, plyfile.PlyListProperty))
         if max(names.index(a) for a in XYZ) > first_list:
-            raise format_error("ply", "ascii vertex rows with a list property before x, y or z: the coordinates "
-                               "are not at fixed positions; put x, y, z first")
+            raise format_error(
+                "ply",
+                "ascii vertex rows with a list property before x, y or z: the coordinates "
+                "are not at fixed positions; put x, y, z first",
+            )
         token_of = tuple(names.index(a) for a in XYZ)
     return _Layout(True, vertex.count, start, end, None, [p.name for p in vertex.properties], token_of)
 
@@ -226,11 +261,11 @@ def read_ply(view: memoryview, limits: ReadLimits = NO_LIMITS) -> np.ndarray:
         rec = np.frombuffer(view, dtype=layout.dtype, count=layout.count, offset=layout.start)
         return xyz_from_fields(rec)
     if layout.token_of is not None:  # list properties: x, y, z at fixed token positions
-        table = loadtxt(view[layout.start:layout.end], layout.count, "ply", layout.token_of)
+        table = loadtxt(view[layout.start : layout.end], layout.count, "ply", layout.token_of)
         if table.shape[0] != layout.count:
             raise format_error("ply", ascii_shape_message(table, layout.count, len(layout.columns), "vertex"))
         return np.ascontiguousarray(table, dtype=np.float32)
-    table = loadtxt(view[layout.start:layout.end], layout.count, "ply")
+    table = loadtxt(view[layout.start : layout.end], layout.count, "ply")
     if table.shape != (layout.count, len(layout.columns)):
         raise format_error("ply", ascii_shape_message(table, layout.count, len(layout.columns), "vertex"))
     cols = [layout.columns.index(a) for a in XYZ]

@@ -40,8 +40,7 @@ def write_ply(path: PathLike, points: np.ndarray, binary: bool = True) -> None:
     pts = as_points(points)
     vertex = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
     vertex["x"], vertex["y"], vertex["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    ply = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")],
-                          text=not binary, byte_order="<")
+    ply = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=not binary, byte_order="<")
     if binary:
         ply.write(str(path))
         return

@@ -21,8 +21,12 @@ CPU = ["CPUExecutionProvider"]
 
 
 def batch(rng: np.random.Generator, b: int = 2) -> NetworkInputs:
-    return NetworkInputs(rng.normal(size=(b, 1024, 3)).astype(np.float32), rng.normal(size=(b, 1024, 3)).astype(np.float32),
-                         rng.random((b, 1024, DIM)).astype(np.float32), rng.random((b, 1024, DIM)).astype(np.float32))
+    return NetworkInputs(
+        rng.normal(size=(b, 1024, 3)).astype(np.float32),
+        rng.normal(size=(b, 1024, 3)).astype(np.float32),
+        rng.random((b, 1024, DIM)).astype(np.float32),
+        rng.random((b, 1024, DIM)).astype(np.float32),
+    )
 
 
 def test_a_descriptor_model_says_so_and_runs_whole_or_split(tmp_path: Path) -> None:
@@ -51,7 +55,6 @@ def test_points_only_models_take_two_inputs_as_before(tmp_path: Path) -> None:
     x = batch(np.random.default_rng(1))
     out = run_engine(engine, x)  # descriptors given but not needed: not passed
     np.testing.assert_array_equal(out.source_features, engine(x.source_points, x.target_points).source_features)
-
 
 
 def test_the_shipped_models_take_descriptors() -> None:

@@ -38,8 +38,12 @@ class OracleEngine:
     def __call__(self, src: np.ndarray, tgt: np.ndarray) -> EngineOutput:
         T = self.T_can
         moved = src[0].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-        return EngineOutput(matrix_to_quaternion(T[:3, :3])[None], T[:3, 3][None],
-                            self.features(moved)[None], self.features(tgt[0].astype(np.float64))[None])
+        return EngineOutput(
+            matrix_to_quaternion(T[:3, :3])[None],
+            T[:3, 3][None],
+            self.features(moved)[None],
+            self.features(tgt[0].astype(np.float64))[None],
+        )
 
 
 class NoNetwork:
@@ -65,5 +69,7 @@ def shipped_engine(profile: str = "indoor"):
 
     from model.engine.onnx_engine import OnnxEngine
 
-    return OnnxEngine(Path(__file__).resolve().parents[3] / "service" / "models" / f"{profile}.onnx",
-                      providers=["CPUExecutionProvider"])
+    return OnnxEngine(
+        Path(__file__).resolve().parents[3] / "service" / "models" / f"{profile}.onnx",
+        providers=["CPUExecutionProvider"],
+    )

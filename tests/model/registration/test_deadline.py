@@ -64,7 +64,15 @@ def test_the_pipeline_checks_between_and_inside_its_stages(indoor):
     rec = Recording()
     pipe.finish(prepared, out, Options("hybrid", deadline=rec))  # random features: both candidates run
     seen = set(rec.stages)
-    assert {"solve", "solve (correspondence)", "solve (fpfh)", "solve (FPFH)", "refine (ICP)", "refine", "score"} <= seen
+    assert {
+        "solve",
+        "solve (correspondence)",
+        "solve (fpfh)",
+        "solve (FPFH)",
+        "refine (ICP)",
+        "refine",
+        "score",
+    } <= seen
     assert rec.stages.count("refine (ICP)") > 10  # every ICP iteration
     for stage, nth in (("solve (FPFH)", 2), ("refine (ICP)", 5), ("solve (fpfh)", 1), ("score", 1)):
         with pytest.raises(DeadlineExceeded) as exc:

@@ -108,7 +108,9 @@ def test_matches_beyond_the_solver_bound_are_thinned_evenly(real_pairs, monkeypa
     prepared = pipe.prepare(*load(pair))
     seen = []
     real = fpfh_solver.consistent_pose
-    monkeypatch.setattr(fpfh_solver, "consistent_pose", lambda src, *a, **k: (seen.append(len(src)), real(src, *a, **k))[1])
+    monkeypatch.setattr(
+        fpfh_solver, "consistent_pose", lambda src, *a, **k: (seen.append(len(src)), real(src, *a, **k))[1]
+    )
     res = pipe.finish(prepared, no_network(prepared), Options("fpfh"))
     assert seen == [400]
     assert_right(res.T_target_source, pair["T"], prof)
@@ -144,8 +146,12 @@ def test_hybrid_keeps_a_good_network_pose_without_the_fpfh_candidate(real_pairs,
         return np.concatenate([np.sin(z), np.cos(z)], axis=1).astype(np.float32)[None]
 
     aligned = transform_points(pair["T"], prepared.pair.source.caller_points.astype(np.float64))
-    out = EngineOutput(np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)), feats(aligned),
-                       feats(prepared.pair.target.caller_points.astype(np.float64)))
+    out = EngineOutput(
+        np.array([[1.0, 0, 0, 0]]),
+        np.zeros((1, 3)),
+        feats(aligned),
+        feats(prepared.pair.target.caller_points.astype(np.float64)),
+    )
     monkeypatch.setattr(solvers, "fpfh_pose", lambda *a, **k: pytest.fail("the FPFH candidate was computed"))
     res = pipe.finish(prepared, out, Options("hybrid"))
     assert res.candidate == "correspondence" and res.fitness >= pipe.config.acceptance.hybrid_accept_fitness

@@ -23,6 +23,7 @@ def test_the_prefetched_target_index_is_the_one_the_stages_use(real_pairs):
     pair, prepared = kitti(real_pairs)
     started: list[Future] = []
     with ThreadPoolExecutor(1) as pool:
+
         def submit(fn, *a, **k):
             started.append(pool.submit(fn, *a, **k))
             return started[-1]

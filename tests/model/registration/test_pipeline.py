@@ -100,8 +100,9 @@ def test_auto_keeps_the_better_candidate(real_pairs):
 
     res = register(src, tgt, wrong_head, "indoor", solver="auto", refine_pose=False)
     assert rotation_error_deg(res.T_target_source, T_gt) < 5.0 and res.candidate == "correspondence"
-    reg_only = register(src, tgt, wrong_head, "indoor", solver="regression", refine_pose=False, min_fitness=0.0,
-                        config=REPORT_ONLY)  # the identity pose is wrong: the verification would refuse it
+    reg_only = register(
+        src, tgt, wrong_head, "indoor", solver="regression", refine_pose=False, min_fitness=0.0, config=REPORT_ONLY
+    )  # the identity pose is wrong: the verification would refuse it
     assert reg_only.fitness < res.fitness and reg_only.confidence < res.confidence
 
 
@@ -111,7 +112,9 @@ def test_non_finite_network_outputs_fall_back_or_give_no_pose(real_pairs):
     pipe = Pipeline("outdoor")
     prepared = pipe.prepare(src, tgt)
     n = pipe.n_points
-    nan = EngineOutput(np.full((1, 4), np.nan), np.zeros((1, 3)), np.full((1, n, 8), np.nan), np.full((1, n, 8), np.nan))
+    nan = EngineOutput(
+        np.full((1, 4), np.nan), np.zeros((1, 3)), np.full((1, n, 8), np.nan), np.full((1, n, 8), np.nan)
+    )
     with pytest.raises(NonFiniteOutputError) as exc:
         pipe.finish(prepared, nan, Options("correspondence"))
     assert exc.value.code == "registration_failed"
@@ -146,8 +149,9 @@ def test_finish_with_a_shut_down_pool_still_gets_a_pose(real_pairs):
     assert submit(sum, [4, 5]).result() == 9  # inline now, results and errors alike
     with pytest.raises(ZeroDivisionError):
         submit(lambda: 1 / 0).result()
-    res = pipe.finish(prepared, NoNetwork()(prepared.inputs.source_points, prepared.inputs.target_points),
-                      Options("fpfh"), submit)  # fpfh uses the pool for the KD-tree and the source's FPFH
+    res = pipe.finish(
+        prepared, NoNetwork()(prepared.inputs.source_points, prepared.inputs.target_points), Options("fpfh"), submit
+    )  # fpfh uses the pool for the KD-tree and the source's FPFH
     assert translation_error_m(res.T_target_source, pair["T"]) < PROFILES["outdoor"].max_te_m and res.refined
 
 

@@ -26,7 +26,9 @@ def test_the_registry_is_the_one_list_of_names():
     from service.settings import Settings
 
     assert typing.get_args(SolverName) == SOLVER_NAMES
-    assert set(typing.get_args(typing.get_args(Settings.model_fields["default_solver"].annotation)[0])) == set(SOLVER_NAMES)
+    assert set(typing.get_args(typing.get_args(Settings.model_fields["default_solver"].annotation)[0])) == set(
+        SOLVER_NAMES
+    )
 
 
 def test_the_api_and_settings_name_the_registrys_defaults():
@@ -35,8 +37,10 @@ def test_the_api_and_settings_name_the_registrys_defaults():
     from service.schemas import RegisterOptions
     from service.settings import Settings
 
-    for desc in (RegisterOptions.model_fields["solver"].description,
-                 Settings.model_fields["default_solver"].description):
+    for desc in (
+        RegisterOptions.model_fields["solver"].description,
+        Settings.model_fields["default_solver"].description,
+    ):
         for profile, name in solvers.DEFAULT_SOLVERS.items():
             assert f"`{name}` for {profile}" in desc
 
@@ -51,6 +55,7 @@ def hybrid_with(monkeypatch, candidates: dict[str, tuple[np.ndarray, float]], co
         def solve(pair, out, cache, config):
             ran.append(name)
             return Candidate(candidates[name][0], name)
+
         return SolverSpec(name, solve, "features")
 
     for name in ("correspondence", "fpfh"):
@@ -60,8 +65,12 @@ def hybrid_with(monkeypatch, candidates: dict[str, tuple[np.ndarray, float]], co
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(3000, 3)).astype(np.float32)
     prepared = Pipeline("indoor").prepare(pts, pts)
-    out = EngineOutput(np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3)), np.ones((1, 1024, 4), np.float32),
-                       np.ones((1, 1024, 4), np.float32))
+    out = EngineOutput(
+        np.array([[1.0, 0, 0, 0]]),
+        np.zeros((1, 3)),
+        np.ones((1, 1024, 4), np.float32),
+        np.ones((1, 1024, 4), np.float32),
+    )
     c = solvers.hybrid(prepared.pair, out, PairCache(prepared.pair), config or RegistrationConfig())
     return c, ran, prepared.pair
 
