@@ -188,14 +188,20 @@ def test_evaluate_plumbing(tiny_run):
         "hybrid",
         "hybrid+icp",
     }
-    assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 and 0 <= r["fitness"] <= 1 for r in rows)
+    # a refusal (the verification's, or hybrid's ambiguity) is a failure without a pose: no fitness, F1 0
+    assert all(r["time_ms"] > 0 and 0 <= r["f1"] <= 1 for r in rows)
+    assert all(0 <= r["fitness"] <= 1 if np.isfinite(r["fitness"]) else not r["success"] and r["f1"] == 0 for r in rows)
     # the classical candidate registers these two cases whatever a 4-step network says;
     # hybrid keeps the network's pose only when it fits well enough after ICP, else the fitter of the two
     from model.registration.config import RegistrationConfig
 
     keep = RegistrationConfig().acceptance.hybrid_accept_fitness
     assert all(r["success"] for r in rows if r["method"] == "fpfh+icp")
-    assert all(r["success"] or r["fitness"] >= keep for r in rows if r["method"] == "hybrid+icp")
+    assert all(
+        r["success"] or not np.isfinite(r["fitness"]) or r["fitness"] >= keep
+        for r in rows
+        if r["method"] == "hybrid+icp"
+    )
     summary = summarise(rows, "real")
     assert all(s["net_solve_ms"] > 0 for s in summary)
     table = markdown_table(summary)

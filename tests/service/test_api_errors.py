@@ -380,7 +380,9 @@ async def test_unexpected_errors_are_500_logged_and_isolated(capsys: pytest.Capt
             *(
                 client.post(
                     "/register",
-                    json={"source": encode_point_array(s), "target": encode_point_array(t)},
+                    # correspondence: no second candidate, so hybrid's ambiguity rule cannot refuse
+                    # these unrelated scenes; NO_FITNESS_FLOOR keeps the verification reporting only
+                    json={"source": encode_point_array(s), "target": encode_point_array(t), "solver": "correspondence"},
                     headers={"X-Request-ID": f"req-{i}"},
                 )
                 for i, (s, t) in enumerate(clouds)

@@ -15,6 +15,7 @@ from model.geometry.preprocess import voxel_downsample
 from model.geometry.profiles import PROFILES
 from model.geometry.transforms import compose, invert_transform, make_transform, random_rotation, transform_points
 from model.registration import FpfhConfig, Options, Pipeline, RegistrationConfig
+from model.registration.config import VerificationConfig
 from model.registration.fpfh_solver import describe, description_grid, fpfh_pose
 from model.registration.pair_cache import PairCache
 from model.registration.worker_pool import geometry_pool, submitter
@@ -33,14 +34,17 @@ def assert_right(T, T_gt, prof):
 @pytest.mark.parametrize("pair_id", ["indoor-4-1", "lidar-small-gicp"])
 def test_fpfh_and_hybrid_register_real_pairs_without_a_useful_network(real_pairs, pair_id):
     """indoor-4-1 is the lowest-overlap indoor pair. With random network features the
-    hybrid solver must still pick the FPFH candidate, by fitness after ICP."""
+    hybrid solver must still pick the FPFH candidate, by fitness after ICP. (The
+    verification stage reports here without refusing: its threshold is its own test,
+    ``test_verification.py``; at the shipped threshold it refuses this FPFH pose, a right
+    one, as ambiguous: docs/verification.md counts such losses.)"""
     pair = by_id(real_pairs, pair_id)
     prof = PROFILES[pair["profile"]]
     rng = np.random.default_rng(5)
     M = make_transform(random_rotation(rng), rng.normal(size=3))
     src, tgt = load(pair)
     T_gt = compose(pair["T"], invert_transform(M))
-    pipe = Pipeline(prof)
+    pipe = Pipeline(prof, RegistrationConfig(verification=VerificationConfig(refuse=False)))
     prepared = pipe.prepare(transform_points(M, src), tgt)
     for solver in ("fpfh", "hybrid"):
         res = pipe.finish(prepared, no_network(prepared), Options(solver))
