@@ -106,7 +106,9 @@ async def test_awkward_geometry_never_5xx() -> None:
         loop = asyncio.get_running_loop()
         answers: list[tuple[int, object, str]] = []
 
-        @settings(max_examples=60, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+        @settings(
+            max_examples=60, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck)
+        )
         @given(
             src=clouds(),
             tgt=clouds(),
