@@ -157,6 +157,11 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
 
 
+def _local_error(exc: BaseException, code: str) -> dict[str, Any]:
+    """The ``error`` record of a pair that failed on this side, before any answer."""
+    return {"type": type(exc).__name__, "status": None, "code": code, "message": str(exc), "field": None}
+
+
 async def _batch_async(
     todo: list[ManifestPair],
     out_fh: Any,
@@ -195,31 +200,9 @@ async def _batch_async(
                 except EquiGSPRError as exc:
                     rec = {**base, "ok": False, "attempts": exc.attempts, "error": exc.as_dict()}
                 except (OSError, ValueError) as exc:  # unreadable file, bad format: this pair only
-                    rec = {
-                        **base,
-                        "ok": False,
-                        "attempts": 0,
-                        "error": {
-                            "type": type(exc).__name__,
-                            "status": None,
-                            "code": "invalid_file",
-                            "message": str(exc),
-                            "field": None,
-                        },
-                    }
+                    rec = {**base, "ok": False, "attempts": 0, "error": _local_error(exc, "invalid_file")}
                 except Exception as exc:  # a bug must not take the other pairs down with it
-                    rec = {
-                        **base,
-                        "ok": False,
-                        "attempts": 0,
-                        "error": {
-                            "type": type(exc).__name__,
-                            "status": None,
-                            "code": "client_error",
-                            "message": str(exc),
-                            "field": None,
-                        },
-                    }
+                    rec = {**base, "ok": False, "attempts": 0, "error": _local_error(exc, "client_error")}
                 latency = (time.perf_counter() - t0) * 1e3
                 rec["latency_ms"] = round(latency, 3)
                 rec["finished_at"] = _now()
