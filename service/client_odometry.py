@@ -117,6 +117,17 @@ def add_odometry_command(subparsers: Any) -> None:
     o.set_defaults(func=cmd_odometry)
 
 
+def _step_options(args: argparse.Namespace, guess: np.ndarray | None) -> dict[str, Any]:
+    """The register() options of one odometry step, remote or in-process alike."""
+    return {
+        "profile": args.profile,
+        "refine": not args.no_refine,
+        "solver": args.solver,
+        "initial_guess": guess,
+        "global_search": guess is not None,
+    }
+
+
 async def _steps_remote(files: Sequence[Path], args: argparse.Namespace, bar: Any) -> list[Any]:
     import httpx
 
@@ -132,15 +143,7 @@ async def _steps_remote(files: Sequence[Path], args: argparse.Namespace, bar: An
             async with sem:
                 try:
                     # scan k+1 is the source, scan k the target: the answer is T_k_k+1
-                    return await client.register(
-                        files[k + 1],
-                        files[k],
-                        profile=args.profile,
-                        refine=not args.no_refine,
-                        solver=args.solver,
-                        initial_guess=guess,
-                        global_search=guess is not None,
-                    )
+                    return await client.register(files[k + 1], files[k], **_step_options(args, guess))
                 except (EquiGSPRError, OSError, ValueError) as exc:
                     return exc
                 finally:
@@ -167,17 +170,7 @@ def register_steps(files: Sequence[Path], args: argparse.Namespace, bar: Any = N
         for k in range(len(files) - 1):
             guess = None if getattr(args, "no_guess", False) else previous_motion(results)
             try:
-                results.append(
-                    reg.register(
-                        files[k + 1],
-                        files[k],
-                        profile=args.profile,
-                        refine=not args.no_refine,
-                        solver=args.solver,
-                        initial_guess=guess,
-                        global_search=guess is not None,
-                    )
-                )
+                results.append(reg.register(files[k + 1], files[k], **_step_options(args, guess)))
             except (EquiGSPRError, OSError, ValueError) as exc:
                 results.append(exc)
             if bar is not None:
